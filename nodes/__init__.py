@@ -1,0 +1,1 @@
+"""ROS node wrappers (installed as lidar_registration.nodes)."""
