@@ -1,0 +1,403 @@
+"""Bag reading and MCAP writing.
+
+Reading: single ``.mcap`` files (mcap), rosbag2 folders (mcap or sqlite3 storage)
+and ROS 1 ``.bag`` files (both through rosbags' ``AnyReader``). Messages are
+yielded in log-time order as raw CDR bytes with their type name; deserialise
+with :meth:`BagMessage.message` (or :func:`lidar_registration.msgs.deserialize`).
+
+Writing: :class:`McapWriter` writes ROS 2 MCAP (``ros2msg`` schemas with the full
+concatenated definitions, ``cdr`` encoding, zstd chunks) that Foxglove and
+``ros2 bag`` open. Chunks are flushed as they fill, so a crash leaves a file
+whose completed chunks :func:`read_mcap_stream` still reads.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lidar_registration import msgs
+
+__all__ = [
+    "BagMessage",
+    "TopicInfo",
+    "BagReader",
+    "McapWriter",
+    "write_rosbag2_metadata",
+    "read_mcap_stream",
+    "LATCHED_TOPICS",
+]
+
+log = logging.getLogger(__name__)
+
+#: topics written with transient-local QoS metadata
+LATCHED_TOPICS = ("/tf_static", "/map", "map")
+
+
+@dataclass
+class BagMessage:
+    """One message of a bag: raw CDR bytes plus where and when."""
+
+    topic: str
+    typename: str
+    log_time_ns: int
+    data: bytes | memoryview
+
+    def message(self) -> Any:
+        """Deserialised message object (rosbags Jazzy dataclass)."""
+        return msgs.deserialize(self.data, self.typename)
+
+
+@dataclass
+class TopicInfo:
+    name: str
+    typename: str
+    count: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    qos: str = ""
+
+    @property
+    def rate_hz(self) -> float:
+        if self.count < 2 or self.first_ns is None or self.last_ns == self.first_ns:
+            return 0.0
+        return (self.count - 1) / ((self.last_ns - self.first_ns) * 1e-9)
+
+
+def _register_types_from_schema(name: str, encoding: str, text: str) -> None:
+    """Teach the typestore a message type found in a bag (unknown extra topics)."""
+    if name in msgs.TYPESTORE.types or encoding != "ros2msg":
+        return
+    from rosbags.typesys import get_types_from_msg
+
+    parts = text.split("=" * 80)
+    types: dict[str, Any] = {}
+    types.update(get_types_from_msg(parts[0], name))
+    for part in parts[1:]:
+        lines = part.strip().splitlines()
+        if not lines or not lines[0].startswith("MSG: "):
+            continue
+        sub = lines[0][5:].strip()
+        if "/msg/" not in sub:
+            sub = sub.replace("/", "/msg/")
+        types.update(get_types_from_msg("\n".join(lines[1:]), sub))
+    try:
+        msgs.TYPESTORE.register(types)
+    except Exception as exc:  # a conflicting definition: keep ours, pass raw bytes on
+        log.warning("could not register bag type %s: %s", name, exc)
+
+
+class BagReader:
+    """Read a bag (``.mcap`` file, rosbag2 folder, or ROS 1 ``.bag``) in log-time order.
+
+    ``topics()`` lists topics with types, counts and time span; ``messages(topics=...,
+    start_ns=..., end_ns=...)`` iterates :class:`BagMessage` in log-time order.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise FileNotFoundError(f"no bag at {self.path}")
+        mcaps = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else []
+        if self.path.suffix == ".mcap":
+            self._files = [self.path]
+        elif self.path.is_dir() and mcaps and not (self.path / "metadata.yaml").exists():
+            self._files = mcaps
+        elif self.path.is_dir() and mcaps:
+            self._files = mcaps
+        else:
+            self._files = []
+        self._topics: dict[str, TopicInfo] | None = None
+
+    @property
+    def kind(self) -> str:
+        if self._files:
+            return "mcap"
+        if self.path.suffix == ".bag":
+            return "ros1"
+        return "rosbag2"
+
+    # -- mcap ------------------------------------------------------------------
+    def _mcap_summary(self) -> dict[str, TopicInfo]:
+        from mcap.reader import make_reader
+
+        topics: dict[str, TopicInfo] = {}
+        for f in self._files:
+            with open(f, "rb") as stream:
+                reader = make_reader(stream)
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    info = topics.get(channel.topic)
+                    if info is None:
+                        info = topics[channel.topic] = TopicInfo(
+                            channel.topic, schema.name if schema else "",
+                            qos=channel.metadata.get("offered_qos_profiles", ""))
+                    self._count(info, message.log_time)
+        return topics
+
+    @staticmethod
+    def _count(info: TopicInfo, t: int) -> None:
+        info.count += 1
+        info.first_ns = t if info.first_ns is None else min(info.first_ns, t)
+        info.last_ns = t if info.last_ns is None else max(info.last_ns, t)
+
+    def _iter_mcap(self, topics: set[str] | None, start_ns: int | None,
+                   end_ns: int | None) -> Iterator[BagMessage]:
+        import heapq
+
+        from mcap.reader import make_reader
+
+        def one(f: Path) -> Iterator[tuple[int, int, BagMessage]]:
+            with open(f, "rb") as stream:
+                reader = make_reader(stream)
+                seq = 0
+                for schema, channel, message in reader.iter_messages(
+                        topics=list(topics) if topics else None, start_time=start_ns,
+                        end_time=None if end_ns is None else end_ns + 1,
+                        log_time_order=True):
+                    name = schema.name if schema else ""
+                    if schema is not None:
+                        _register_types_from_schema(name, schema.encoding,
+                                                    schema.data.decode("utf-8", "replace"))
+                    seq += 1
+                    yield message.log_time, seq, BagMessage(channel.topic, name,
+                                                            message.log_time, message.data)
+
+        if len(self._files) == 1:
+            for _, _, m in one(self._files[0]):
+                yield m
+            return
+        for _, _, m in heapq.merge(*(one(f) for f in self._files), key=lambda x: x[:2]):
+            yield m
+
+    # -- rosbags (rosbag2 sqlite3, ROS 1) ---------------------------------------
+    def _any_reader(self) -> Any:
+        from rosbags.highlevel import AnyReader
+
+        return AnyReader([self.path], default_typestore=msgs.TYPESTORE)
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """Topics with type, message count and first/last log time."""
+        if self._topics is None:
+            if self._files:
+                self._topics = self._mcap_summary()
+            else:
+                topics: dict[str, TopicInfo] = {}
+                with self._any_reader() as reader:
+                    for conn in reader.connections:
+                        info = topics.setdefault(conn.topic, TopicInfo(conn.topic, conn.msgtype))
+                        info.count += conn.msgcount
+                    for conn, t, _ in reader.messages():
+                        info = topics[conn.topic]
+                        info.first_ns = t if info.first_ns is None else info.first_ns
+                        info.last_ns = t
+                self._topics = topics
+        return self._topics
+
+    def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
+                 end_ns: int | None = None) -> Iterator[BagMessage]:
+        """Messages in log-time order, optionally filtered by topic and time window."""
+        wanted = set(topics) if topics is not None else None
+        if self._files:
+            yield from self._iter_mcap(wanted, start_ns, end_ns)
+            return
+        with self._any_reader() as reader:
+            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            kwargs: dict[str, Any] = {"connections": conns}
+            if start_ns is not None:
+                kwargs["start"] = start_ns
+            if end_ns is not None:
+                kwargs["stop"] = end_ns + 1
+            for conn, t, raw in reader.messages(**kwargs):
+                typename = conn.msgtype
+                data = raw
+                if self.kind == "ros1":
+                    # ROS 1 payloads: convert to ROS 2 CDR through the message object
+                    msg = reader.deserialize(raw, typename)
+                    try:
+                        data = msgs.serialize(msg, typename)
+                    except Exception as exc:
+                        log.warning("cannot convert ROS 1 %s on %s: %s", typename,
+                                    conn.topic, exc)
+                        continue
+                yield BagMessage(conn.topic, typename, t, data)
+
+    def time_span_ns(self) -> tuple[int, int] | None:
+        spans = [(i.first_ns, i.last_ns) for i in self.topics().values()
+                 if i.first_ns is not None]
+        if not spans:
+            return None
+        return min(s[0] for s in spans), max(s[1] for s in spans)
+
+    def topics_of_type(self, typename: str) -> list[str]:
+        """Topics carrying ``typename``, the busiest first."""
+        found = [i for i in self.topics().values() if i.typename == typename]
+        return [i.name for i in sorted(found, key=lambda i: -i.count)]
+
+
+_QOS_TRANSIENT_LOCAL = (
+    "- history: keep_last\n  depth: 1\n  reliability: reliable\n"
+    "  durability: transient_local\n  deadline:\n    sec: 9223372036\n"
+    "    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n"
+    "  liveliness: automatic\n  liveliness_lease_duration:\n    sec: 9223372036\n"
+    "    nsec: 854775807\n  avoid_ros_namespace_conventions: false\n"
+)
+
+
+@dataclass
+class McapWriter:
+    """Write ROS 2 MCAP: ``with McapWriter(path) as w: w.write(topic, msg, log_time_ns)``."""
+
+    path: str | Path
+    chunk_size: int = 1024 * 1024
+    compression: str = "zstd"
+    latched_topics: tuple[str, ...] = LATCHED_TOPICS
+    _channels: dict[tuple[str, str], int] = field(default_factory=dict, init=False)
+    _schemas: dict[str, int] = field(default_factory=dict, init=False)
+    counts: dict[str, int] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = open(self.path, "wb")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}[self.compression]
+        self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp)
+        self._writer.start(profile="ros2", library="lidar_registration")
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+        self._closed = False
+
+    def _channel(self, topic: str, typename: str) -> int:
+        key = (topic, typename)
+        cid = self._channels.get(key)
+        if cid is None:
+            sid = self._schemas.get(typename)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=typename, encoding="ros2msg", data=msgs.msgdef(typename).encode())
+                self._schemas[typename] = sid
+            meta = {}
+            if topic in self.latched_topics or topic.lstrip("/") in self.latched_topics:
+                meta["offered_qos_profiles"] = _QOS_TRANSIENT_LOCAL
+            cid = self._writer.register_channel(topic=topic, message_encoding="cdr",
+                                                schema_id=sid, metadata=meta)
+            self._channels[key] = cid
+        return cid
+
+    def write(self, topic: str, msg: Any, log_time_ns: int, typename: str | None = None,
+              publish_time_ns: int | None = None) -> None:
+        """Serialise and write one message."""
+        typename = typename or msg.__msgtype__
+        self.write_raw(topic, typename, msgs.serialize(msg, typename), log_time_ns,
+                       publish_time_ns)
+
+    def write_raw(self, topic: str, typename: str, data: bytes | memoryview, log_time_ns: int,
+                  publish_time_ns: int | None = None) -> None:
+        """Write already-serialised CDR bytes."""
+        cid = self._channel(topic, typename)
+        seq = self.counts.get(topic, 0)
+        self._writer.add_message(channel_id=cid, log_time=int(log_time_ns), data=bytes(data),
+                                 publish_time=int(publish_time_ns or log_time_ns), sequence=seq)
+        self.counts[topic] = seq + 1
+        self.first_ns = log_time_ns if self.first_ns is None else min(self.first_ns, log_time_ns)
+        self.last_ns = log_time_ns if self.last_ns is None else max(self.last_ns, log_time_ns)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._writer.finish()
+            self._stream.close()
+            self._closed = True
+
+    def __enter__(self) -> McapWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:
+    """Read an MCAP front to back without its summary: works on a file cut short by a
+    crash (the messages of every complete chunk come back)."""
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import breakup_chunk
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as stream:
+        reader = StreamReader(stream, skip_magic=False)
+        try:
+            for record in reader.records:
+                recs = breakup_chunk(record) if isinstance(record, Chunk) else [record]
+                for rec in recs:
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Message):
+                        ch = channels[rec.channel_id]
+                        schema = schemas.get(ch.schema_id)
+                        yield BagMessage(ch.topic, schema.name if schema else "", rec.log_time,
+                                         rec.data)
+        except (McapError, EOFError, ValueError) as exc:
+            log.info("MCAP %s ends early (%s): returned what was complete", path, exc)
+
+
+def write_rosbag2_metadata(bag_dir: str | Path) -> Path:
+    """Write ``metadata.yaml`` for a folder holding ``.mcap`` files, so that
+    ``ros2 bag play DIR`` and rosbags open it as a rosbag2 bag."""
+    import yaml
+
+    bag_dir = Path(bag_dir)
+    files = sorted(bag_dir.glob("*.mcap"))
+    if not files:
+        raise FileNotFoundError(f"no .mcap file in {bag_dir}")
+    file_entries = []
+    topics: dict[str, TopicInfo] = {}
+    start = None
+    end = None
+    for f in files:
+        reader = BagReader(f)
+        info = reader.topics()
+        span = reader.time_span_ns() or (0, 0)
+        file_entries.append({"duration": {"nanoseconds": span[1] - span[0]},
+                             "message_count": sum(i.count for i in info.values()),
+                             "path": f.name,
+                             "starting_time": {"nanoseconds_since_epoch": span[0]}})
+        start = span[0] if start is None else min(start, span[0])
+        end = span[1] if end is None else max(end, span[1])
+        for name, i in info.items():
+            t = topics.setdefault(name, TopicInfo(name, i.typename, qos=i.qos))
+            t.count += i.count
+    meta = {"rosbag2_bagfile_information": {
+        "compression_format": "",
+        "compression_mode": "",
+        "custom_data": None,
+        "duration": {"nanoseconds": (end or 0) - (start or 0)},
+        "files": file_entries,
+        "message_count": sum(t.count for t in topics.values()),
+        "relative_file_paths": [f.name for f in files],
+        "ros_distro": "jazzy",
+        "starting_time": {"nanoseconds_since_epoch": start or 0},
+        "storage_identifier": "mcap",
+        "topics_with_message_count": [
+            {"message_count": t.count,
+             "topic_metadata": {"name": t.name, "offered_qos_profiles": t.qos or [],
+                                "serialization_format": "cdr", "type": t.typename,
+                                "type_description_hash": msgs.type_hash(t.typename)
+                                if t.typename in msgs.TYPESTORE.types else ""}}
+            for t in topics.values()],
+        "version": 9,
+    }}
+    out = bag_dir / "metadata.yaml"
+    out.write_text(yaml.safe_dump(meta, sort_keys=False))
+    return out
