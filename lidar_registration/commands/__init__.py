@@ -1,0 +1,1 @@
+"""One module per ``lidar-registration`` subcommand (``add_arguments``, ``run``)."""

@@ -1,0 +1,70 @@
+"""``lidar-registration config``: default parameters of every node as ROS 2 YAML."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default=None, help="write to this file instead of stdout")
+    parser.add_argument("--check", default=None, metavar="PARAMS_YAML",
+                        help="validate a params file against every node's schema")
+
+
+def default_configs() -> dict:
+    """``{node_name: default config}`` of every available node."""
+    import importlib
+
+    from lidar_registration.nodes import NODE_MODULES, node_class
+
+    configs = {}
+    for name in NODE_MODULES:
+        try:
+            cls = node_class(name)
+        except ImportError:
+            continue
+        cfg_cls = getattr(cls, "CONFIG_CLASS", None)
+        if cfg_cls is None:
+            module = importlib.import_module(cls.__module__)
+            cfg_cls = getattr(module, "CONFIG_CLASS", None)
+        if cfg_cls is not None:
+            configs[name] = cfg_cls()
+            continue
+        # otherwise: what the node declares, on a throw-away in-process context
+        from lidar_registration.runtime.replay import ReplayContext
+
+        node = cls(context=ReplayContext())
+        if getattr(node, "_config", None) is not None:
+            configs[name] = node._config
+        node.destroy_node()
+    return configs
+
+
+def run(args: argparse.Namespace) -> int:
+    from lidar_registration.params import (
+        ParameterError,
+        config_from_dict,
+        dump_yaml,
+        load_params_file,
+    )
+
+    configs = default_configs()
+    if args.check:
+        ok = True
+        for name, cfg in configs.items():
+            try:
+                config_from_dict(type(cfg), load_params_file(args.check, name))
+                print(f"{name}: ok")
+            except ParameterError as exc:
+                ok = False
+                print(f"{name}: {exc}", file=sys.stderr)
+        return 0 if ok else 1
+    text = ("# Default parameters of every lidar_registration node "
+            "(generated: lidar-registration config)\n" + dump_yaml(configs))
+    if args.out:
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0

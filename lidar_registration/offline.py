@@ -1,0 +1,268 @@
+"""Offline processing: run the node graph over a bag through the replay backend.
+
+``process_bag`` discovers the input topics by message type, builds every
+available node on one :class:`~lidar_registration.runtime.replay.ReplayContext`,
+replays the bag (deterministic, as fast as the CPU allows), records every input
+and output topic to ``output.mcap``, lets each node write its products
+(``Node.finalize``), and writes ``summary.json`` and the effective parameters
+(``params_effective.yaml``: rerunning with it reproduces the results).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lidar_registration import __version__
+
+__all__ = ["INPUT_TYPES", "TopicPlan", "discover_topics", "process_bag", "ProgressBar"]
+
+log = logging.getLogger(__name__)
+
+#: graph input name -> (message type, required?)
+INPUT_TYPES: dict[str, tuple[str, bool]] = {
+    "/points": ("sensor_msgs/msg/PointCloud2", True),
+    "/imu/data": ("sensor_msgs/msg/Imu", False),
+    "/gnss/fix": ("sensor_msgs/msg/NavSatFix", False),
+    "/gnss/vel": ("geometry_msgs/msg/TwistWithCovarianceStamped", False),
+    "/odom": ("nav_msgs/msg/Odometry", False),
+    "/tf_static": ("tf2_msgs/msg/TFMessage", False),
+    "/tf": ("tf2_msgs/msg/TFMessage", False),
+}
+
+#: topics our own nodes publish: a bag that already holds them (e.g. a bag recorded from a
+#: previous run) is not fed back into the graph under these names
+OUTPUT_TOPICS = {
+    "/points/georeferenced", "/points/deskewed", "/points/fused", "/points/ground",
+    "/points/obstacles", "/odometry/georeferenced", "/odometry/mapped", "/map", "/map/path",
+    "/map/planes", "/obstacles/markers", "/obstacles/grid", "/diagnostics",
+}
+
+
+@dataclass
+class TopicPlan:
+    """Which bag topic feeds which graph input; what was skipped and why."""
+
+    remap: dict[str, str] = field(default_factory=dict)  # bag topic -> graph topic
+    missing: list[str] = field(default_factory=list)  # graph inputs with no bag topic
+    ignored: dict[str, str] = field(default_factory=dict)  # bag topic -> reason
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"inputs": {g: b for b, g in self.remap.items()}, "missing": self.missing,
+                "ignored": self.ignored}
+
+
+def discover_topics(reader: Any, explicit: dict[str, str] | None = None) -> TopicPlan:
+    """Map bag topics to graph inputs: explicit ``{graph_input: bag_topic}`` first, then by
+    message type (an exact name match wins, else the busiest topic of that type)."""
+    explicit = {("/" + k.lstrip("/")): v for k, v in (explicit or {}).items()}
+    topics = reader.topics()
+    plan = TopicPlan()
+    taken: set[str] = set()
+    for graph, (typename, _required) in INPUT_TYPES.items():
+        bag_topic = explicit.get(graph)
+        if bag_topic is not None:
+            if bag_topic not in topics:
+                raise ValueError(f"--topics: {bag_topic!r} is not in the bag")
+        else:
+            candidates = [t for t in reader.topics_of_type(typename)
+                          if t not in taken and t not in OUTPUT_TOPICS]
+            if graph in ("/tf", "/tf_static"):
+                candidates = [t for t in candidates if t == graph]
+            if graph in candidates:
+                bag_topic = graph
+            elif candidates:
+                bag_topic = candidates[0]
+        if bag_topic is None:
+            plan.missing.append(graph)
+            continue
+        plan.remap[bag_topic] = graph
+        taken.add(bag_topic)
+    for name, info in topics.items():
+        if name not in plan.remap:
+            plan.ignored[name] = (f"not an input of the graph ({info.typename})"
+                                  if name not in OUTPUT_TOPICS else
+                                  "a topic the graph itself publishes")
+    return plan
+
+
+class ProgressBar:
+    """Scans done, rate, ETA on stderr (a line per second when not a terminal)."""
+
+    def __init__(self, total: int, enabled: bool = True, stream: Any = None) -> None:
+        self.total = max(total, 1)
+        self.done = 0
+        self.enabled = enabled
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+        self._last = 0.0
+        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+
+    def step(self, n: int = 1) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if self.enabled and (now - self._last > (0.2 if self._tty else 2.0)
+                             or self.done >= self.total):
+            self._last = now
+            self._draw(now)
+
+    def _draw(self, now: float) -> None:
+        elapsed = now - self.t0
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        frac = min(self.done / self.total, 1.0)
+        bar = "#" * int(frac * 30)
+        text = (f"[{bar:<30}] {self.done}/{self.total} scans  {rate:6.1f} scans/s  "
+                f"ETA {eta:5.1f} s")
+        if self._tty:
+            self.stream.write("\r" + text)
+            if self.done >= self.total:
+                self.stream.write("\n")
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+def _node_overrides(params_file: str | Path | None, name: str) -> dict[str, Any]:
+    from lidar_registration.params import load_params_file
+
+    if params_file is None:
+        return {}
+    return load_params_file(params_file, name)
+
+
+def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
+                topics: dict[str, str] | None = None, nodes: list[str] | None = None,
+                overrides: dict[str, dict[str, Any]] | None = None,
+                progress: bool = True, report: bool = True) -> dict[str, Any]:
+    """Run the graph over ``bag`` into ``out_dir``; returns the summary dict."""
+    from lidar_registration.io.bags import BagReader
+    from lidar_registration.nodes import NODE_MODULES, node_class
+    from lidar_registration.params import dump_yaml
+    from lidar_registration.runtime.replay import ReplayContext
+
+    wall0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reader = BagReader(bag)
+    plan = discover_topics(reader, topics)
+    if "/points" in plan.missing:
+        raise ValueError(f"{bag}: no sensor_msgs/msg/PointCloud2 topic to process")
+    wanted = list(nodes or NODE_MODULES)
+    unknown = [n for n in wanted if n not in NODE_MODULES]
+    if unknown:
+        raise ValueError(f"unknown node(s) {unknown}; known: {list(NODE_MODULES)}")
+
+    ctx = ReplayContext(record_path=out_dir / "output.mcap")
+    built: dict[str, Any] = {}
+    skipped_nodes: dict[str, str] = {}
+    for name in wanted:
+        try:
+            cls = node_class(name)
+        except ImportError as exc:
+            skipped_nodes[name] = f"not available: {exc}"
+            log.warning("node %s not available: %s", name, exc)
+            continue
+        params = _node_overrides(params_file, name)
+        params.update((overrides or {}).get(name, {}))
+        params["use_sim_time"] = True
+        params.pop("output_dir", None)  # products go to out_dir, through finalize()
+        built[name] = cls(context=ctx, parameter_overrides=params)
+
+    points_topic = next(b for b, g in plan.remap.items() if g == "/points")
+    n_scans = reader.topics()[points_topic].count
+    bar = ProgressBar(n_scans, enabled=progress)
+
+    def on_message(bm: Any) -> None:
+        if bm.topic == points_topic:
+            bar.step()
+
+    t_replay = time.perf_counter()
+    stats = ctx.play(reader.messages(topics=list(plan.remap)), remap=plan.remap,
+                     progress=on_message)
+    replay_s = time.perf_counter() - t_replay
+    # let the last timers (diagnostics, throttled publications) run once more
+    if stats.end_ns is not None:
+        ctx.spin_until(stats.end_ns + 1_000_000_000)
+
+    products: dict[str, dict[str, str]] = {}
+    node_summaries: dict[str, Any] = {}
+    for name, node in built.items():
+        t0 = time.perf_counter()
+        try:
+            products[name] = node.finalize(out_dir) or {}
+        except Exception as exc:  # one node's failure must not lose the others' products
+            log.error("finalize of %s failed: %s\n%s", name, exc, traceback.format_exc())
+            products[name] = {"error": f"finalize failed: {exc}"}
+        try:
+            node_summary = node.summary()
+        except Exception as exc:
+            node_summary = {"error": f"summary failed: {exc}"}
+        node_summaries[name] = {
+            "inputs": node.inputs.as_dict(),
+            "accounting_balanced": node.inputs.balanced(),
+            "timing": node.timing_summary(),
+            "finalize_s": time.perf_counter() - t0,
+            "diagnostics": node.diagnostics.as_dict(),
+            "summary": node_summary,
+        }
+    ctx.close()
+
+    configs = {name: node._config for name, node in built.items()
+               if getattr(node, "_config", None) is not None}
+    (out_dir / "params_effective.yaml").write_text(dump_yaml(configs))
+    span = (stats.start_ns, stats.end_ns)
+    bag_duration_s = (span[1] - span[0]) * 1e-9 if span[0] is not None else 0.0
+    wall_s = time.perf_counter() - wall0
+    summary = {
+        "software": {"name": "lidar_registration", "version": __version__},
+        "bag": str(bag),
+        "output_dir": str(out_dir),
+        "topics": plan.as_dict(),
+        "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
+                    "ignored_topics": plan.ignored},
+        "replay": {"bag_messages": stats.bag_messages, "delivered": stats.delivered,
+                   "published": stats.published, "timers_fired": stats.timers_fired,
+                   "by_topic": stats.by_topic, "bag_duration_s": bag_duration_s,
+                   "replay_wall_s": replay_s, "total_wall_s": wall_s,
+                   "speed_x_realtime": bag_duration_s / replay_s if replay_s > 0 else None},
+        "nodes": node_summaries,
+        "products": products,
+        "effective_config": "params_effective.yaml",
+        "effective_parameters": {name: _jsonable(node.effective_parameters())
+                                 for name, node in built.items()},
+    }
+    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    if report:
+        try:
+            from lidar_registration.report import write_report
+
+            summary["products"]["report"] = {"report": write_report(out_dir).name}
+            (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+        except Exception as exc:  # the report is a view: its failure keeps the results
+            log.error("report failed: %s\n%s", exc, traceback.format_exc())
+    return summary
+
+
+def _jsonable(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
