@@ -14,17 +14,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 __all__ = [
-    "make_T",
-    "invert_T",
+    "PoseTrajectory",
     "apply_T",
-    "se3_log",
+    "invert_T",
+    "make_T",
+    "quat_apply",
+    "quat_multiply",
+    "rotation_angle_deg",
     "se3_exp",
     "se3_fraction",
-    "PoseTrajectory",
-    "rotation_angle_deg",
+    "se3_fraction_apply",
+    "se3_log",
 ]
 
 
@@ -127,6 +130,88 @@ def se3_fraction(M: np.ndarray, fractions: np.ndarray) -> np.ndarray:
     return se3_exp(f[..., None] * xi)
 
 
+def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Hamilton product ``q1 * q2`` of scalar-last quaternions ``(..., 4)`` (scipy order)."""
+    x1, y1, z1, w1 = np.moveaxis(np.asarray(q1, dtype=float), -1, 0)
+    x2, y2, z2, w2 = np.moveaxis(np.asarray(q2, dtype=float), -1, 0)
+    return np.stack([
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+    ], axis=-1)
+
+
+def quat_apply(quat: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Rotate ``(N, 3)`` points by unit scalar-last quaternions ``(N, 4)`` or ``(4,)``.
+
+    ``p' = p + 2 w (v x p) + 2 v x (v x p)``, written on columns so that it runs
+    several times faster than ``Rotation.apply`` on large clouds.
+    """
+    q = np.asarray(quat, dtype=float)
+    p = np.asarray(points, dtype=float)
+    vx, vy, vz, w = (q[..., 0], q[..., 1], q[..., 2], q[..., 3])
+    px, py, pz = p[..., 0], p[..., 1], p[..., 2]
+    cx = 2.0 * (vy * pz - vz * py)
+    cy = 2.0 * (vz * px - vx * pz)
+    cz = 2.0 * (vx * py - vy * px)
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape[:-1] + (3,)))
+    out[..., 0] = px + w * cx + (vy * cz - vz * cy)
+    out[..., 1] = py + w * cy + (vz * cx - vx * cz)
+    out[..., 2] = pz + w * cz + (vx * cy - vy * cx)
+    return out
+
+
+def _rotvec_to_quat(rotvec: np.ndarray) -> np.ndarray:
+    """Exact rotation-vector -> scalar-last quaternion, vectorised, stable near zero."""
+    rv = np.asarray(rotvec, dtype=float)
+    theta = np.sqrt(np.einsum("...i,...i->...", rv, rv))
+    half = 0.5 * theta
+    small = theta < 1e-6
+    # sin(theta/2)/theta, with its Taylor series for tiny angles
+    scale = np.where(small, 0.5 - theta**2 / 48.0,
+                     np.sin(half) / np.where(small, 1.0, theta))
+    q = np.empty(rv.shape[:-1] + (4,))
+    q[..., :3] = rv * scale[..., None]
+    q[..., 3] = np.cos(half)
+    return q
+
+
+def se3_fraction_apply(M: np.ndarray, fractions: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``C_i @ p_i`` with ``C_i = exp(f_i * log(M))``, without forming N matrices.
+
+    Exactly :func:`se3_fraction` followed by :func:`apply_T` per point, in closed
+    form: with ``xi = (rho, phi) = log M``, ``theta_i = f_i |phi|`` and ``k`` the unit
+    axis, the rotation is Rodrigues' formula about ``k`` and the translation is
+    ``V(f_i phi) f_i rho = f_i rho + a_i f_i^2 (phi x rho) + b_i f_i^3 phi x (phi x rho)``.
+    """
+    xi = se3_log(M)
+    rho, phi = xi[:3], xi[3:]
+    f = np.asarray(fractions, dtype=float).reshape(-1)
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    ang = float(np.linalg.norm(phi))
+    if ang < 1e-12:
+        return p + f[:, None] * rho
+    k = phi / ang
+    theta = f * ang
+    c = np.cos(theta)
+    s = np.sin(theta)
+    kxp = np.cross(k, p) if len(p) < 64 else np.column_stack((
+        k[1] * p[:, 2] - k[2] * p[:, 1],
+        k[2] * p[:, 0] - k[0] * p[:, 2],
+        k[0] * p[:, 1] - k[1] * p[:, 0]))
+    kdp = p @ k
+    rotated = p * c[:, None] + kxp * s[:, None] + np.outer(kdp * (1.0 - c), k)
+    small = np.abs(theta) < 1e-6
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - c) / th**2)
+    b = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (th - s) / th**3)
+    pxr = np.cross(phi, rho)
+    ppxr = np.cross(phi, pxr)
+    trans = (np.outer(f, rho) + np.outer(a * f**2, pxr) + np.outer(b * f**3, ppxr))
+    return rotated + trans
+
+
 def rotation_angle_deg(R: np.ndarray | Rotation) -> float:
     """Rotation angle of a rotation matrix / Rotation, in degrees."""
     rot = R if isinstance(R, Rotation) else Rotation.from_matrix(np.asarray(R)[:3, :3])
@@ -135,12 +220,17 @@ def rotation_angle_deg(R: np.ndarray | Rotation) -> float:
 
 @dataclass
 class PoseTrajectory:
-    """A time-sorted trajectory ``T_ref_body(t)`` with SO(3) Slerp + linear interpolation.
+    """A time-sorted trajectory ``T_ref_body(t)`` with SO(3) slerp + linear interpolation.
 
     ``stamps_ns`` int64 (strictly increasing), ``rotations`` (Rotation of len N),
     ``translations`` (N, 3). ``interpolate`` is vectorised over query times and
     refuses to extrapolate (returns a validity mask), because a pose outside the
     known span is not a pose.
+
+    The attitude between two samples is the exact slerp (shortest geodesic, as
+    scipy ``Slerp``): ``q(t) = q_k * exp(w * log(q_k^-1 q_k+1))``, with the per-segment
+    relative rotation vectors precomputed once, so that a query over a whole cloud
+    is a handful of column operations instead of one ``Slerp`` evaluation per point.
     """
 
     stamps_ns: np.ndarray
@@ -148,20 +238,30 @@ class PoseTrajectory:
     translations: np.ndarray
 
     def __post_init__(self) -> None:
-        self.stamps_ns = np.asarray(self.stamps_ns, dtype=np.int64)
+        self.stamps_ns = np.asarray(self.stamps_ns, dtype=np.int64).reshape(-1)
         self.translations = np.asarray(self.translations, dtype=float).reshape(-1, 3)
         n = len(self.stamps_ns)
+        if self.rotations.single:
+            self.rotations = Rotation.from_quat(self.rotations.as_quat()[None, :])
         if n == 0 or len(self.rotations) != n or len(self.translations) != n:
             raise ValueError("PoseTrajectory needs equal, non-zero numbers of stamps/poses")
         if n > 1 and np.any(np.diff(self.stamps_ns) <= 0):
             raise ValueError("PoseTrajectory stamps must be strictly increasing")
         self._t0 = int(self.stamps_ns[0])
         self._times_s = (self.stamps_ns - self._t0) * 1e-9
-        self._slerp = Slerp(self._times_s, self.rotations) if n > 1 else None
+        self._quats = self.rotations.as_quat()
+        if n > 1:
+            delta = self.rotations[:-1].inv() * self.rotations[1:]
+            self._seg_rotvec = delta.as_rotvec()
+            self._seg_dt_ns = np.diff(self.stamps_ns).astype(float)
+        else:
+            self._seg_rotvec = np.zeros((0, 3))
+            self._seg_dt_ns = np.zeros(0)
 
     @classmethod
     def from_matrices(cls, stamps_ns: np.ndarray, T_ref_body: np.ndarray) -> PoseTrajectory:
-        T = np.asarray(T_ref_body, dtype=float)
+        """Trajectory from stamps and a stack of 4x4 poses ``T_ref_body``."""
+        T = np.asarray(T_ref_body, dtype=float).reshape(-1, 4, 4)
         return cls(stamps_ns, Rotation.from_matrix(T[:, :3, :3]), T[:, :3, 3])
 
     def __len__(self) -> int:
@@ -176,32 +276,40 @@ class PoseTrajectory:
         return int(self.stamps_ns[-1])
 
     def covers(self, query_ns: np.ndarray) -> np.ndarray:
+        """Mask of query times inside ``[start_ns, end_ns]``."""
         q = np.asarray(query_ns, dtype=np.int64)
         return (q >= self.stamps_ns[0]) & (q <= self.stamps_ns[-1])
+
+    def interpolate_quat(self, query_ns: np.ndarray,
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Poses at ``query_ns`` as ``(quats (N, 4) xyzw, translations (N, 3), valid (N,))``.
+
+        The fast form of :meth:`interpolate` (no ``Rotation`` object is built).
+        Queries outside the span are clamped to the end poses and flagged invalid.
+        """
+        q = np.atleast_1d(np.asarray(query_ns, dtype=np.int64))
+        valid = self.covers(q)
+        n = len(self.stamps_ns)
+        if n == 1:
+            m = len(q)
+            return (np.tile(self._quats[0], (m, 1)), np.tile(self.translations[0], (m, 1)),
+                    valid)
+        qc = np.clip(q, self.stamps_ns[0], self.stamps_ns[-1])
+        idx = np.clip(np.searchsorted(self.stamps_ns, qc, side="right") - 1, 0, n - 2)
+        w = (qc - self.stamps_ns[idx]).astype(float) / self._seg_dt_ns[idx]
+        dq = _rotvec_to_quat(self._seg_rotvec[idx] * w[:, None])
+        quat = quat_multiply(self._quats[idx], dq)
+        t0 = self.translations[idx]
+        trans = t0 + (self.translations[idx + 1] - t0) * w[:, None]
+        return quat, trans, valid
 
     def interpolate(self, query_ns: np.ndarray) -> tuple[Rotation, np.ndarray, np.ndarray]:
         """Poses at ``query_ns``: ``(rotations, translations (N, 3), valid (N,) bool)``.
 
         Queries outside the span are clamped to the end poses and flagged invalid.
         """
-        q = np.atleast_1d(np.asarray(query_ns, dtype=np.int64))
-        valid = self.covers(q)
-        if self._slerp is None:
-            n = len(q)
-            return (
-                Rotation.from_quat(np.tile(self.rotations.as_quat(), (n, 1))),
-                np.tile(self.translations[0], (n, 1)),
-                valid,
-            )
-        qs = np.clip((q - self._t0) * 1e-9, self._times_s[0], self._times_s[-1])
-        rot = self._slerp(qs)
-        idx = np.clip(np.searchsorted(self._times_s, qs, side="right") - 1, 0,
-                      len(self._times_s) - 2)
-        t0 = self._times_s[idx]
-        t1 = self._times_s[idx + 1]
-        w = ((qs - t0) / (t1 - t0))[:, None]
-        trans = self.translations[idx] * (1.0 - w) + self.translations[idx + 1] * w
-        return rot, trans, valid
+        quat, trans, valid = self.interpolate_quat(query_ns)
+        return Rotation.from_quat(quat), trans, valid
 
     def interpolate_T(self, query_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(T_ref_body (N, 4, 4), valid)`` at the query times."""
@@ -223,5 +331,5 @@ class PoseTrajectory:
         pts = np.asarray(points_body, dtype=float)
         if T_body_sensor is not None:
             pts = apply_T(T_body_sensor, pts)
-        rot, trans, valid = self.interpolate(query_ns)
-        return rot.apply(pts) + trans, valid
+        quat, trans, valid = self.interpolate_quat(query_ns)
+        return quat_apply(quat, pts) + trans, valid

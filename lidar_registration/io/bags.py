@@ -327,9 +327,8 @@ def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:
     """Read an MCAP front to back without its summary: works on a file cut short by a
     crash (the messages of every complete chunk come back)."""
     from mcap.exceptions import McapError
-    from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.stream_reader import breakup_chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}

@@ -11,7 +11,7 @@ Common types are attributes: ``msgs.PointCloud2``, ``msgs.Header``, ``msgs.Imu``
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from typing import Any
 
 from rosbags.typesys import Stores, get_typestore
@@ -101,13 +101,13 @@ def deserialize(data: bytes | memoryview, typename: str) -> Any:
     return TYPESTORE.deserialize_cdr(data, typename)
 
 
-@lru_cache(maxsize=None)
+@cache
 def type_hash(typename: str) -> str:
     """RIHS01 type hash of a Jazzy type (``RIHS01_<64 hex>``)."""
     return TYPESTORE.hash_rihs01(typename)
 
 
-@lru_cache(maxsize=None)
+@cache
 def msgdef(typename: str) -> str:
     """Full concatenated ``ros2msg`` definition, as rosbag2 / Foxglove expect."""
     return TYPESTORE.generate_msgdef(typename, ros_version=2)[0]

@@ -118,10 +118,18 @@ def dtype_from_fields(fields: Iterable[Any], point_step: int | None = None,
         names.append(name)
         formats.append(base if count == 1 else (base, (count,)))
         offsets.append(offset)
+        if offset < 0:
+            raise CloudError("field_past_point_step", f"field {name!r} has offset {offset}")
         end = max(end, offset + base.itemsize * count)
     itemsize = end if point_step is None else int(point_step)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                     "itemsize": itemsize})
+    if itemsize < end:
+        raise CloudError("field_past_point_step",
+                         f"fields end at byte {end}, beyond point_step {itemsize}")
+    try:
+        return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                         "itemsize": itemsize})
+    except (ValueError, TypeError) as exc:  # e.g. a name numpy cannot use
+        raise CloudError("bad_fields", f"no dtype for fields {names!r}: {exc}") from None
 
 
 def fields_from_dtype(dtype: np.dtype) -> list[Any]:
@@ -147,7 +155,7 @@ def validate_cloud(cloud: Any, max_points: int = DEFAULT_MAX_POINTS,
     Reasons: ``oversized``, ``too_many_points``, ``size_overflow``, ``bad_point_step``,
     ``bad_row_step``, ``truncated_data``, ``data_length_mismatch``, ``unknown_datatype``,
     ``zero_count``, ``duplicate_field``, ``field_past_point_step``, ``overlapping_fields``,
-    ``no_xyz``, ``xyz_not_float``.
+    ``no_xyz``, ``xyz_not_float``, ``bad_fields``.
     """
     width, height = int(cloud.width), int(cloud.height)
     point_step, row_step = int(cloud.point_step), int(cloud.row_step)
@@ -174,9 +182,16 @@ def validate_cloud(cloud: Any, max_points: int = DEFAULT_MAX_POINTS,
         raise CloudError("data_length_mismatch",
                          f"data has {n_data} bytes, row_step*height is {expected}")
     items = _field_items(cloud.fields)
-    dtype = dtype_from_fields(cloud.fields, point_step or None, bool(cloud.is_bigendian))
     spans = []
+    seen: set[str] = set()
     for name, offset, datatype, count in items:
+        if name in seen:
+            raise CloudError("duplicate_field", f"field {name!r} appears twice")
+        seen.add(name)
+        if datatype not in _DATATYPES:
+            raise CloudError("unknown_datatype", f"field {name!r} has datatype {datatype}")
+        if count < 1:
+            raise CloudError("zero_count", f"field {name!r} has count {count}")
         size = _DATATYPES[datatype].itemsize * count
         if offset < 0 or (point_step and offset + size > point_step):
             raise CloudError("field_past_point_step",
@@ -187,6 +202,7 @@ def validate_cloud(cloud: Any, max_points: int = DEFAULT_MAX_POINTS,
     for (_, end_a, name_a), (start_b, _, name_b) in zip(spans, spans[1:]):
         if start_b < end_a:
             raise CloudError("overlapping_fields", f"fields {name_a!r} and {name_b!r} overlap")
+    dtype = dtype_from_fields(cloud.fields, point_step or None, bool(cloud.is_bigendian))
     if require_xyz:
         names = {i[0]: i for i in items}
         missing = [c for c in "xyz" if c not in names]
@@ -251,7 +267,7 @@ def read_points_numpy(cloud: Any, field_names: Sequence[str] | None = None,
     cols = []
     for name in names:
         col = np.asarray(arr[name], dtype=dtype)
-        cols.append(col.reshape(len(arr), -1))
+        cols.append(col.reshape(len(arr), int(np.prod(col.shape[1:], dtype=np.int64))))
     if not cols:
         return np.zeros((len(arr), 0), dtype=dtype)
     return np.concatenate(cols, axis=1)
@@ -285,8 +301,14 @@ def create_cloud_from_array(header: Any, points: np.ndarray, is_dense: bool | No
     w = n // h if h else 0
     if h * w != n:
         raise ValueError(f"{n} points do not fill height {h}")
-    order = arr.dtype.fields[arr.dtype.names[0]][0].byteorder if arr.dtype.names else "="
-    bigendian = order == ">"
+    big = set()  # byte order of every multi-byte field (sub-arrays by their base)
+    for name in arr.dtype.names:
+        base = arr.dtype.fields[name][0].base
+        if base.itemsize > 1:
+            big.add(base.byteorder == ">" or (base.byteorder == "=" and not np.little_endian))
+    if len(big) > 1:
+        raise ValueError("create_cloud_from_array: fields of mixed byte order")
+    bigendian = big == {True}
     if is_dense is None:
         is_dense = bool(all(c in arr.dtype.names for c in "xyz") and
                         (n == 0 or _finite_xyz_mask(flat).all()))

@@ -71,7 +71,7 @@ class Context(abc.ABC):
         """Process callbacks until shutdown (live backends)."""
         raise NotImplementedError
 
-    def shutdown(self) -> None:
+    def shutdown(self) -> None:  # noqa: B027 - optional for backends
         pass
 
 

@@ -1,0 +1,455 @@
+"""Ground (road point) removal for sparse and spinning LiDARs.
+
+Two methods, selected by :attr:`GroundConfig.method`:
+
+``line_sweep`` (METHODS.md section 2, Mureşan et al.)
+    The polar / line-sweep histogram. In the side view (horizontal distance ``r``
+    against height ``z``) lines through an origin at ground level are swept over a
+    range of pitch angles; a histogram counts the points lying within a band of
+    each line and the line with most points is the road. Points higher than
+    ``prefilter_height_m`` above the expected road are left out of the histogram
+    (optionally high-reflectance points, e.g. lane markings, are always kept).
+
+    Robustness to slopes and curbs: the road line is fitted **per azimuth sector
+    and per distance band, chained**. Every azimuth sector (``sector_deg`` wide)
+    gets a piecewise-linear road profile: band 0 starts at ``r = 0``, ``z = -h``
+    (``h`` the height of the cloud's frame origin above the road, a parameter,
+    estimated robustly from the scan); band ``k`` sweeps its lines from the point
+    where band ``k-1``'s road line ends. A slope that starts 20 m ahead, a roll of
+    the vehicle (left and right sectors see different slopes) and a curb (a
+    0.15 m step between road and sidewalk, inside the tolerance) are followed.
+    A sector/band with too few supporting points takes the line fitted over all
+    sectors of that band; when that is unsupported too, the previous band's slope
+    continues. The winning line is refined by least squares over its inliers.
+
+``zvar`` (METHODS.md section 3, Li et al.)
+    Occupancy grid; a cell whose z standard deviation is below a threshold and
+    whose mean height is near the local lowest cell is ground.
+
+Both return a :class:`GroundResult`: the per-point ground mask and the height of
+every point above the local road surface (used by the elevation grid).
+
+Frame: points are in a vehicle-fixed frame with z up (the LiDAR frame or
+``base_link``), x forward. Invalid (non-finite) points are never ground and get
+a NaN height.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "GroundConfig",
+    "GroundResult",
+    "classify_ground",
+    "estimate_sensor_height",
+    "line_sweep_ground",
+    "zvar_ground",
+]
+
+_LOG = logging.getLogger(__name__)
+
+METHODS = ("line_sweep", "zvar")
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Parameters of the ground classifier (ROS parameters ``ground.*``)."""
+
+    method: str = "line_sweep"
+    """``line_sweep`` (polar line-sweep histogram) or ``zvar`` (z-variance grid)."""
+    sensor_height_m: float = 1.8
+    """Prior height of the cloud frame's origin above the road (TF z when known)."""
+    estimate_sensor_height: bool = True
+    """Estimate the height from the scan (mode of near-range low points)."""
+    height_search_m: float = 0.6
+    """Search window around the prior for the height estimate."""
+    prefilter_height_m: float = 0.5
+    """Points higher than this above the expected road stay out of the histogram."""
+    band_m: float = 0.2
+    """Full width of the band around a swept line in which points are counted."""
+    ground_tolerance_m: float = 0.2
+    """A point up to this height above the fitted road (or below it) is ground."""
+    pitch_min_deg: float = -10.0
+    pitch_max_deg: float = 10.0
+    pitch_step_deg: float = 0.2
+    sector_deg: float = 10.0
+    """Azimuth sector width for the per-sector road profile."""
+    band_edges_m: list[float] = field(
+        default_factory=lambda: [0.0, 6.0, 12.0, 20.0, 30.0, 42.0, 60.0]
+    )
+    """Distance bands (horizontal range) of the chained road profile."""
+    min_support: int = 4
+    """Minimum histogram count for a sector/band line to be trusted."""
+    max_pitch_change_deg: float = 5.0
+    """Largest pitch change of the road line from one distance band to the next."""
+    fit_max_points: int = 12000
+    """The profile is fitted on a stride subsample of at most this many points."""
+    neighbour_sectors: int = 2
+    """A sector with too little support takes the line of its ±N neighbouring sectors."""
+    use_reflectance: bool = False
+    """Keep high-reflectance points (lane markings) in the histogram regardless of height."""
+    reflectance_threshold: float = 0.8
+    zvar_cell_m: float = 0.5
+    zvar_max_std_m: float = 0.05
+    zvar_max_step_m: float = 0.3
+    """zvar: a flat cell higher than this above the local lowest cell is not ground."""
+    zvar_neighbourhood_m: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"ground.method must be one of {METHODS}, got {self.method!r}")
+        if not self.pitch_min_deg < self.pitch_max_deg:
+            raise ValueError("ground.pitch_min_deg must be < ground.pitch_max_deg")
+        if self.pitch_min_deg < -45.0 or self.pitch_max_deg > 45.0:
+            raise ValueError("ground pitch range must lie within [-45, 45] degrees")
+        if self.pitch_step_deg <= 0.0:
+            raise ValueError("ground.pitch_step_deg must be > 0")
+        if not 0.0 < self.sector_deg <= 360.0:
+            raise ValueError("ground.sector_deg must be in (0, 360]")
+        edges = list(self.band_edges_m)
+        if len(edges) < 2 or edges[0] != 0.0 or any(b <= a for a, b in zip(edges, edges[1:])):
+            raise ValueError("ground.band_edges_m must start at 0 and increase strictly")
+        for name in ("band_m", "ground_tolerance_m", "prefilter_height_m", "zvar_cell_m",
+                     "zvar_max_std_m", "zvar_neighbourhood_m"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"ground.{name} must be > 0")
+        if self.height_search_m < 0.0 or self.min_support < 1:
+            raise ValueError("ground.height_search_m must be >= 0 and min_support >= 1")
+
+
+@dataclass
+class GroundResult:
+    """Output of :func:`classify_ground`.
+
+    ``is_ground``: bool[N]; ``height_m``: float[N] height above the local road (NaN
+    for invalid points); ``valid``: bool[N] finite input points;
+    ``sensor_height_m``: the origin height used; ``profile``: method-specific model
+    (line_sweep: ``tan_pitch`` (S, B), ``z0`` (S, B), ``support`` (S, B)).
+    """
+
+    is_ground: np.ndarray
+    height_m: np.ndarray
+    valid: np.ndarray
+    sensor_height_m: float
+    method: str
+    profile: dict = field(default_factory=dict)
+
+    @property
+    def n_ground(self) -> int:
+        """Number of ground points."""
+        return int(np.count_nonzero(self.is_ground))
+
+
+def estimate_sensor_height(
+    points: np.ndarray, prior_m: float, search_m: float, corridor_m: float = 1.5,
+    x_max_m: float = 20.0, band_m: float = 0.1, max_pitch_deg: float = 10.0,
+    min_points: int = 10, min_span_m: float = 4.0, max_points: int = 1500,
+) -> float:
+    """Height of the frame origin above the road, from the vehicle's own lane.
+
+    The points of the corridor ``|y| < corridor_m``, ``1 m < |x| < x_max_m`` (the
+    lane the vehicle drives on, ahead and behind) are fitted with a road line
+    ``z = -h + x tan θ`` by a 2-D line-sweep histogram over ``h`` (2.5 cm steps within
+    ``prior_m ± search_m``) and ``θ`` (``±max_pitch_deg``), so a pitched sensor (a
+    forward-looking scanner tilted down, whose road appears as a tilted line) and an
+    obstacle in the lane do not bias it. The winner is refined by least squares over
+    its inliers. Returns the prior when fewer than ``min_points`` points support it or
+    when they span less than ``min_span_m`` in distance (a single ring: height and
+    pitch cannot be separated).
+    """
+    pts = np.asarray(points, dtype=float)
+    if search_m <= 0.0 or pts.shape[0] == 0:
+        return float(prior_m)
+    ax = np.abs(pts[:, 0])
+    sel = (np.abs(pts[:, 1]) < corridor_m) & (ax > 1.0) & (ax < x_max_m)
+    sel &= pts[:, 2] < -prior_m + search_m + 0.5
+    x, z = pts[sel, 0], pts[sel, 2]
+    if x.size > max_points:  # stride subsample: the fit needs a few hundred points
+        x, z = x[:: x.size // max_points + 1], z[:: z.size // max_points + 1]
+    if x.size < min_points:
+        return float(prior_m)
+    cands = prior_m + np.arange(-search_m, search_m + 1e-9, 0.025)
+    step = math.radians(0.25)
+    n_bins = int(2 * max_pitch_deg / 0.25) + 1
+    theta_min = -math.radians(max_pitch_deg)
+    # negative x: the same road line seen behind; mirror to positive distance
+    sgn = np.sign(x)
+    dr = np.abs(x)
+    best = (-1, prior_m, 0.0)
+    for h in cands:
+        dz = (z + h) * sgn  # mirrored points behind keep the same slope sign
+        counts = _sweep_histogram(np.zeros(x.size, dtype=np.int64), dr, dz, 0.5 * band_m,
+                                  theta_min, step, n_bins, 1)[0]
+        j = int(np.argmax(counts))
+        if counts[j] > best[0]:
+            best = (int(counts[j]), float(h), math.tan(theta_min + j * step))
+    n_best, h, tan_t = best
+    if n_best < min_points:
+        return float(prior_m)
+    inl = np.abs(z - (-h + x * tan_t)) <= 0.5 * band_m
+    if np.ptp(dr[inl]) < min_span_m:  # one ring only: height and pitch are not separable
+        return float(prior_m)
+    if np.count_nonzero(inl) >= 3:
+        A = np.stack([np.ones(np.count_nonzero(inl)), x[inl]], axis=1)
+        coef, *_ = np.linalg.lstsq(A, z[inl], rcond=None)
+        if abs(-coef[0] - prior_m) <= search_m + 0.05:
+            h = -float(coef[0])
+    return float(h)
+
+
+def classify_ground(
+    points: np.ndarray, config: GroundConfig, reflectance: np.ndarray | None = None,
+    sensor_height_m: float | None = None,
+) -> GroundResult:
+    """Classify every point of ``points`` (N, 3) as ground or not (see module doc).
+
+    ``sensor_height_m`` overrides ``config.sensor_height_m`` as the prior (e.g. from
+    TF or a running estimate); with ``config.estimate_sensor_height`` the scan refines
+    it. ``reflectance`` (N,) in [0, 1] is used when ``config.use_reflectance``.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
+    valid = np.all(np.isfinite(pts), axis=1)
+    if config.estimate_sensor_height:
+        h = estimate_sensor_height(pts[valid], prior, config.height_search_m)
+    else:
+        h = prior
+    if config.method == "zvar":
+        return zvar_ground(pts, config, valid=valid, sensor_height_m=h)
+    return line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
+                             sensor_height_m=h)
+
+
+def line_sweep_ground(
+    points: np.ndarray, config: GroundConfig, reflectance: np.ndarray | None = None,
+    valid: np.ndarray | None = None, sensor_height_m: float | None = None,
+) -> GroundResult:
+    """Polar line-sweep histogram per azimuth sector and chained distance band."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = pts.shape[0]
+    if valid is None:
+        valid = np.all(np.isfinite(pts), axis=1)
+    h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
+    edges = np.asarray(config.band_edges_m, dtype=float)
+    n_bands = edges.size - 1
+    n_sectors = max(1, int(math.ceil(360.0 / config.sector_deg - 1e-9)))
+    theta_min = math.radians(config.pitch_min_deg)
+    step = math.radians(config.pitch_step_deg)
+    n_bins = int(math.floor((config.pitch_max_deg - config.pitch_min_deg)
+                            / config.pitch_step_deg + 1e-9)) + 1
+    theta_bins = theta_min + step * np.arange(n_bins)
+    tan_bins = np.tan(theta_bins)
+
+    tan_pitch = np.zeros((n_sectors, n_bands))
+    z0 = np.zeros((n_sectors, n_bands))
+    support = np.zeros((n_sectors, n_bands), dtype=np.int64)
+    height = np.full(n, np.nan)
+    is_ground = np.zeros(n, dtype=bool)
+
+    vidx = np.flatnonzero(valid)
+    if vidx.size == 0:
+        return GroundResult(is_ground, height, valid, h, "line_sweep",
+                            {"tan_pitch": tan_pitch, "z0": z0, "support": support})
+    x, y, z = pts[vidx, 0], pts[vidx, 1], pts[vidx, 2]
+    r = np.hypot(x, y)
+    az = np.arctan2(y, x)
+    sector = np.minimum(((az + math.pi) / (2.0 * math.pi) * n_sectors).astype(np.int64),
+                        n_sectors - 1)
+    band = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, n_bands - 1)
+    bright = None
+    if config.use_reflectance and reflectance is not None:
+        refl = np.asarray(reflectance, dtype=float).reshape(-1)[vidx]
+        bright = np.nan_to_num(refl, nan=0.0) > config.reflectance_threshold
+
+    # fit on a stride subsample (the profile is smooth; classification uses all points)
+    fit = np.arange(vidx.size)
+    if vidx.size > config.fit_max_points:
+        fit = fit[:: int(math.ceil(vidx.size / config.fit_max_points))]
+    fband = band[fit]
+    order = fit[np.argsort(fband, kind="stable")]
+    bounds = np.searchsorted(band[order], np.arange(n_bands + 1))
+    half_w = 0.5 * config.band_m
+    max_change = math.radians(config.max_pitch_change_deg)
+    # per sector, lines are swept through an anchor: the end of the last band whose own
+    # fit was trusted (initially the ground point under the origin, (0, -h))
+    anchor_r = np.zeros(n_sectors)
+    anchor_z = np.full(n_sectors, -h)
+    anchored = np.zeros(n_sectors, dtype=bool)
+    tan_prev = np.zeros(n_sectors)
+    all_rows = np.arange(n_sectors)
+    for k in range(n_bands):
+        r_k = edges[k]
+        sl = order[bounds[k]:bounds[k + 1]]
+        s = sector[sl]
+        dr_true = r[sl] - anchor_r[s]
+        dr = np.maximum(dr_true, 0.5)
+        dz = z[sl] - anchor_z[s]
+        # height pre-filter: relative to the road line continued from the anchor
+        keep = (dz - dr * tan_prev[s]) < config.prefilter_height_m
+        if bright is not None:
+            keep |= bright[sl]
+        s, dr, dr_true, dz = s[keep], dr[keep], dr_true[keep], dz[keep]
+        off = np.zeros(n_sectors)
+        best_tan = tan_prev.copy()
+        sup = np.zeros(n_sectors, dtype=np.int64)
+        trusted = np.zeros(n_sectors, dtype=bool)
+        if s.size:
+            counts = _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors)
+            nb = counts.copy()
+            for j in range(1, config.neighbour_sectors + 1):
+                nb += np.roll(counts, j, axis=0) + np.roll(counts, -j, axis=0)
+            theta_prev = np.arctan(tan_prev)
+            # the road's pitch changes slowly: only lines near the previous band's pitch
+            outside = np.abs(theta_bins[None, :] - theta_prev[:, None]) > max_change
+            outside &= anchored[:, None]
+            counts[outside] = -1
+            nb[outside] = -1
+            best = _plateau_centre(counts)
+            sup = np.maximum(counts[all_rows, best], 0)
+            nb_best = _plateau_centre(nb)
+            nb_sup = nb[all_rows, nb_best]
+            sec_off, sec_tan = _refine(s, dr_true, dz, tan_bins[best], half_w, n_sectors)
+            trusted = sup >= config.min_support
+            nb_ok = nb_sup >= config.min_support
+            best_tan = np.where(trusted, sec_tan, np.where(nb_ok, tan_bins[nb_best], tan_prev))
+            off = np.where(trusted, sec_off, 0.0)
+        z0[:, k] = anchor_z + off + (r_k - anchor_r) * best_tan
+        tan_pitch[:, k] = best_tan
+        support[:, k] = sup
+        anchor_z = np.where(trusted, z0[:, k] + (edges[k + 1] - r_k) * best_tan, anchor_z)
+        anchor_r = np.where(trusted, edges[k + 1], anchor_r)
+        anchored |= trusted
+        tan_prev = best_tan
+
+    # road height under every point from its sector's piecewise-linear profile
+    road = z0[sector, band] + (r - edges[band]) * tan_pitch[sector, band]
+    hv = z - road
+    height[vidx] = hv
+    is_ground[vidx] = hv <= config.ground_tolerance_m
+    return GroundResult(is_ground, height, valid, h, "line_sweep",
+                        {"tan_pitch": tan_pitch, "z0": z0, "support": support})
+
+
+def _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors) -> np.ndarray:
+    """Counts (S, n_bins): points within ``±half_w`` (vertical) of each swept line.
+
+    A point at ``(dr, dz)`` from the origin lies in the band of the line with slope
+    ``tan θ`` when ``tan θ ∈ [(dz − w)/dr, (dz + w)/dr]``: an interval of pitch bins.
+    Each point adds +1 at its first bin and −1 past its last; a cumulative sum over
+    the bins gives every line's count (O(N + S·bins), no per-line pass over points).
+    """
+    lo = np.ceil((np.arctan((dz - half_w) / dr) - theta_min) / step)
+    hi = np.floor((np.arctan((dz + half_w) / dr) - theta_min) / step)
+    ok = (hi >= 0) & (lo <= n_bins - 1) & (lo <= hi)
+    lo = np.clip(lo[ok], 0, n_bins - 1).astype(np.int64)
+    hi = np.clip(hi[ok], 0, n_bins - 1).astype(np.int64)
+    so = s[ok]
+    width = n_bins + 1
+    diff = np.bincount(so * width + lo, minlength=n_sectors * width)
+    diff -= np.bincount(so * width + hi + 1, minlength=n_sectors * width)
+    return np.cumsum(diff.reshape(n_sectors, width), axis=1)[:, :n_bins]
+
+
+def _plateau_centre(counts: np.ndarray) -> np.ndarray:
+    """Per row, the middle bin of the run of maximal counts.
+
+    A single ring of points supports a whole interval of pitches equally; its middle
+    (not its first bin) is the line through the ring's centre.
+    """
+    mx = counts.max(axis=1, keepdims=True)
+    at_max = counts == mx
+    first = np.argmax(at_max, axis=1)
+    last = counts.shape[1] - 1 - np.argmax(at_max[:, ::-1], axis=1)
+    centre = (first + last) // 2
+    # two separate maxima: the centre may not be one; then keep the first
+    ok = at_max[np.arange(counts.shape[0]), centre]
+    return np.where(ok, centre, first)
+
+
+def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares road line ``dz = a + b dr`` over the inliers of each sector's line.
+
+    Inliers are the points within ``±half_w`` of ``dz = tan0 dr``. With at least 3
+    inliers spread over >= 1 m in ``dr`` both offset and slope are fitted (so a curb or
+    a grade change re-anchors the profile); otherwise only the slope (through the
+    origin); with no inliers ``(0, tan0)``. The offset stays within ``±half_w``.
+    """
+    inl = np.abs(dz - dr * tan0[s]) <= half_w
+    si, x, y = s[inl], dr[inl], dz[inl]
+    n = np.bincount(si, minlength=n_sectors).astype(float)
+    sx = np.bincount(si, weights=x, minlength=n_sectors)
+    sy = np.bincount(si, weights=y, minlength=n_sectors)
+    sxx = np.bincount(si, weights=x * x, minlength=n_sectors)
+    sxy = np.bincount(si, weights=x * y, minlength=n_sectors)
+    off = np.zeros(n_sectors)
+    slope = tan0.astype(float).copy()
+    through = sxx > 0
+    slope[through] = sxy[through] / sxx[through]
+    det = n * sxx - sx * sx
+    two = (n >= 3) & (det >= n * n * min_var)
+    slope[two] = (n[two] * sxy[two] - sx[two] * sy[two]) / det[two]
+    off[two] = (sy[two] - slope[two] * sx[two]) / n[two]
+    off = np.clip(off, -half_w, half_w)
+    return off, slope
+
+
+def zvar_ground(
+    points: np.ndarray, config: GroundConfig, valid: np.ndarray | None = None,
+    sensor_height_m: float | None = None,
+) -> GroundResult:
+    """z-variance occupancy grid ground removal (METHODS.md section 3).
+
+    A cell (``zvar_cell_m`` square) is ground when the standard deviation of its
+    points' z is below ``zvar_max_std_m`` and its mean z is at most
+    ``zvar_max_step_m`` above the lowest cell mean within ``zvar_neighbourhood_m``
+    (so flat car roofs are not ground). The local road level is the lowest ground-cell
+    mean in the neighbourhood; heights are measured from it (cells with no ground
+    cell near fall back to ``-sensor_height_m``).
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = pts.shape[0]
+    if valid is None:
+        valid = np.all(np.isfinite(pts), axis=1)
+    h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
+    height = np.full(n, np.nan)
+    is_ground = np.zeros(n, dtype=bool)
+    vidx = np.flatnonzero(valid)
+    if vidx.size == 0:
+        return GroundResult(is_ground, height, valid, h, "zvar")
+    p = pts[vidx]
+    c = config.zvar_cell_m
+    ij = np.floor(p[:, :2] / c).astype(np.int64)
+    ij0 = ij.min(axis=0)
+    ij -= ij0
+    shape = tuple(int(v) + 1 for v in ij.max(axis=0))
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    m = shape[0] * shape[1]
+    cnt = np.bincount(flat, minlength=m).astype(float)
+    sz = np.bincount(flat, weights=p[:, 2], minlength=m)
+    szz = np.bincount(flat, weights=p[:, 2] ** 2, minlength=m)
+    occupied = cnt > 0
+    mean = np.full(m, np.inf)
+    mean[occupied] = sz[occupied] / cnt[occupied]
+    var = np.full(m, np.inf)
+    var[occupied] = np.maximum(szz[occupied] / cnt[occupied] - mean[occupied] ** 2, 0.0)
+    size = max(3, int(round(config.zvar_neighbourhood_m / c)) | 1)
+    mean2 = mean.reshape(shape)
+    low = ndimage.minimum_filter(mean2, size=size, mode="constant", cval=np.inf).ravel()
+    flat_cell = occupied & (var <= config.zvar_max_std_m ** 2)
+    ground_cell = flat_cell & (mean - low <= config.zvar_max_step_m)
+    gmean = np.where(ground_cell, mean, np.inf).reshape(shape)
+    level = ndimage.minimum_filter(gmean, size=size, mode="constant", cval=np.inf).ravel()
+    level = np.where(np.isfinite(level), level, -h)
+    # a ground cell's own level is its mean
+    level = np.where(ground_cell, mean, level)
+    hv = p[:, 2] - level[flat]
+    height[vidx] = hv
+    is_ground[vidx] = ground_cell[flat] | (hv <= config.ground_tolerance_m * 0.5)
+    return GroundResult(is_ground, height, valid, h, "zvar",
+                        {"cell_m": c, "n_ground_cells": int(np.count_nonzero(ground_cell))})

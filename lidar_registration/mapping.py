@@ -1,0 +1,478 @@
+"""Map building: GNSS-anchored scan-to-map registration on a voxel map, tunnel fallback.
+
+Input per scan: the cloud in the frame of its prior pose (``points/georeferenced``: map
+frame, already deskewed by the georeference node) with the prior ``T_map_base`` and its
+6x6 covariance (``odometry/georeferenced``); or, with no prior at all, the cloud in the
+sensor frame (pure LiDAR odometry).
+
+State: a rigid correction ``C`` of the prior, acting about the vehicle position ``p0``
+(the prior's translation), so ``T_map_base = Tr(p0) C Tr(-p0) T_prior``; ``C`` is the
+offset between where GNSS/INS puts the vehicle and where the map says it is. Per scan:
+
+1. predict ``C``: constant (the georeferenced relative motion is trusted) while GNSS is
+   good; a constant-velocity prediction of the corrected pose when GNSS is lost or
+   absent (``outage_prior``). The drift covariance ``P`` grows by
+   ``(drift_per_metre * d)^2`` per metre ``d`` travelled.
+2. refine against the local map: open3d point-to-plane ICP (Tukey kernel) from the
+   prediction. The ICP step is fused with the prediction in information form,
+   ``delta = (W_prior + H / s^2)^-1 (H / s^2) delta_icp``, so a degenerate direction
+   (corridor, tunnel: small eigenvalue of ``H``) keeps the prediction there.
+   ICP failure (fitness below ``min_fitness``) with a non-empty map tries the coarse
+   FPFH + RANSAC registration (no prior), rate-limited.
+3. anchor to GNSS: a Kalman update of ``C`` towards 0 with the GNSS covariance inflated
+   by ``max(1, gnss_correlation_time_s / dt)`` (correlated GNSS errors are worth one
+   independent fix per correlation time): ``K = P (P + S_eff)^-1``, ``C <- C - K C``.
+   The correction is bounded by the covariance: ``C`` is pulled inside the
+   ``max_correction_sigma`` Mahalanobis gate of the GNSS covariance. Every change of
+   ``C`` that is not ICP's (the GNSS pull) is rate-limited to ``reanchor_step_m`` /
+   ``reanchor_step_deg`` per scan.
+4. insert the corrected cloud into the voxel map; optionally update the planar map.
+
+Re-anchoring without tearing: after an outage ``P`` has grown, so ``K`` is close to 1
+and the Kalman step asks for the full accumulated drift at once; the rate limit spreads
+it over the following scans (e.g. 3 m at 5 cm/scan: 60 scans), each of which ICP also
+keeps consistent with the map just built, so the map bends smoothly back onto the GNSS
+frame instead of showing a step. The drift measured at reacquisition (the correction
+change over the outage divided by the distance driven) is reported per outage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lidar_registration.registration import (
+    RegistrationConfig,
+    RegistrationTarget,
+    coarse_register,
+    downsample,
+    icp,
+)
+from lidar_registration.se3 import invert_T, se3_exp, se3_fraction_apply, se3_log
+from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
+
+try:  # the planar map (issue 8) is optional: the hook is used when the module exists
+    from lidar_registration.planes import OnlinePlanarMap, PlanarMapConfig
+except ImportError:  # pragma: no cover - exercised only without planes.py
+    OnlinePlanarMap = None
+
+    @dataclass(frozen=True)
+    class PlanarMapConfig:  # type: ignore[no-redef]
+        """Placeholder of the planar-map section while planes.py is absent."""
+
+        enabled: bool = False
+
+
+__all__ = ["MapBuildingConfig", "Mapper", "ScanRecord", "OutageRecord", "PlanarMapConfig"]
+
+_log = logging.getLogger(__name__)
+
+MODES = ("init", "gnss", "lidar_odometry", "coarse", "prediction")
+
+
+@dataclass(frozen=True)
+class MapBuildingConfig:
+    """Parameters of the map_building node (YAML: config/map_building.yaml)."""
+
+    map_frame: str = "map"
+    base_frame: str = "base_link"
+    voxel_map: VoxelMapConfig = VoxelMapConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    planes: PlanarMapConfig = PlanarMapConfig(enabled=False)
+    min_range_m: float = 2.0
+    max_range_m: float = 80.0
+    local_map_radius_m: float = 40.0
+    target_voxel_m: float = 0.5
+    target_update_distance_m: float = 4.0
+    target_update_scans: int = 20
+    min_fitness: float = 0.3
+    icp_sigma_floor_m: float = 0.02
+    prior_step_sigma_m: float = 0.3  # per-scan uncertainty of the predicted correction
+    prior_step_sigma_deg: float = 0.5
+    drift_per_metre: float = 0.005  # random-walk drift of scan-to-map registration
+    drift_deg_per_metre: float = 0.005
+    gnss_correlation_time_s: float = 30.0
+    gnss_lost_sigma_m: float = 3.0  # prior position sigma above this: GNSS lost
+    max_correction_sigma: float = 4.0
+    reanchor_step_m: float = 0.05
+    reanchor_step_deg: float = 0.05
+    outage_prior: str = "constant_velocity"  # or "georeferenced"
+    deskew: bool = True  # constant-velocity deskew of sensor-frame input with point times
+    coarse_enabled: bool = True
+    coarse_every_scans: int = 10
+    keyframe_distance_m: float = 1.0
+    max_path_poses: int = 100000
+
+    def __post_init__(self) -> None:
+        if self.outage_prior not in ("constant_velocity", "georeferenced"):
+            raise ValueError("outage_prior must be constant_velocity or georeferenced, got "
+                             f"{self.outage_prior!r}")
+        if not 0 < self.min_range_m < self.max_range_m:
+            raise ValueError("need 0 < min_range_m < max_range_m")
+        for name in ("local_map_radius_m", "target_voxel_m", "target_update_distance_m",
+                     "icp_sigma_floor_m", "prior_step_sigma_m", "prior_step_sigma_deg",
+                     "gnss_correlation_time_s", "gnss_lost_sigma_m", "max_correction_sigma",
+                     "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.min_fitness <= 1:
+            raise ValueError("min_fitness must be in [0, 1]")
+        if self.drift_per_metre < 0 or self.drift_deg_per_metre < 0:
+            raise ValueError("drift rates must be >= 0")
+        if self.target_update_scans < 1 or self.coarse_every_scans < 1:
+            raise ValueError("target_update_scans and coarse_every_scans must be >= 1")
+
+
+@dataclass
+class ScanRecord:
+    """Per-scan quality record."""
+
+    stamp_ns: int
+    mode: str
+    n_points: int
+    fitness: float = 0.0
+    inlier_rmse_m: float = float("nan")
+    n_inliers: int = 0
+    degenerate: bool = False
+    min_eig_translation: float = float("nan")
+    correction_m: float = 0.0  # |translation of C|: map vs prior
+    correction_deg: float = 0.0
+    icp_step_m: float = 0.0  # what ICP changed relative to the prediction
+    anchor_step_m: float = 0.0  # what the GNSS pull changed
+    gnss_sigma_m: float = float("inf")
+    drift_sigma_m: float = 0.0
+    accepted: bool = False
+    keyframe: bool = False
+    time_ms: float = 0.0
+    T_map_base: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
+
+    def as_dict(self) -> dict:
+        """JSON-friendly dict (without the pose)."""
+        d = dataclasses.asdict(self)
+        d.pop("T_map_base")
+        return d
+
+
+@dataclass
+class OutageRecord:
+    """A GNSS-free stretch carried by LiDAR odometry."""
+
+    start_ns: int
+    end_ns: int | None = None
+    distance_m: float = 0.0
+    drift_m: float | None = None  # correction change measured at reacquisition
+    drift_percent: float | None = None
+
+
+def _Tr(p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
+
+
+def _vec(T: np.ndarray) -> np.ndarray:
+    """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation)."""
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def _mat(v: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(v[:3]).as_matrix()
+    T[:3, 3] = v[3:]
+    return T
+
+
+def ros_cov_to_rt(cov6: np.ndarray) -> np.ndarray:
+    """ROS pose covariance order [x y z rx ry rz] -> this module's [rx ry rz x y z]."""
+    idx = np.array([3, 4, 5, 0, 1, 2])
+    return np.asarray(cov6, float).reshape(6, 6)[np.ix_(idx, idx)]
+
+
+def rt_cov_to_ros(cov6: np.ndarray) -> np.ndarray:
+    """[rx ry rz x y z] -> ROS order [x y z rx ry rz]."""
+    idx = np.array([3, 4, 5, 0, 1, 2])
+    return np.asarray(cov6, float)[np.ix_(idx, idx)]
+
+
+class Mapper:
+    """The map builder: feed scans with :meth:`process`, read the map with :meth:`points`."""
+
+    def __init__(self, config: MapBuildingConfig | None = None) -> None:
+        self.config = config or MapBuildingConfig()
+        self.map = VoxelHashMap(self.config.voxel_map)
+        self.C = np.eye(4)
+        self.P = np.diag([1e-6] * 3 + [1e-4] * 3)
+        self.records: list[ScanRecord] = []
+        self.outages: list[OutageRecord] = []
+        self.path: list[tuple[int, np.ndarray]] = []
+        self._T_hist: list[tuple[int, np.ndarray]] = []  # last two corrected poses
+        self._target: RegistrationTarget | None = None
+        self._target_centre = np.zeros(3)
+        self._target_scan = -1
+        self._n_scans = 0
+        self._last_stamp: int | None = None
+        self._last_coarse = -10**9
+        self._gnss_ok_prev: bool | None = None
+        self._C_at_loss: np.ndarray | None = None
+        self._last_key_pos: np.ndarray | None = None
+        self.planar_map = None
+        if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
+            self.planar_map = OnlinePlanarMap(self.config.planes)
+        self.distance_m = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _predict_cv(self, stamp_ns: int) -> np.ndarray | None:
+        """Constant-velocity prediction of the corrected T_map_base."""
+        if len(self._T_hist) < 2:
+            return self._T_hist[-1][1].copy() if self._T_hist else None
+        (t1, T1), (t2, T2) = self._T_hist[-2], self._T_hist[-1]
+        if t2 == t1:
+            return T2.copy()
+        rel = invert_T(T1) @ T2
+        f = (stamp_ns - t2) / (t2 - t1)
+        return T2 @ se3_exp(f * se3_log(rel))
+
+    def _velocity_rel(self) -> np.ndarray | None:
+        """Relative motion over the last scan interval (T_prev^-1 T_last)."""
+        if len(self._T_hist) < 2:
+            return None
+        return invert_T(self._T_hist[-2][1]) @ self._T_hist[-1][1]
+
+    def _rebuild_target(self, centre: np.ndarray) -> None:
+        cfg = self.config
+        local = self.map.local_map(centre, cfg.local_map_radius_m, max_per_voxel=2)
+        local = downsample(local, cfg.target_voxel_m)
+        self._target_centre = centre.copy()
+        self._target = RegistrationTarget(local - centre, cfg.registration)
+        self._target_scan = self._n_scans
+
+    def _need_target(self, centre: np.ndarray) -> bool:
+        cfg = self.config
+        if self._target is None:
+            return True
+        return (np.linalg.norm(centre - self._target_centre) > cfg.target_update_distance_m
+                or self._n_scans - self._target_scan >= cfg.target_update_scans)
+
+    # ------------------------------------------------------------------ main
+    def process(self, stamp_ns: int, points: np.ndarray, T_map_base_prior: np.ndarray | None
+                = None, cov6_prior: np.ndarray | None = None,
+                point_fractions: np.ndarray | None = None,
+                dynamic: np.ndarray | None = None) -> ScanRecord:
+        """Register one scan, update the map, return its quality record.
+
+        ``points``: (N, 3) in the prior's frame (the map frame for georeferenced clouds),
+        NaN rows allowed; or in the sensor frame when ``T_map_base_prior`` is None.
+        ``cov6_prior``: ROS-ordered 6x6 pose covariance of the prior (None: GNSS lost).
+        ``point_fractions``: per-point sweep fraction in [0, 1] (sensor-frame input only),
+        used for the constant-velocity deskew. ``dynamic``: points not to be mapped.
+        """
+        t_start = time.perf_counter()
+        cfg = self.config
+        pts = np.asarray(points, float).reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        if dynamic is not None:
+            finite &= ~np.asarray(dynamic, bool)
+        pts = pts[finite]
+        if point_fractions is not None:
+            point_fractions = np.asarray(point_fractions, float)[finite]
+        have_prior = T_map_base_prior is not None
+        T_prior = np.asarray(T_map_base_prior, float) if have_prior else np.eye(4)
+        p0 = T_prior[:3, 3].copy()
+        gnss_sigma = float("inf")
+        S_g = None
+        if have_prior and cov6_prior is not None:
+            S_g = ros_cov_to_rt(cov6_prior)
+            if np.all(np.isfinite(S_g)):
+                gnss_sigma = float(np.sqrt(max(np.linalg.eigvalsh(S_g[3:, 3:])[-1], 0.0)))
+            else:
+                S_g = None
+        gnss_ok = S_g is not None and gnss_sigma <= cfg.gnss_lost_sigma_m
+        dt_s = 0.1 if self._last_stamp is None else max((stamp_ns - self._last_stamp) * 1e-9,
+                                                        1e-3)
+        rec = ScanRecord(stamp_ns=int(stamp_ns), mode="init", n_points=len(pts),
+                         gnss_sigma_m=gnss_sigma)
+        self._track_outage(stamp_ns, gnss_ok)
+
+        # 1. prediction of C
+        use_cv = (not have_prior) or (not gnss_ok and cfg.outage_prior == "constant_velocity")
+        C_pred = self.C.copy()
+        if use_cv:
+            T_cv = self._predict_cv(stamp_ns)
+            if T_cv is not None:
+                C_pred = _Tr(-p0) @ T_cv @ invert_T(T_prior) @ _Tr(p0)
+        if (not have_prior) and cfg.deskew and point_fractions is not None:
+            rel = self._velocity_rel()
+            if rel is not None and len(pts):
+                # points at sweep fraction f were measured (1 - f) of a scan interval
+                # before the end: move them by that fraction of the motion (backwards)
+                pts = se3_fraction_apply(rel, point_fractions - 1.0, pts)
+
+        # range filter relative to the sensor (prior) position; centred coordinates
+        src = pts - p0
+        rng2 = (src ** 2).sum(axis=1)
+        keep = (rng2 >= cfg.min_range_m ** 2) & (rng2 <= cfg.max_range_m ** 2)
+        src = src[keep]
+
+        C_new = C_pred
+        W_prior = np.diag([np.deg2rad(cfg.prior_step_sigma_deg) ** -2] * 3
+                          + [cfg.prior_step_sigma_m ** -2] * 3)
+        if self.map.n_points > 0 and len(src) > 0:
+            T_pred_abs = _Tr(p0) @ C_pred @ _Tr(-p0) @ T_prior
+            centre = T_pred_abs[:3, 3]
+            if self._need_target(centre):
+                self._rebuild_target(centre)
+            src_ds = downsample(src, cfg.registration.source_voxel_m)
+            T_init = _Tr(p0 - self._target_centre) @ C_pred
+            res = icp(src_ds, self._target, T_init, cfg.registration, downsampled=True)
+            rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
+            rec.n_inliers = res.n_inliers
+            rec.degenerate = res.degeneracy.degenerate
+            rec.min_eig_translation = res.degeneracy.min_eig_translation
+            ok = res.converged and res.fitness >= cfg.min_fitness
+            if not ok and cfg.coarse_enabled and (self._n_scans - self._last_coarse
+                                                  >= cfg.coarse_every_scans):
+                self._last_coarse = self._n_scans
+                cres = coarse_register(src, self._target.points, cfg.registration)
+                if cres.refined is not None and cres.refined.fitness >= cfg.min_fitness:
+                    res, ok = cres.refined, True
+                    rec.mode = "coarse"
+                    rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
+            if ok:
+                C_icp = _Tr(self._target_centre - p0) @ res.T
+                d_icp = _vec(C_icp @ invert_T(C_pred))
+                s2 = max(res.inlier_rmse_m, cfg.icp_sigma_floor_m) ** 2
+                W_icp = res.hessian / s2
+                if rec.mode == "coarse":
+                    d = d_icp  # no prior to speak of
+                else:
+                    d = np.linalg.solve(W_prior + W_icp, W_icp @ d_icp)
+                C_new = _mat(d) @ C_pred
+                rec.icp_step_m = float(np.linalg.norm(d[3:]))
+                rec.accepted = True
+                if rec.mode != "coarse":
+                    rec.mode = "gnss" if gnss_ok else "lidar_odometry"
+            else:
+                rec.mode = "prediction"
+                _log.debug("scan %d: ICP rejected (fitness %.2f)", stamp_ns, res.fitness)
+
+        # drift covariance growth with the distance driven
+        T_tmp = _Tr(p0) @ C_new @ _Tr(-p0) @ T_prior
+        step_dist = (float(np.linalg.norm(T_tmp[:3, 3] - self._T_hist[-1][1][:3, 3]))
+                     if self._T_hist else 0.0)
+        self.distance_m += step_dist
+        if self.outages and self.outages[-1].end_ns is None:
+            self.outages[-1].distance_m += step_dist
+        q = np.array([np.deg2rad(cfg.drift_deg_per_metre)] * 3 + [cfg.drift_per_metre] * 3)
+        self.P = self.P + np.diag((q * max(step_dist, 0.01)) ** 2)
+
+        # 3. GNSS anchoring (rate-limited Kalman pull, gated by the covariance)
+        if gnss_ok:
+            x = _vec(C_new)
+            S_eff = S_g * max(1.0, cfg.gnss_correlation_time_s / dt_s)
+            K = self.P @ np.linalg.inv(self.P + S_eff)
+            x_target = x - K @ x
+            # bounded by the GNSS covariance: pull inside the Mahalanobis gate
+            m2 = float(x_target[3:] @ np.linalg.solve(S_g[3:, 3:], x_target[3:]))
+            gate = cfg.max_correction_sigma
+            if m2 > gate ** 2:
+                x_target[3:] *= gate / np.sqrt(m2)
+            step = x_target - x
+            st = np.linalg.norm(step[3:])
+            if st > cfg.reanchor_step_m:
+                step[3:] *= cfg.reanchor_step_m / st
+            sr = np.linalg.norm(step[:3])
+            lim_r = np.deg2rad(cfg.reanchor_step_deg)
+            if sr > lim_r:
+                step[:3] *= lim_r / sr
+            C_new = _mat(x + step)
+            self.P = (np.eye(6) - K) @ self.P
+            rec.anchor_step_m = float(np.linalg.norm(step[3:]))
+        self.C = C_new
+        if rec.mode == "init" and self.map.n_points > 0:
+            rec.mode = "gnss" if gnss_ok else "lidar_odometry"
+
+        # 4. map update
+        T_corr = _Tr(p0) @ self.C @ _Tr(-p0)
+        T_map_base = T_corr @ T_prior
+        pts_map = pts[keep] @ T_corr[:3, :3].T + T_corr[:3, 3] if have_prior else \
+            pts[keep] @ T_map_base[:3, :3].T + T_map_base[:3, 3]
+        self.map.insert(pts_map, tag=self._n_scans)
+        pos = T_map_base[:3, 3]
+        keyframe = (self._last_key_pos is None
+                    or np.linalg.norm(pos - self._last_key_pos) >= cfg.keyframe_distance_m)
+        if keyframe:
+            self._last_key_pos = pos.copy()
+            if len(self.path) < cfg.max_path_poses:
+                self.path.append((int(stamp_ns), T_map_base.copy()))
+            if self.planar_map is not None and len(pts_map):
+                self.planar_map.update(pts_map, pos)
+        self._T_hist = (self._T_hist + [(int(stamp_ns), T_map_base.copy())])[-2:]
+        self._n_scans += 1
+        self._last_stamp = int(stamp_ns)
+        rec.keyframe = keyframe
+        rec.correction_m = float(np.linalg.norm(self.C[:3, 3]))
+        rec.correction_deg = float(np.rad2deg(np.linalg.norm(_vec(self.C)[:3])))
+        rec.drift_sigma_m = float(np.sqrt(np.trace(self.P[3:, 3:])))
+        rec.T_map_base = T_map_base
+        rec.time_ms = (time.perf_counter() - t_start) * 1e3
+        self.records.append(rec)
+        return rec
+
+    def _track_outage(self, stamp_ns: int, gnss_ok: bool) -> None:
+        """Open / close GNSS-outage records; drift is measured at reacquisition."""
+        if self._gnss_ok_prev is None:
+            if not gnss_ok:
+                self.outages.append(OutageRecord(start_ns=int(stamp_ns)))
+                self._C_at_loss = None  # no GNSS from the start: nothing to compare
+        elif self._gnss_ok_prev and not gnss_ok:
+            self.outages.append(OutageRecord(start_ns=int(stamp_ns)))
+            self._C_at_loss = self.C.copy()
+        elif not self._gnss_ok_prev and gnss_ok and self.outages:
+            o = self.outages[-1]
+            o.end_ns = int(stamp_ns)
+            if self._C_at_loss is not None and o.distance_m > 0:
+                o.drift_m = float(np.linalg.norm(self.C[:3, 3] - self._C_at_loss[:3, 3]))
+                o.drift_percent = 100.0 * o.drift_m / o.distance_m
+            _log.info("GNSS reacquired after %.0f m: drift %s m", o.distance_m, o.drift_m)
+        self._gnss_ok_prev = gnss_ok
+
+    # ------------------------------------------------------------------ outputs
+    def points(self) -> np.ndarray:
+        """All map points (map frame)."""
+        return self.map.points()
+
+    def covariance_ros(self) -> np.ndarray:
+        """Current 6x6 pose covariance (ROS order) of the mapped pose."""
+        return rt_cov_to_ros(self.P)
+
+    def summary(self) -> dict:
+        """Aggregate figures for reports."""
+        recs = self.records
+        acc = [r for r in recs if r.accepted]
+        modes = {m: sum(r.mode == m for r in recs) for m in MODES}
+
+        def _mean(vals):
+            vals = [v for v in vals if np.isfinite(v)]
+            return float(np.mean(vals)) if vals else None
+
+        return {
+            "scans": len(recs),
+            "accepted": len(acc),
+            "modes": modes,
+            "degenerate_scans": sum(r.degenerate for r in recs),
+            "mean_fitness": _mean([r.fitness for r in acc]),
+            "mean_inlier_rmse_m": _mean([r.inlier_rmse_m for r in acc]),
+            "max_correction_m": max((r.correction_m for r in recs), default=0.0),
+            "mean_time_ms": _mean([r.time_ms for r in recs]),
+            "distance_m": self.distance_m,
+            "map_points": self.map.n_points,
+            "map_voxels": self.map.n_voxels,
+            "map_bytes": self.map.nbytes,
+            "outages": [dataclasses.asdict(o) for o in self.outages],
+            "planes": (len(self.planar_map.planes) if self.planar_map is not None else None),
+        }

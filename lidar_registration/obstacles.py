@@ -1,0 +1,285 @@
+"""Obstacle detection on a (fused) vehicle-frame cloud: METHODS.md section 2.
+
+Steps after motion correction and temporal fusion (done upstream):
+
+3. road points: :mod:`lidar_registration.ground` (line-sweep histogram or z-variance);
+4. 2.5D elevation grid: cells of ``cell_length_m`` (x) by ``cell_width_m`` (y),
+   ``range_ahead_m`` ahead and ``±lateral_m`` sideways (``mode="360"`` also covers
+   ``range_behind_m`` behind, for spinning sensors); each cell keeps the maximum
+   height above the road and the count of non-ground points. A cell is an obstacle
+   cell when its count is at least the density threshold, scaled with the number of
+   fused frames (``density_threshold`` at ``density_reference_frames``), and its
+   maximum height is below ``max_height_m``;
+5. 8-connected components of obstacle cells (``scipy.ndimage.label``);
+6. filtering: objects of at most ``max_width_m`` by ``max_length_m`` and at least
+   ``min_cells`` cells, each reported as an oriented bounding box (minimum-area
+   rectangle of its points, searched over ``box_angle_steps`` orientations) with its
+   height. Poles, barriers and building parts small enough are kept as objects, as in
+   the method; façades and long walls are filtered as too large.
+
+The grid labels (for ``nav_msgs/OccupancyGrid``): ``-1`` no point, ``0`` points but
+no obstacle, ``50`` obstacle cell of a rejected (too large / too small) component,
+``100`` obstacle cell of a reported object.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from lidar_registration.ground import GroundConfig, GroundResult, classify_ground
+from lidar_registration.tracking import TrackingConfig
+
+__all__ = [
+    "GRID_FREE",
+    "GRID_OBJECT",
+    "GRID_REJECTED",
+    "GRID_UNKNOWN",
+    "Detection",
+    "ObstacleDetectionConfig",
+    "density_threshold_for",
+    "detect_obstacles",
+]
+
+_LOG = logging.getLogger(__name__)
+
+GRID_UNKNOWN = -1
+GRID_FREE = 0
+GRID_REJECTED = 50
+GRID_OBJECT = 100
+
+MODES = ("forward", "360")
+
+
+@dataclass(frozen=True)
+class ObstacleDetectionConfig:
+    """Parameters of the ``obstacle_detection`` node (one YAML section per sub-config)."""
+
+    mode: str = "forward"
+    """``forward`` (grid ahead of the vehicle) or ``360`` (also behind: spinning sensors)."""
+    cell_length_m: float = 0.6
+    """Cell size along x (driving direction)."""
+    cell_width_m: float = 0.4
+    """Cell size along y (sideways)."""
+    range_ahead_m: float = 50.0
+    range_behind_m: float = 50.0
+    """Used in ``360`` mode only."""
+    lateral_m: float = 10.0
+    density_threshold: int = 4
+    """Minimum non-ground points per obstacle cell at ``density_reference_frames`` frames."""
+    density_reference_frames: int = 6
+    min_density: int = 2
+    """Floor of the scaled density threshold (a single sparse frame)."""
+    max_height_m: float = 4.0
+    """An obstacle cell's maximum height above the road is below this."""
+    max_width_m: float = 3.0
+    max_length_m: float = 12.0
+    min_cells: int = 2
+    box_angle_steps: int = 18
+    """Orientations tried (over 90 degrees) for the minimum-area box."""
+    age_field: str = "age"
+    """Point field telling the source frame of each fused point (number of frames)."""
+    reflectance_field: str = "intensity"
+    reflectance_scale: float = 1.0
+    """Divide the reflectance field by this to get [0, 1] (e.g. 255 for uint8)."""
+    fixed_frames: list[str] = field(default_factory=lambda: ["map", "odom"])
+    """Frames tried (in order) via TF for tracking in a fixed frame."""
+    ground: GroundConfig = field(default_factory=GroundConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("cell_length_m", "cell_width_m", "range_ahead_m", "lateral_m",
+                     "max_height_m", "max_width_m", "max_length_m", "reflectance_scale"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"{name} must be > 0")
+        if self.range_behind_m < 0.0:
+            raise ValueError("range_behind_m must be >= 0")
+        if self.density_threshold < 1 or self.min_density < 1:
+            raise ValueError("density_threshold and min_density must be >= 1")
+        if self.density_reference_frames < 1 or self.min_cells < 1:
+            raise ValueError("density_reference_frames and min_cells must be >= 1")
+        if self.box_angle_steps < 1:
+            raise ValueError("box_angle_steps must be >= 1")
+
+    @property
+    def x_min_m(self) -> float:
+        """Rear edge of the grid."""
+        return -self.range_behind_m if self.mode == "360" else 0.0
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(cells along x, cells along y)."""
+        nx = int(math.ceil((self.range_ahead_m - self.x_min_m) / self.cell_length_m - 1e-9))
+        ny = int(math.ceil(2.0 * self.lateral_m / self.cell_width_m - 1e-9))
+        return nx, ny
+
+
+def density_threshold_for(config: ObstacleDetectionConfig, n_frames: int) -> int:
+    """The density threshold for a cloud fused from ``n_frames`` frames.
+
+    ``ceil(density_threshold * n_frames / density_reference_frames)``, at least
+    ``min_density`` (4 points with the paper's six frames).
+    """
+    n = max(int(n_frames), 1)
+    thr = math.ceil(config.density_threshold * n / config.density_reference_frames - 1e-9)
+    return max(int(thr), config.min_density)
+
+
+@dataclass
+class Detection:
+    """Result of :func:`detect_obstacles` (all in the cloud's frame).
+
+    ``centers`` (K, 3) box centres, ``sizes`` (K, 3) length (along ``yaw``), width,
+    height; ``yaws`` (K,); ``n_points``, ``n_cells`` (K,); ``point_cluster`` (N,)
+    int32 object index of every input point (``-1``: ground, unclustered or invalid);
+    ``grid`` (nx, ny) int8 labels; ``ground`` the :class:`GroundResult`;
+    ``density_threshold`` used; ``n_rejected`` components filtered out.
+    """
+
+    centers: np.ndarray
+    sizes: np.ndarray
+    yaws: np.ndarray
+    n_points: np.ndarray
+    n_cells: np.ndarray
+    point_cluster: np.ndarray
+    grid: np.ndarray
+    ground: GroundResult
+    density_threshold: int
+    n_rejected: int = 0
+
+    @property
+    def n_objects(self) -> int:
+        """Number of reported objects."""
+        return int(self.centers.shape[0])
+
+
+def detect_obstacles(
+    points: np.ndarray, config: ObstacleDetectionConfig, n_frames: int = 1,
+    reflectance: np.ndarray | None = None, sensor_height_m: float | None = None,
+) -> Detection:
+    """Run steps 3-6 on ``points`` (N, 3) in a vehicle frame (x forward, z up).
+
+    ``n_frames``: how many frames were fused into the cloud (scales the density
+    threshold). ``sensor_height_m``: prior height of the frame origin above the road
+    (default ``config.ground.sensor_height_m``). Non-finite points are ignored.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = pts.shape[0]
+    ground = classify_ground(pts, config.ground, reflectance=reflectance,
+                             sensor_height_m=sensor_height_m)
+    thr = density_threshold_for(config, n_frames)
+    nx, ny = config.grid_shape
+    grid = np.full((nx, ny), GRID_UNKNOWN, dtype=np.int8)
+    point_cluster = np.full(n, -1, dtype=np.int32)
+
+    # every valid point inside the grid marks its cell as seen
+    valid = ground.valid
+    ix = np.full(n, -1, dtype=np.int64)
+    iy = np.full(n, -1, dtype=np.int64)
+    vi = np.flatnonzero(valid)
+    ix[vi] = np.floor((pts[vi, 0] - config.x_min_m) / config.cell_length_m).astype(np.int64)
+    iy[vi] = np.floor((pts[vi, 1] + config.lateral_m) / config.cell_width_m).astype(np.int64)
+    inside = valid & (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    flat = ix * ny + iy
+    seen = np.bincount(flat[inside], minlength=nx * ny) > 0
+    grid.reshape(-1)[seen] = GRID_FREE
+
+    cand = inside & ~ground.is_ground
+    ci = np.flatnonzero(cand)
+    count = np.bincount(flat[ci], minlength=nx * ny)
+    max_h = np.full(nx * ny, -np.inf)
+    np.maximum.at(max_h, flat[ci], ground.height_m[ci])
+    obstacle = (count >= thr) & (max_h < config.max_height_m)
+    labels, n_comp = ndimage.label(obstacle.reshape(nx, ny), structure=np.ones((3, 3), bool))
+    empty = _empty(n, grid, ground, thr, point_cluster)
+    if n_comp == 0:
+        empty.grid = grid
+        return empty
+    labels_flat = labels.reshape(-1)
+    comp_of_pt = labels_flat[flat[ci]] - 1  # -1: point not in an obstacle cell
+    in_comp = comp_of_pt >= 0
+    pidx = ci[in_comp]
+    comp = comp_of_pt[in_comp]
+    n_cells = np.bincount(labels_flat, minlength=n_comp + 1)[1:]
+
+    centers, sizes, yaws = _oriented_boxes(pts[pidx], ground.height_m[pidx], comp, n_comp,
+                                           config.box_angle_steps)
+    n_pts = np.bincount(comp, minlength=n_comp)
+    keep = ((sizes[:, 1] <= config.max_width_m) & (sizes[:, 0] <= config.max_length_m)
+            & (n_cells >= config.min_cells))
+    new_id = np.full(n_comp, -1, dtype=np.int32)
+    new_id[keep] = np.arange(np.count_nonzero(keep), dtype=np.int32)
+    point_cluster[pidx] = new_id[comp]
+    cell_comp = labels_flat - 1
+    is_obj = cell_comp >= 0
+    gflat = grid.reshape(-1)
+    gflat[is_obj] = np.where(keep[cell_comp[is_obj]], GRID_OBJECT, GRID_REJECTED)
+    return Detection(
+        centers=centers[keep], sizes=sizes[keep], yaws=yaws[keep], n_points=n_pts[keep],
+        n_cells=n_cells[keep], point_cluster=point_cluster, grid=grid, ground=ground,
+        density_threshold=thr, n_rejected=int(n_comp - np.count_nonzero(keep)),
+    )
+
+
+def _empty(n, grid, ground, thr, point_cluster) -> Detection:
+    return Detection(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64),
+                     np.zeros(0, np.int64), point_cluster, grid, ground, thr)
+
+
+def _oriented_boxes(pts, height, comp, n_comp, n_angles):
+    """Minimum-area oriented rectangles per component, with height above the road.
+
+    Every component's points are rotated by ``n_angles`` orientations in [0, 90°);
+    per component and orientation the extents come from one sort by component and
+    ``minimum/maximum.reduceat``: no per-object Python loop over points. Returns
+    ``centers`` (K, 3), ``sizes`` (K, 3) = (length, width, height), ``yaws`` (K,)
+    with the length along ``yaw`` in (-90°, 90°].
+    """
+    order = np.argsort(comp, kind="stable")
+    c = comp[order]
+    p = pts[order]
+    h = height[order]
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    ids = c[starts]
+    ang = np.arange(n_angles) * (0.5 * np.pi / n_angles)
+    ca, sa = np.cos(ang), np.sin(ang)
+    u = p[:, :1] * ca + p[:, 1:2] * sa           # (n, A) along the axis at angle a
+    v = -p[:, :1] * sa + p[:, 1:2] * ca          # (n, A) across
+    umin = np.minimum.reduceat(u, starts, axis=0)
+    umax = np.maximum.reduceat(u, starts, axis=0)
+    vmin = np.minimum.reduceat(v, starts, axis=0)
+    vmax = np.maximum.reduceat(v, starts, axis=0)
+    area = (umax - umin) * (vmax - vmin)
+    # prefer the perimeter-smaller box among equal areas (degenerate thin objects)
+    area = area + 1e-6 * ((umax - umin) + (vmax - vmin))
+    best = np.argmin(area, axis=1)
+    rows = np.arange(ids.size)
+    du = (umax - umin)[rows, best]
+    dv = (vmax - vmin)[rows, best]
+    uc = 0.5 * (umax + umin)[rows, best]
+    vc = 0.5 * (vmax + vmin)[rows, best]
+    a = ang[best]
+    cx = uc * np.cos(a) - vc * np.sin(a)
+    cy = uc * np.sin(a) + vc * np.cos(a)
+    long_u = du >= dv
+    length = np.where(long_u, du, dv)
+    width = np.where(long_u, dv, du)
+    yaw = np.where(long_u, a, a + 0.5 * np.pi)
+    yaw = np.where(yaw > 0.5 * np.pi, yaw - np.pi, yaw)
+    hmax = np.maximum.reduceat(h, starts)
+    base = np.minimum.reduceat(p[:, 2] - h, starts)   # road height under the object
+    zmax = np.maximum.reduceat(p[:, 2], starts)
+    base = np.minimum(base, zmax - hmax)
+    centers = np.zeros((n_comp, 3))
+    sizes = np.zeros((n_comp, 3))
+    yaws = np.zeros(n_comp)
+    centers[ids] = np.stack([cx, cy, base + 0.5 * hmax], axis=1)
+    sizes[ids] = np.stack([length, width, hmax], axis=1)
+    yaws[ids] = yaw
+    return centers, sizes, yaws

@@ -1,0 +1,703 @@
+"""Compact planar maps by online EM (Thrun et al., ICRA 2000; METHODS.md section 5).
+
+The world is a set of rectangular flat surfaces (unit normal, offset, in-plane orientation
+and extent) plus a uniform "non-flat" class. Poses are given: :meth:`OnlinePlanarMap.update`
+takes points already in the map frame.
+
+Measurement model: the distance of point z to surface j is its distance to the rectangle,
+``d^2 = (n.z - beta)^2 + du^2 + dv^2`` (du, dv: how far the in-plane projection lies
+outside the rectangle grown by ``extent_margin_m``; 0 inside), Gaussian with sigma; a
+non-flat point is uniform over ``[0, z_max]``. E-step: soft correspondences
+``e_ij ~ exp(-d^2 / 2 sigma^2)``, ``e_i* ~ sqrt(2 pi) sigma / z_max``, normalised over the
+surfaces and the non-flat class. M-step: weighted plane fit with the unit-normal constraint
+(the Lagrangian solution is the eigenvector of the smallest eigenvalue of the weighted
+scatter), the in-plane axes are the other eigenvectors, the extents come from the points
+whose most likely surface is j.
+
+Online: every step works on a bounded *active set*: the new (voxel-downsampled) points
+plus old points that are still unsettled (boundary points between surfaces, unexplained
+points). Each active point has a counter of consecutive E-steps with the same most likely
+surface; when it reaches ``freeze_after`` (and the point is not a boundary point) the point
+is retired: its responsibilities are folded into the frozen sufficient statistics
+(sum w, sum w z, sum w z z^T) of the surfaces and it leaves the active set. Only surfaces
+whose most-likely correspondences changed are re-estimated. Model selection: unexplained
+points seed new surfaces (RANSAC + 2-D connectivity), near-coplanar neighbouring surfaces
+are merged, surfaces with too little support are removed.
+
+Coordinates are kept relative to an internal origin (the first update's sensor origin), so
+UTM-sized map coordinates lose no precision in the scatter sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["OnlinePlanarMap", "Plane", "PlanarMapConfig", "planes_to_markers"]
+
+SCHEMA = "lidar_registration/planes/1"
+_S = np.sqrt(0.5)
+_HULL_DIRS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [_S, _S], [-_S, -_S], [_S, -_S],
+                       [-_S, _S]])
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanarMapConfig:
+    """Online EM planar-map parameters (the ``planes`` section of map_building)."""
+
+    enabled: bool = True
+    sigma_m: float = 0.05            # measurement noise of the point-to-plane distance
+    z_max_m: float = 100.0           # range of the uniform non-flat class
+    voxel_m: float = 0.25            # downsampling of each update's points
+    em_iterations: int = 2           # E/M iterations per update
+    extent_margin_m: float = 0.3     # in-plane growth allowed per step outside a rectangle
+    freeze_after: int = 2            # consecutive stable E-steps before a point is retired
+    settled_probability: float = 0.9  # below: boundary point (not frozen by the counter)
+    max_point_age: int = 6           # steps an unexplained / boundary point stays active
+    max_active_points: int = 30000   # hard bound of the active set (oldest retired first)
+    seed_min_points: int = 40        # minimal support of a new surface
+    seed_min_width_m: float = 0.5    # smallest in-plane spread (second axis, std) of a seed
+    seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component
+    seed_ransac_iterations: int = 150
+    seed_max_per_step: int = 8
+    min_support_points: int = 40     # surfaces below this support are removed ...
+    remove_after_steps: int = 3      # ... once they are this many steps old
+    merge_angle_deg: float = 6.0
+    merge_offset_m: float = 0.15
+    merge_gap_m: float = 0.8
+    seed: int = 0                    # RNG seed of the RANSAC (deterministic runs)
+
+    def __post_init__(self) -> None:
+        positive = ("sigma_m", "z_max_m", "voxel_m", "seed_cell_m", "merge_offset_m")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"planes.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("em_iterations", "freeze_after", "max_point_age", "seed_min_points",
+                     "seed_ransac_iterations", "max_active_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"planes.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.5 <= self.settled_probability < 1.0:
+            raise ValueError("planes.settled_probability must be in [0.5, 1)")
+        if self.z_max_m ** 2 <= 2 * np.pi * self.sigma_m ** 2:
+            raise ValueError("planes.z_max_m must exceed sqrt(2 pi) sigma_m")
+        for name in ("extent_margin_m", "merge_gap_m", "seed_min_width_m", "merge_angle_deg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"planes.{name} must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class Plane:
+    """A rectangular planar surface in the map frame.
+
+    ``normal . x = offset``; the rectangle is ``center + a axis_u + b axis_v`` with
+    ``|a| <= extent[0] / 2``, ``|b| <= extent[1] / 2``; ``axis_u x axis_v = normal``.
+    """
+
+    id: int
+    normal: np.ndarray
+    offset: float
+    center: np.ndarray
+    axis_u: np.ndarray
+    axis_v: np.ndarray
+    extent: np.ndarray
+    support: int
+    rms_m: float
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(4, 3) rectangle corners (counter-clockwise about the normal)."""
+        hu = 0.5 * self.extent[0] * self.axis_u
+        hv = 0.5 * self.extent[1] * self.axis_v
+        c = self.center
+        return np.array([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv])
+
+    def as_dict(self) -> dict:
+        """The JSON form (see docs/PLANES.md)."""
+        return {
+            "id": int(self.id),
+            "normal": [float(x) for x in self.normal],
+            "offset": float(self.offset),
+            "center": [float(x) for x in self.center],
+            "axis_u": [float(x) for x in self.axis_u],
+            "axis_v": [float(x) for x in self.axis_v],
+            "extent_m": [float(x) for x in self.extent],
+            "corners": [[float(x) for x in c] for c in self.corners],
+            "support": int(self.support),
+            "rms_m": float(self.rms_m),
+        }
+
+
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point (the centroid) per occupied voxel."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None]
+
+
+def _fit_scatter(W, S1, S2):
+    """Batched weighted plane fit: mean, eigenvalues (ascending), eigenvectors (columns)."""
+    mu = S1 / W[:, None]
+    C = S2 / W[:, None, None] - mu[:, :, None] * mu[:, None, :]
+    C = 0.5 * (C + np.transpose(C, (0, 2, 1)))
+    vals, vecs = np.linalg.eigh(C)
+    return mu, np.maximum(vals, 0.0), vecs
+
+
+def _outer_sums(weights: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) sum_i w_ik p_i p_i^T for weights (N, K)."""
+    pp = (P[:, :, None] * P[:, None, :]).reshape(len(P), 9)
+    return (weights.T @ pp).reshape(-1, 3, 3)
+
+
+class OnlinePlanarMap:
+    """Online EM map of rectangular planar surfaces (see the module docstring)."""
+
+    def __init__(self, config: PlanarMapConfig | None = None) -> None:
+        self.config = config or PlanarMapConfig()
+        c = self.config
+        self._rng = np.random.default_rng(c.seed)
+        self._log_star = np.log(np.sqrt(2 * np.pi) * c.sigma_m / c.z_max_m)
+        self._origin: np.ndarray | None = None
+        self._step = 0
+        self._next_id = 0
+        self._seen = 0
+        self._retired_nonflat = 0
+        # surfaces (index-aligned arrays)
+        self._ids = np.zeros(0, np.int64)
+        self._n = np.zeros((0, 3))
+        self._u = np.zeros((0, 3))
+        self._v = np.zeros((0, 3))
+        self._mu = np.zeros((0, 3))       # weighted centroid (on the plane)
+        self._center = np.zeros((0, 3))   # rectangle centre
+        self._half = np.zeros((0, 2))     # half extents along u, v
+        self._rms = np.zeros(0)
+        self._fW = np.zeros(0)            # frozen statistics
+        self._fS1 = np.zeros((0, 3))
+        self._fS2 = np.zeros((0, 3, 3))
+        self._tW = np.zeros(0)            # totals of the last M-step
+        self._tS1 = np.zeros((0, 3))
+        self._tS2 = np.zeros((0, 3, 3))
+        self._hull = np.zeros((0, 8, 3))   # extreme support points
+        self._fcount = np.zeros(0, np.int64)
+        self._born = np.zeros(0, np.int64)
+        # active points
+        self._P = np.zeros((0, 3))
+        self._ml_id = np.zeros(0, np.int64)   # most likely surface id, -1 non-flat
+        self._count = np.zeros(0, np.int64)
+        self._age = np.zeros(0, np.int64)
+        self.last_timing: dict = {}
+        self.merged_into: dict[int, int] = {}   # id of a merged surface -> id it joined
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def planes(self) -> list[Plane]:
+        """The current surfaces (map frame), ordered by id."""
+        if self._origin is None:
+            return []
+        support = self._support()
+        out = []
+        for k in np.argsort(self._ids):
+            center = self._center[k] + self._origin
+            n = self._n[k]
+            out.append(Plane(
+                id=int(self._ids[k]), normal=n.copy(), offset=float(n @ center),
+                center=center, axis_u=self._u[k].copy(), axis_v=self._v[k].copy(),
+                extent=2.0 * self._half[k], support=int(support[k]), rms_m=float(self._rms[k]),
+            ))
+        return out
+
+    def resolve_id(self, plane_id: int) -> int:
+        """The current id of a surface (follows merges); the id itself if never merged."""
+        while plane_id in self.merged_into:
+            plane_id = self.merged_into[plane_id]
+        return plane_id
+
+    @property
+    def explained_fraction(self) -> float:
+        """Fraction of the (downsampled) points seen whose most likely class is a surface."""
+        if self._seen == 0:
+            return 0.0
+        return float(self._support().sum()) / self._seen
+
+    @property
+    def points_seen(self) -> int:
+        """Downsampled points fed so far."""
+        return self._seen
+
+    @property
+    def active_points(self) -> int:
+        """Size of the active set (the per-step work)."""
+        return len(self._P)
+
+    def to_json(self) -> dict:
+        """The planar map as a JSON-ready dict (schema in docs/PLANES.md)."""
+        c = self.config
+        return {
+            "schema": SCHEMA,
+            "convention": "normal . x = offset (map frame); rectangle = center + a u + b v",
+            "sigma_m": c.sigma_m,
+            "voxel_m": c.voxel_m,
+            "steps": self._step,
+            "points_seen": self._seen,
+            "explained_fraction": self.explained_fraction,
+            "count": len(self._ids),
+            "planes": [p.as_dict() for p in self.planes],
+        }
+
+    def update(self, points_map: np.ndarray, origin_map: np.ndarray) -> None:
+        """One online EM step with new points (N, 3) seen from the sensor at ``origin_map``."""
+        t0 = time.perf_counter()
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        origin = np.asarray(origin_map, dtype=np.float64).reshape(3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not np.all(np.isfinite(origin)):
+            LOG.warning("planar map: non-finite sensor origin, update skipped")
+            return
+        if self._origin is None:
+            self._origin = origin.copy()
+        viewpoint = origin - self._origin
+        new = voxel_downsample(pts - self._origin, self.config.voxel_m)
+        self._seen += len(new)
+        self._P = np.vstack([self._P, new])
+        self._ml_id = np.concatenate([self._ml_id, np.full(len(new), -2, np.int64)])
+        self._count = np.concatenate([self._count, np.zeros(len(new), np.int64)])
+        self._age = np.concatenate([self._age, np.zeros(len(new), np.int64)])
+        t1 = time.perf_counter()
+        prev_ml = self._ml_id.copy()
+        refit = np.zeros(len(self._ids), bool)
+        for _ in range(self.config.em_iterations):
+            cand, R, ml_idx = self._e_step()
+            changed = self._changed_planes(ml_idx, prev_ml, cand)
+            refit |= changed
+            self._m_step(cand, R, ml_idx, changed)
+            prev_ml = self._ids_of(ml_idx)
+        t2 = time.perf_counter()
+        if self._seed(viewpoint, ml_idx):
+            cand, R, ml_idx = self._e_step()
+            self._m_step(cand, R, ml_idx, np.ones(len(self._ids), bool))
+        self._merge()
+        self._remove_unsupported()
+        t3 = time.perf_counter()
+        cand, R, ml_idx = self._e_step()
+        self._retire(cand, R, ml_idx)
+        self._step += 1
+        t4 = time.perf_counter()
+        self.last_timing = {
+            "downsample_s": t1 - t0, "em_s": t2 - t1, "model_selection_s": t3 - t2,
+            "retire_s": t4 - t3, "total_s": t4 - t0, "active": len(self._P),
+            "planes": len(self._ids),
+        }
+
+    # ------------------------------------------------------------------ internals
+    def _support(self) -> np.ndarray:
+        idx = self._index_of(self._ml_id)
+        active = np.bincount(idx[idx >= 0], minlength=len(self._ids))
+        return self._fcount + active
+
+    def _index_of(self, ids: np.ndarray) -> np.ndarray:
+        """Plane indices of ids (-1 for non-flat / unknown)."""
+        out = np.full(len(ids), -1, np.int64)
+        if len(self._ids) == 0 or len(ids) == 0:
+            return out
+        order = np.argsort(self._ids)
+        sorted_ids = self._ids[order]
+        pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(sorted_ids) - 1)
+        hit = sorted_ids[pos] == ids
+        out[hit] = order[pos[hit]]
+        return out
+
+    def _ids_of(self, idx: np.ndarray) -> np.ndarray:
+        return np.where(idx >= 0, self._ids[np.maximum(idx, 0)] if len(self._ids) else -1, -1)
+
+    def _candidates(self) -> np.ndarray:
+        """Surfaces whose rectangle (bounding sphere) can reach the active points."""
+        J = len(self._ids)
+        if J == 0 or len(self._P) == 0:
+            return np.zeros(0, np.int64)
+        lo, hi = self._P.min(axis=0), self._P.max(axis=0)
+        reach = np.linalg.norm(self._half, axis=1) + self.config.extent_margin_m
+        reach += 6 * self.config.sigma_m
+        gap = np.maximum(lo - self._center, 0) + np.maximum(self._center - hi, 0)
+        return np.flatnonzero(np.linalg.norm(gap, axis=1) <= reach)
+
+    def _sq_dist(self, P: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """(N, K) squared distance of points to the (margin-grown) rectangles idx."""
+        c = self._center[idx]
+        n, u, v = self._n[idx], self._u[idx], self._v[idx]
+        h = P @ n.T - np.einsum("kc,kc->k", n, c)
+        a = np.abs(P @ u.T - np.einsum("kc,kc->k", u, c))
+        b = np.abs(P @ v.T - np.einsum("kc,kc->k", v, c))
+        m = self.config.extent_margin_m
+        du = np.maximum(a - self._half[idx, 0] - m, 0.0)
+        dv = np.maximum(b - self._half[idx, 1] - m, 0.0)
+        return h * h + du * du + dv * dv
+
+    def _e_step(self):
+        """Soft correspondences of the active points: (candidates, R (N, K), ML index)."""
+        cand = self._candidates()
+        N = len(self._P)
+        if len(cand) == 0:
+            return cand, np.zeros((N, 0)), np.full(N, -1, np.int64)
+        logl = -0.5 * self._sq_dist(self._P, cand) / self.config.sigma_m ** 2
+        top = np.maximum(logl.max(axis=1), self._log_star)
+        L = np.exp(logl - top[:, None])
+        L_star = np.exp(self._log_star - top)
+        denom = L.sum(axis=1) + L_star
+        R = L / denom[:, None]
+        best = np.argmax(R, axis=1)
+        pbest = R[np.arange(N), best]
+        ml = np.where(pbest > L_star / denom, cand[best], -1)
+        self._pbest = np.where(ml >= 0, pbest, L_star / denom)
+        return cand, R, ml
+
+    def _changed_planes(self, ml_idx, prev_ml_id, cand) -> np.ndarray:
+        """Surfaces whose most-likely correspondences changed (the 'active' surfaces)."""
+        changed = np.zeros(len(self._ids), bool)
+        new_ids = self._ids_of(ml_idx)
+        diff = new_ids != prev_ml_id
+        changed[ml_idx[diff & (ml_idx >= 0)]] = True
+        old = self._index_of(prev_ml_id[diff])
+        changed[old[old >= 0]] = True
+        return changed
+
+    def _m_step(self, cand, R, ml_idx, refit) -> None:
+        """Weighted plane fits (frozen + active statistics) of the surfaces to re-estimate."""
+        if len(cand) == 0:
+            return
+        sel = refit[cand]
+        if not np.any(sel):
+            return
+        k = cand[sel]
+        Rk = R[:, sel]
+        W = self._fW[k] + Rk.sum(axis=0)
+        S1 = self._fS1[k] + Rk.T @ self._P
+        S2 = self._fS2[k] + _outer_sums(Rk, self._P)
+        ok = W > 3.0
+        k, W, S1, S2 = k[ok], W[ok], S1[ok], S2[ok]
+        if len(k) == 0:
+            return
+        self._tW[k], self._tS1[k], self._tS2[k] = W, S1, S2
+        mu, vals, vecs = _fit_scatter(W, S1, S2)
+        self._set_geometry(k, mu, vals, vecs, ml_idx)
+
+    def _set_geometry(self, k, mu, vals, vecs, ml_idx, extra_points=None) -> None:
+        """New normal/axes/extent of surfaces k from their fit and their support.
+
+        The extent is the bounding rectangle (in the new axes) of the surface's hull points
+        (its 8 extreme support points in the directions +-u, +-v, +-u+-v, kept from earlier
+        steps: constant memory) and of the active points whose most likely surface it is.
+        """
+        n = vecs[:, :, 0]
+        u = vecs[:, :, 2]
+        n *= np.where(np.einsum("kc,kc->k", n, self._n[k]) < 0, -1.0, 1.0)[:, None]
+        u *= np.where(np.einsum("kc,kc->k", u, self._u[k]) < 0, -1.0, 1.0)[:, None]
+        v = np.cross(n, u)
+        K = len(k)
+        hull = self._hull[k]
+        if extra_points is not None:
+            hull = np.concatenate([hull, extra_points], axis=1)
+        pts = hull.reshape(-1, 3)
+        grp = np.repeat(np.arange(K), hull.shape[1])
+        pos = np.full(len(self._ids), -1, np.int64)
+        pos[k] = np.arange(K)
+        if len(ml_idx):
+            sup = np.flatnonzero((ml_idx >= 0) & (pos[np.maximum(ml_idx, 0)] >= 0))
+            pts = np.vstack([pts, self._P[sup]])
+            grp = np.concatenate([grp, pos[ml_idx[sup]]])
+        rel = pts - mu[grp]
+        a = np.einsum("nc,nc->n", rel, u[grp])
+        b = np.einsum("nc,nc->n", rel, v[grp])
+        amin, amax = np.full(K, np.inf), np.full(K, -np.inf)
+        bmin, bmax = np.full(K, np.inf), np.full(K, -np.inf)
+        np.minimum.at(amin, grp, a)
+        np.maximum.at(amax, grp, a)
+        np.minimum.at(bmin, grp, b)
+        np.maximum.at(bmax, grp, b)
+        score = a[:, None] * _HULL_DIRS[:, 0] + b[:, None] * _HULL_DIRS[:, 1]   # (n, 8)
+        slot = (grp[:, None] * len(_HULL_DIRS) + np.arange(len(_HULL_DIRS))).ravel()
+        best = np.full(K * len(_HULL_DIRS), -np.inf)
+        np.maximum.at(best, slot, score.ravel())
+        hit = score.ravel() == best[slot]
+        new_hull = np.zeros((K * len(_HULL_DIRS), 3))
+        new_hull[slot[hit]] = np.repeat(pts, len(_HULL_DIRS), axis=0)[hit]
+        self._hull[k] = new_hull.reshape(K, len(_HULL_DIRS), 3)
+        self._n[k], self._u[k], self._v[k], self._mu[k] = n, u, v, mu
+        self._center[k] = mu + 0.5 * (amin + amax)[:, None] * u + 0.5 * (bmin + bmax)[:, None] * v
+        self._half[k] = np.c_[0.5 * (amax - amin), 0.5 * (bmax - bmin)]
+        self._rms[k] = np.sqrt(vals[:, 0])
+
+    def _corners(self, k) -> np.ndarray:
+        hu = self._half[k, 0:1] * self._u[k]
+        hv = self._half[k, 1:2] * self._v[k]
+        c = self._center[k]
+        return np.stack([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv], axis=1)
+
+    # ------------------------------------------------------------- model selection
+    def _append_planes(self, count: int) -> np.ndarray:
+        J = len(self._ids)
+        self._ids = np.concatenate([self._ids, self._next_id + np.arange(count)])
+        self._next_id += count
+        for name, shape in (("_n", (3,)), ("_u", (3,)), ("_v", (3,)), ("_mu", (3,)),
+                            ("_center", (3,)), ("_half", (2,)), ("_rms", ()), ("_fW", ()),
+                            ("_fS1", (3,)), ("_fS2", (3, 3)), ("_tW", ()), ("_tS1", (3,)),
+                            ("_tS2", (3, 3)), ("_hull", (8, 3))):
+            arr = getattr(self, name)
+            setattr(self, name, np.concatenate([arr, np.zeros((count, *shape))]))
+        self._fcount = np.concatenate([self._fcount, np.zeros(count, np.int64)])
+        self._born = np.concatenate([self._born, np.full(count, self._step, np.int64)])
+        return np.arange(J, J + count)
+
+    def _keep_planes(self, keep: np.ndarray, remap_to: np.ndarray | None = None) -> None:
+        """Keep surfaces by mask; points of dropped ones go to ``remap_to`` ids or non-flat."""
+        for name in ("_ids", "_n", "_u", "_v", "_mu", "_center", "_half", "_rms", "_fW",
+                     "_fS1", "_fS2", "_tW", "_tS1", "_tS2", "_fcount", "_born", "_hull"):
+            setattr(self, name, getattr(self, name)[keep])
+        if remap_to is None:
+            lost = self._index_of(self._ml_id) < 0
+            self._ml_id[lost & (self._ml_id >= 0)] = -1
+
+    def _ransac(self, P: np.ndarray, thresh: float):
+        """Best plane (n, d) of P by vectorised RANSAC, refined on its inliers."""
+        c = self.config
+        if len(P) < 3:
+            return None
+        hyp = P if len(P) <= 4000 else P[self._rng.choice(len(P), 4000, replace=False)]
+        idx = self._rng.integers(0, len(P), (c.seed_ransac_iterations, 3))
+        a, b, cc = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
+        nrm = np.cross(b - a, cc - a)
+        norm = np.linalg.norm(nrm, axis=1)
+        good = norm > 1e-6
+        if not np.any(good):
+            return None
+        nrm = nrm[good] / norm[good, None]
+        d = np.einsum("kc,kc->k", nrm, a[good])
+        counts = (np.abs(hyp @ nrm.T - d) < thresh).sum(axis=0)
+        best = int(np.argmax(counts))
+        n, d = nrm[best], d[best]
+        for _ in range(2):
+            inl = np.abs(P @ n - d) < thresh
+            if inl.sum() < 3:
+                return None
+            q = P[inl]
+            mu = q.mean(axis=0)
+            _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
+            n = vt[2]
+            d = n @ mu
+        return n, d, np.abs(P @ n - d) < thresh
+
+    def _component(self, Q: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Mask of the largest 2-D connected component of in-plane points Q."""
+        cell = self.config.seed_cell_m
+        ref = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+        e1 = np.cross(n, ref)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        uv = np.c_[Q @ e1, Q @ e2]
+        ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)
+        shape = ij.max(axis=0) + 1
+        if shape[0] * shape[1] > 4_000_000:
+            return np.ones(len(Q), bool)
+        grid = np.zeros(shape, bool)
+        grid[ij[:, 0], ij[:, 1]] = True
+        labels, nlab = ndimage.label(grid, structure=np.ones((3, 3)))
+        lab = labels[ij[:, 0], ij[:, 1]]
+        best = np.argmax(np.bincount(lab, minlength=nlab + 1)[1:]) + 1
+        return lab == best
+
+    def _seed(self, viewpoint: np.ndarray, ml_idx: np.ndarray) -> bool:
+        """Seed new surfaces from the unexplained active points. True if any was added."""
+        c = self.config
+        pool = np.flatnonzero(ml_idx < 0)
+        added = False
+        thresh = 2.5 * c.sigma_m
+        for _ in range(c.seed_max_per_step):
+            if len(pool) < c.seed_min_points:
+                break
+            found = self._ransac(self._P[pool], thresh)
+            if found is None:
+                break
+            n, d, inl = found
+            members = pool[inl]
+            comp = self._component(self._P[members], n)
+            members = members[comp]
+            if len(members) < c.seed_min_points:
+                # not enough connected support: drop these hypothesis inliers from the pool
+                pool = pool[~inl]
+                continue
+            Q = self._P[members]
+            W = np.full(1, float(len(Q)))
+            mu, vals, vecs = _fit_scatter(W, Q.sum(axis=0)[None], (Q.T @ Q)[None])
+            pool = np.setdiff1d(pool, members, assume_unique=True)
+            if np.sqrt(vals[0, 1]) < c.seed_min_width_m:
+                continue  # a line-like group (pole, edge): not a surface
+            k = self._append_planes(1)
+            nrm = vecs[0, :, 0]
+            if nrm @ (viewpoint - mu[0]) < 0:
+                vecs[0, :, 0] *= -1
+            self._n[k] = vecs[0, :, 0]
+            self._u[k] = vecs[0, :, 2]
+            self._hull[k] = mu[0]
+            self._set_geometry(k, mu, vals, vecs, np.zeros(0, np.int64), Q[None])
+            self._tW[k], self._tS1[k], self._tS2[k] = W, Q.sum(axis=0), Q.T @ Q
+            added = True
+        return added
+
+    def _merge(self) -> None:
+        """Merge near-coplanar neighbouring surfaces (union of their statistics)."""
+        c = self.config
+        cand = self._candidates()
+        if len(cand) < 2:
+            return
+        n, mu, ctr = self._n[cand], self._mu[cand], self._center[cand]
+        hull = self._hull[cand]                                  # (K, 8, 3)
+        beta = np.einsum("kc,kc->k", n, mu)
+        # largest distance of the hull points of i to the plane of j
+        off = np.abs(np.einsum("imc,jc->ijm", hull, n) - beta[None, :, None]).max(axis=2)
+        close = (np.abs(n @ n.T) >= np.cos(np.deg2rad(c.merge_angle_deg))) \
+            & ((off < c.merge_offset_m) | (off.T < c.merge_offset_m))
+        np.fill_diagonal(close, False)
+        if not np.any(close):
+            return
+        # rectangle overlap (grown by the gap): hull points of i against the rectangle of j
+        half = self._half[cand]
+        rel = hull[:, None, :, :] - ctr[None, :, None, :]      # (i, j, 8, 3)
+        a = np.einsum("ijmc,jc->ijm", rel, self._u[cand])
+        b = np.einsum("ijmc,jc->ijm", rel, self._v[cand])
+        g = c.merge_gap_m
+        overlap = (a.min(axis=2) <= half[None, :, 0] + g) \
+            & (a.max(axis=2) >= -half[None, :, 0] - g) \
+            & (b.min(axis=2) <= half[None, :, 1] + g) & (b.max(axis=2) >= -half[None, :, 1] - g)
+        close &= overlap | overlap.T
+        if not np.any(close):
+            return
+        ii, jj = np.nonzero(close)
+        ncomp, lab = connected_components(
+            coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(len(cand), len(cand))),
+            directed=False)
+        sizes = np.bincount(lab)
+        groups = np.flatnonzero(sizes > 1)
+        keep = np.ones(len(self._ids), bool)
+        for g_lab in groups:
+            members = cand[lab == g_lab]
+            head = members[np.argmin(self._ids[members])]
+            others = members[members != head]
+            W = self._tW[members].sum()
+            S1 = self._tS1[members].sum(axis=0)
+            S2 = self._tS2[members].sum(axis=0)
+            hull_all = self._hull[members].reshape(1, -1, 3)
+            self._fW[head] = self._fW[members].sum()
+            self._fS1[head] = self._fS1[members].sum(axis=0)
+            self._fS2[head] = self._fS2[members].sum(axis=0)
+            self._fcount[head] = self._fcount[members].sum()
+            self._born[head] = self._born[members].min()
+            self._tW[head], self._tS1[head], self._tS2[head] = W, S1, S2
+            mu_h, vals, vecs = _fit_scatter(np.array([W]), S1[None], S2[None])
+            hk = np.array([head])
+            self._set_geometry(hk, mu_h, vals, vecs, np.zeros(0, np.int64), hull_all)
+            head_id = self._ids[head]
+            for o in others:
+                self._ml_id[self._ml_id == self._ids[o]] = head_id
+                self.merged_into[int(self._ids[o])] = int(head_id)
+            keep[others] = False
+        self._keep_planes(keep, remap_to=np.zeros(0))
+
+    def _remove_unsupported(self) -> None:
+        c = self.config
+        if len(self._ids) == 0:
+            return
+        old = (self._step - self._born) >= c.remove_after_steps
+        weak = self._support() < c.min_support_points
+        drop = old & weak
+        if np.any(drop):
+            self._keep_planes(~drop)
+
+    def _retire(self, cand, R, ml_idx) -> None:
+        """Per-point counters; fold settled / expired points into the frozen statistics."""
+        c = self.config
+        ml_id = self._ids_of(ml_idx)
+        same = (ml_id == self._ml_id) & (ml_id >= 0)
+        settled = self._pbest >= c.settled_probability
+        self._count = np.where(same & settled, self._count + 1, 0)
+        self._ml_id = ml_id
+        self._age += 1
+        retire = (self._count >= c.freeze_after) | (self._age >= c.max_point_age)
+        n_keep = int(np.count_nonzero(~retire))
+        if n_keep > c.max_active_points:
+            keep_idx = np.flatnonzero(~retire)
+            oldest = keep_idx[np.argsort(-self._age[keep_idx], kind="stable")]
+            retire[oldest[: n_keep - c.max_active_points]] = True
+        if np.any(retire) and len(cand):
+            Rr = R[retire]
+            Pr = self._P[retire]
+            self._fW[cand] += Rr.sum(axis=0)
+            self._fS1[cand] += Rr.T @ Pr
+            self._fS2[cand] += _outer_sums(Rr, Pr)
+            m = ml_idx[retire]
+            self._fcount += np.bincount(m[m >= 0], minlength=len(self._ids))
+        self._retired_nonflat += int(np.count_nonzero(retire & (ml_idx < 0)))
+        keep = ~retire
+        self._P, self._ml_id = self._P[keep], self._ml_id[keep]
+        self._count, self._age = self._count[keep], self._age[keep]
+
+
+def planes_to_markers(planes: list[Plane], frame_id: str, stamp_ns: int):
+    """visualization_msgs/MarkerArray: a DELETEALL, then one thin CUBE per surface (id = id)."""
+    from scipy.spatial.transform import Rotation
+
+    from lidar_registration import msgs
+
+    Marker = msgs.get_type("visualization_msgs/msg/Marker")
+    MarkerArray = msgs.get_type("visualization_msgs/msg/MarkerArray")
+    header = msgs.make_header(stamp_ns, frame_id)
+    Pose = msgs.get_type("geometry_msgs/msg/Pose")
+    Point = msgs.get_type("geometry_msgs/msg/Point")
+    Quaternion = msgs.get_type("geometry_msgs/msg/Quaternion")
+    Vector3 = msgs.get_type("geometry_msgs/msg/Vector3")
+    ColorRGBA = msgs.get_type("std_msgs/msg/ColorRGBA")
+    Duration = msgs.get_type("builtin_interfaces/msg/Duration")
+
+    def marker(mid, action, pose, scale, color, mtype=Marker.CUBE):
+        return Marker(
+            header=header, ns="planes", id=int(mid), type=mtype, action=action, pose=pose,
+            scale=scale, color=color, lifetime=Duration(sec=0, nanosec=0),
+            frame_locked=False, points=[], colors=[], texture_resource="",
+            texture=msgs.get_type("sensor_msgs/msg/CompressedImage")(
+                header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8)),
+            uv_coordinates=[], text="", mesh_resource="",
+            mesh_file=msgs.get_type("visualization_msgs/msg/MeshFile")(
+                filename="", data=np.zeros(0, np.uint8)),
+            mesh_use_embedded_materials=False,
+        )
+
+    identity = Pose(position=Point(x=0.0, y=0.0, z=0.0),
+                    orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+    out = [marker(0, Marker.DELETEALL, identity, Vector3(x=1.0, y=1.0, z=1.0),
+                  ColorRGBA(r=0.0, g=0.0, b=0.0, a=0.0))]
+    for p in planes:
+        q = Rotation.from_matrix(np.c_[p.axis_u, p.axis_v, p.normal]).as_quat()
+        hue = (p.id * 0.618034) % 1.0
+        r, g, b = (0.5 + 0.5 * np.cos(2 * np.pi * (hue + np.array([0, 1 / 3, 2 / 3]))))
+        pose = Pose(position=Point(x=float(p.center[0]), y=float(p.center[1]),
+                                   z=float(p.center[2])),
+                    orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                           w=float(q[3])))
+        out.append(marker(p.id, Marker.ADD, pose,
+                          Vector3(x=max(float(p.extent[0]), 1e-3),
+                                  y=max(float(p.extent[1]), 1e-3), z=0.02),
+                          ColorRGBA(r=float(r), g=float(g), b=float(b), a=0.6)))
+    return MarkerArray(markers=out)

@@ -1,0 +1,321 @@
+"""The processing report: ``report.html`` (self-contained) plus its PNG pictures.
+
+Built only from a run's outputs (``output.mcap``, ``summary.json``, the product
+files), so it can be regenerated for any run directory:
+``python -m lidar_registration.report RUN_DIR``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["write_report", "load_run_series"]
+
+log = logging.getLogger(__name__)
+
+_ODOM_TOPICS = ("/odometry/georeferenced", "/odometry/mapped", "/odom")
+
+
+def load_run_series(run_dir: Path) -> dict[str, Any]:
+    """Time series from a run's ``output.mcap``: trajectories, fixes, diagnostics values."""
+    from lidar_registration import msgs
+    from lidar_registration.io.bags import BagReader
+
+    series: dict[str, Any] = {t: [] for t in _ODOM_TOPICS}
+    series["fix"] = []
+    series["diag"] = {}
+    path = run_dir / "output.mcap"
+    if not path.exists():
+        return series
+    wanted = set(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
+    for bm in BagReader(path).messages(topics=wanted):
+        msg = bm.message()
+        if bm.topic in _ODOM_TOPICS:
+            p = msg.pose.pose.position
+            cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
+            series[bm.topic].append((msgs.stamp_to_ns(msg.header.stamp), p.x, p.y, p.z,
+                                     float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))))
+        elif bm.topic == "/gnss/fix":
+            cov = np.asarray(msg.position_covariance, float)
+            sigma = float(np.sqrt(max(cov[0] + cov[4], 0.0))) if msg.position_covariance_type \
+                else float("nan")
+            series["fix"].append((msgs.stamp_to_ns(msg.header.stamp), int(msg.status.status),
+                                  msg.latitude, msg.longitude, sigma))
+        elif bm.topic == "/diagnostics":
+            for st in msg.status:
+                d = series["diag"].setdefault(st.name, [])
+                vals = {}
+                for kv in st.values:
+                    try:
+                        vals[kv.key] = float(kv.value)
+                    except ValueError:
+                        continue
+                d.append((bm.log_time_ns, int(st.level), vals))
+    for t in _ODOM_TOPICS:
+        series[t] = np.asarray(series[t], float).reshape(-1, 5)
+    series["fix"] = np.asarray(series["fix"], float).reshape(-1, 5)
+    return series
+
+
+def _fig_to_png(fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+def _map_points(run_dir: Path, max_points: int = 400_000) -> np.ndarray | None:
+    ply = run_dir / "map.ply"
+    if not ply.exists():
+        return None
+    import open3d as o3d
+
+    pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+    if len(pts) > max_points:
+        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+    return pts
+
+
+def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    pts = _map_points(run_dir)
+    fig, ax = plt.subplots(figsize=(8, 7))
+    drew = False
+    if pts is not None and len(pts):
+        lo, hi = np.percentile(pts[:, 2], [2, 98])
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=0.3, cmap="viridis", vmin=lo,
+                        vmax=hi, linewidths=0, rasterized=True)
+        fig.colorbar(sc, ax=ax, label="height (m)", shrink=0.8)
+        drew = True
+    for topic, style in (("/odometry/georeferenced", "r-"), ("/odometry/mapped", "k--")):
+        tr = series.get(topic)
+        if tr is not None and len(tr):
+            ax.plot(tr[:, 1], tr[:, 2], style, lw=1.2, label=topic)
+            drew = True
+    if not drew:
+        plt.close(fig)
+        return None
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title("Map (top-down, coloured by height) and trajectory")
+    ax.legend(loc="best", fontsize=8)
+    return _fig_to_png(fig, out)
+
+
+def _plot_gnss(series: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    fix = series["fix"]
+    odo = series["/odometry/georeferenced"]
+    if not len(fix) and not len(odo):
+        return None
+    t0 = min([a[0, 0] for a in (fix, odo) if len(a)])
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    if len(fix):
+        t = (fix[:, 0] - t0) * 1e-9
+        good = fix[:, 1] >= 0
+        axes[0].plot(t[good], fix[good, 4], "b.", ms=3, label="fix σ (horizontal)")
+        axes[0].plot(t[~good], np.zeros((~good).sum()), "rx", ms=4, label="NO_FIX")
+        axes[0].set_ylabel("GNSS σ (m)")
+        # outages: gaps between good fixes longer than 3 periods
+        tg = t[good]
+        if len(tg) > 2:
+            period = np.median(np.diff(tg))
+            for a, b in zip(tg[:-1], tg[1:]):
+                if b - a > 3 * period:
+                    for ax in axes:
+                        ax.axvspan(a, b, color="orange", alpha=0.3)
+    if len(odo):
+        axes[1].plot((odo[:, 0] - t0) * 1e-9, odo[:, 4], "g-", label="fused σ (horizontal)")
+    axes[1].set_ylabel("trajectory σ (m)")
+    axes[1].set_xlabel("time (s); orange: GNSS outages")
+    for ax in axes:
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("GNSS quality and outages along the track")
+    return _fig_to_png(fig, out)
+
+
+def _per_scan_quality(summary: dict[str, Any]) -> dict[str, np.ndarray]:
+    node = summary.get("nodes", {}).get("map_building", {}).get("summary", {}) or {}
+    rows = node.get("per_scan") or []
+    out: dict[str, list] = {}
+    for row in rows:
+        for k, v in row.items():
+            if isinstance(v, (int, float)) and v is not None:
+                out.setdefault(k, []).append(v)
+            elif v is None:
+                out.setdefault(k, []).append(np.nan)
+    return {k: np.asarray(v, float) for k, v in out.items()}
+
+
+def _plot_quality(summary: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    q = _per_scan_quality(summary)
+    keys = [k for k in ("fitness", "inlier_rmse_m", "q_a_m", "q_r_rad", "correction_m")
+            if k in q and np.isfinite(q[k]).any()]
+    if not keys:
+        return None
+    fig, axes = plt.subplots(len(keys), 1, figsize=(9, 1.8 * len(keys) + 0.6), sharex=True)
+    axes = np.atleast_1d(axes)
+    x = np.arange(len(q[keys[0]]))
+    for ax, k in zip(axes, keys):
+        ax.plot(x, q[k], ".-", ms=2, lw=0.8)
+        ax.set_ylabel(k)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("scan")
+    axes[0].set_title("Per-scan registration quality (ICP fitness, RMSE, q_a, q_r)")
+    return _fig_to_png(fig, out)
+
+
+def _plot_tracks(run_dir: Path, out: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    path = run_dir / "obstacles.json"
+    if not path.exists():
+        return None
+    data = json.loads(path.read_text())
+    tracks = data.get("tracks") or {}
+    if isinstance(tracks, list):
+        tracks = {str(t.get("id", i)): t for i, t in enumerate(tracks)}
+    fig, ax = plt.subplots(figsize=(8, 6))
+    n = 0
+    for tid, tr in tracks.items():
+        pos = np.asarray(tr.get("positions") or tr.get("xy") or [], float)
+        if pos.ndim == 2 and len(pos) > 1:
+            ax.plot(pos[:, 0], pos[:, 1], "-", lw=1)
+            ax.text(pos[-1, 0], pos[-1, 1], str(tid), fontsize=6)
+            n += 1
+    if n == 0:
+        plt.close(fig)
+        return None
+    ax.set_aspect("equal")
+    ax.set_title(f"Obstacle tracks ({n} tracks, frame {data.get('frame', '?')})")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return _fig_to_png(fig, out)
+
+
+def _plot_timing(summary: dict[str, Any], out: Path) -> Path | None:
+    import matplotlib.pyplot as plt
+
+    labels, means, p95s = [], [], []
+    for name, node in summary.get("nodes", {}).items():
+        for topic, t in (node.get("timing") or {}).items():
+            labels.append(f"{name}\n{topic}")
+            means.append(t["mean_ms"])
+            p95s.append(t["p95_ms"])
+    if not labels:
+        return None
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(labels) + 1.2))
+    y = np.arange(len(labels))
+    ax.barh(y - 0.2, means, 0.4, label="mean")
+    ax.barh(y + 0.2, p95s, 0.4, label="p95")
+    ax.set_yticks(y, labels, fontsize=7)
+    ax.set_xlabel("callback time (ms)")
+    ax.set_title("Per-stage timing")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="x")
+    return _fig_to_png(fig, out)
+
+
+def _img(path: Path | None, alt: str) -> str:
+    if path is None:
+        return f'<p class="missing">No data for: {html.escape(alt)}.</p>'
+    b64 = base64.b64encode(path.read_bytes()).decode()
+    return f'<figure><img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">' \
+           f'<figcaption>{html.escape(alt)} ({path.name})</figcaption></figure>'
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    body = "".join(f"<tr><th>{html.escape(a)}</th><td>{html.escape(b)}</td></tr>"
+                   for a, b in rows)
+    return f"<table>{body}</table>"
+
+
+def write_report(run_dir: str | Path) -> Path:
+    """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    run_dir = Path(run_dir)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    series = load_run_series(run_dir)
+    pics = [
+        ("Map coloured by height, with trajectory", _plot_map(run_dir, series,
+                                                              run_dir / "report_map.png")),
+        ("GNSS quality and outages", _plot_gnss(series, run_dir / "report_gnss.png")),
+        ("Registration quality per scan", _plot_quality(summary,
+                                                        run_dir / "report_quality.png")),
+        ("Obstacle tracks", _plot_tracks(run_dir, run_dir / "report_tracks.png")),
+        ("Per-stage timing", _plot_timing(summary, run_dir / "report_timing.png")),
+    ]
+    rep = summary.get("replay", {})
+    overview = [
+        ("bag", summary.get("bag", "")),
+        ("software", f"{summary['software']['name']} {summary['software']['version']}"),
+        ("bag duration", f"{rep.get('bag_duration_s', 0):.1f} s"),
+        ("processing", f"{rep.get('total_wall_s', 0):.1f} s wall, "
+                       f"{rep.get('speed_x_realtime') or 0:.1f}x real time (replay)"),
+        ("inputs", ", ".join(f"{g} <- {b}" for g, b in summary["topics"]["inputs"].items())),
+        ("missing inputs", ", ".join(summary["skipped"]["missing_inputs"]) or "none"),
+    ]
+    acct = []
+    for name, node in summary.get("nodes", {}).items():
+        for topic, c in node.get("inputs", {}).items():
+            reasons = ", ".join(f"{r}: {n}" for r, n in c["rejected_by_reason"].items())
+            acct.append((f"{name} {topic}", f"received {c['received']}, used {c['used']}, "
+                         f"rejected {c['rejected']}" + (f" ({reasons})" if reasons else "")
+                         + (f", pending {c['pending']}" if c["pending"] else "")))
+    metrics_html = ""
+    mpath = run_dir / "metrics.json"
+    if mpath.exists():
+        m = json.loads(mpath.read_text()).get("metrics", {})
+        metrics_html = "<h2>Metrics against truth</h2>" + _table(
+            [(k, f"{v:.4g}" if isinstance(v, float) else str(v)) for k, v in sorted(m.items())])
+    products = []
+    for name, files in summary.get("products", {}).items():
+        for k, v in (files or {}).items():
+            products.append((f"{name}: {k}", str(v)))
+    doc = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<title>lidar_registration report: {html.escape(Path(summary.get('bag', '')).name)}</title>
+<style>
+body {{ font-family: sans-serif; max-width: 1000px; margin: 2em auto; color: #222; }}
+table {{ border-collapse: collapse; margin: 1em 0; }}
+th, td {{ border: 1px solid #ccc; padding: 3px 8px; text-align: left; font-size: 13px; }}
+th {{ background: #f3f3f3; }}
+figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
+.missing {{ color: #a00; }}
+</style></head><body>
+<h1>Processing report</h1>
+{_table(overview)}
+{metrics_html}
+<h2>Pictures</h2>
+{''.join(_img(p, alt) for alt, p in pics)}
+<h2>Input accounting</h2>
+{_table(acct)}
+<h2>Products</h2>
+{_table(products)}
+</body></html>
+"""
+    out = run_dir / "report.html"
+    out.write_text(doc)
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - convenience
+    import sys
+
+    print(write_report(sys.argv[1]))

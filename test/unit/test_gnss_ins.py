@@ -1,0 +1,246 @@
+"""GNSS/INS filter against independent synthetic kinematics (test/unit/gnss_synth.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import gnss_synth as gs
+from lidar_registration.gnss_ins import FusionConfig, GnssInsFusion
+
+LEVER = (-0.3, 0.1, 1.2)
+NOISY = dict(accel_noise=0.002, gyro_noise=5e-5, accel_bias=(0.01, -0.01, 0.02),
+             gyro_bias=(1e-4, -1e-4, 2e-4))
+CFG = dict(accel_noise=0.005, gyro_noise=1e-4)
+
+
+def _run(p_fn, duration=30.0, cfg=None, lever=LEVER, **kw):
+    sy = gs.make(p_fn, duration_s=duration, gnss_lever=lever, seed=3, **{**NOISY, **kw})
+    fusion = GnssInsFusion(cfg or FusionConfig(**CFG), gnss_lever_arm_m=lever)
+    rej = gs.feed(fusion, sy)
+    return sy, fusion, rej
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def test_static_holds_position_with_known_yaw():
+    cfg = FusionConfig(**CFG, initial_yaw_deg=40.0)
+    sy, f, rej = _run(gs.static(), duration=20.0, cfg=cfg, yaw0=math.radians(40.0),
+                      pitch=math.radians(3.0), roll=math.radians(-2.0), lever=(0, 0, 1.2))
+    assert not rej
+    assert f.init_info["yaw_source"] == "config"
+    # static alignment: roll/pitch from gravity
+    assert f.init_info["pitch_deg"] == pytest.approx(3.0, abs=0.2)
+    assert f.init_info["roll_deg"] == pytest.approx(-2.0, abs=0.2)
+    tr = f.trajectory()
+    _, ep, ey, _ = gs.errors(tr, sy)
+    assert _rms(ep[-2000:]) < 0.015  # 100 fixes of 2 cm noise averaged
+    assert np.linalg.norm(f.v) < 0.02
+    # heading is unobservable at rest: its error must stay inside the filter's own 3 sigma
+    assert abs(ey[-1]) < 3 * np.degrees(tr.sigmas[-1, 5])
+
+
+def test_static_without_heading_source_waits():
+    sy = gs.make(gs.static(), duration_s=5.0, gnss_lever=LEVER)
+    f = GnssInsFusion(FusionConfig(**CFG), gnss_lever_arm_m=LEVER)
+    assert not gs.feed(f, sy)
+    assert not f.initialised  # no motion, no yaw: it must not invent a heading
+
+
+def test_straight_line_heading_from_track():
+    sy, f, rej = _run(gs.straight(speed=10.0, heading_deg=30.0))
+    assert not rej
+    assert f.init_info["yaw_source"] == "gnss_track"
+    assert f.init_info["yaw_deg"] == pytest.approx(30.0, abs=1.0)
+    ts, ep, ey, _ = gs.errors(f.trajectory(), sy)
+    late = ts - ts[0] > 5e9
+    assert _rms(ep[late]) < 0.03
+    # yaw is weakly observable on a straight line: the error stays inside the filter's 3 sigma
+    yaw_sigma = np.degrees(f.trajectory().sigmas[-1, 5])
+    assert abs(ey[-1]) < 3 * yaw_sigma + 0.1
+
+
+def test_turning_estimates_heading_and_gyro_bias():
+    sy, f, rej = _run(gs.turning(), duration=40.0)
+    assert not rej
+    ts, ep, ey, _ = gs.errors(f.trajectory(), sy)
+    late = ts - ts[0] > 10e9
+    assert _rms(ep[late]) < 0.03
+    assert _rms(ey[late]) < 0.5
+    sigma_bgz = math.sqrt(f.covariance[14, 14])
+    assert sigma_bgz < 0.1 * 0.002  # learnt: a tenth of the initial sigma
+    assert abs(f.bg[2] - 2e-4) < 3 * sigma_bgz
+
+
+def test_lever_arm_is_applied():
+    sy, f_ok, _ = _run(gs.turning(), duration=30.0)
+    f_bad = GnssInsFusion(FusionConfig(**CFG), gnss_lever_arm_m=(0, 0, 0))
+    gs.feed(f_bad, sy)
+    _, e_ok, _, _ = gs.errors(f_ok.trajectory(), sy)
+    _, e_bad, _, dp_bad = gs.errors(f_bad.trajectory(), sy)
+    assert _rms(e_ok[-1000:]) < 0.03
+    assert _rms(e_bad[-1000:]) > 0.5  # ignoring a 1.2 m vertical lever puts the base 1.2 m up
+
+
+def test_outage_dead_reckoning_and_smoothing():
+    cfg = FusionConfig(**CFG, store_for_smoothing=True)
+    sy, f, rej = _run(gs.turning(), duration=40.0, cfg=cfg, outage=(20.0, 30.0))
+    assert not rej
+    assert len(f.outages) == 1 and f.outages[0][1] > 0
+    assert f.rejoin_jumps and f.rejoin_jumps[0]["outage_s"] == pytest.approx(10.2, abs=0.3)
+    tr = f.trajectory()
+    ts, ep, _, _ = gs.errors(tr, sy)
+    rel = (ts - gs.T0_NS) * 1e-9
+    pos_sig = np.linalg.norm(tr.sigmas[:, :3], axis=1)
+    before = (rel > 15) & (rel < 19.8)
+    end = (rel > 29.5) & (rel < 29.99)
+    assert pos_sig[end].mean() > 5 * pos_sig[before].mean()  # covariance grows
+    assert ep[end].mean() > ep[before].mean()                 # and so does the error
+    assert np.all(ep[end] < 3 * pos_sig[end] + 0.05)          # consistently
+    sm = f.smooth()
+    _, eps, _, _ = gs.errors(sm, sy)
+    rel_s = (sm.stamps_ns - gs.T0_NS) * 1e-9
+    out_s = (rel_s > 20) & (rel_s < 30)
+    out_f = (rel > 20) & (rel < 30)
+    assert _rms(eps[out_s]) < 0.5 * _rms(ep[out_f])
+    assert _rms(eps[out_s]) < 0.05
+
+
+def test_odometry_bridges_outage_better_than_imu_alone():
+    kw = dict(accel_noise=0.02, gyro_noise=5e-4, accel_bias=(0.1, -0.08, 0.05),
+              gyro_bias=(1e-3, -1e-3, 2e-3), odom_hz=20.0, outage=(20.0, 30.0))
+    sy = gs.make(gs.turning(), duration_s=32.0, gnss_lever=LEVER, seed=5, **kw)
+    res = {}
+    for mode in ("off", "outage"):
+        f = GnssInsFusion(FusionConfig(accel_noise=0.03, gyro_noise=1e-3,
+                                       odometry_mode=mode), gnss_lever_arm_m=LEVER)
+        assert not gs.feed(f, sy, odom=mode != "off")
+        ts, ep, _, _ = gs.errors(f.trajectory(), sy)
+        rel = (ts - gs.T0_NS) * 1e-9
+        res[mode] = ep[(rel > 29.0) & (rel < 30.0)].mean()
+    assert res["outage"] < 0.5 * res["off"]
+
+
+def test_imu_mounting_rotation():
+    """An IMU mounted rotated (Husky style) gives the same solution once configured."""
+    sy = gs.make(gs.turning(), duration_s=25.0, gnss_lever=LEVER, seed=3, **NOISY)
+    R_base_imu = Rotation.from_euler("xyz", [90.0, 0.0, -90.0], degrees=True)
+    acc_imu = R_base_imu.inv().apply(sy.accel)
+    gyr_imu = R_base_imu.inv().apply(sy.gyro)
+    sy.accel, sy.gyro = acc_imu, gyr_imu
+    f = GnssInsFusion(FusionConfig(**CFG, imu_rotation_rpy_deg=[90.0, 0.0, -90.0]),
+                      gnss_lever_arm_m=LEVER)
+    assert not gs.feed(f, sy)
+    _, ep, ey, _ = gs.errors(f.trajectory(), sy)
+    assert _rms(ep[-2000:]) < 0.03 and _rms(ey[-2000:]) < 0.5
+
+
+# ----------------------------------------------------------------- bad inputs
+def _started():
+    sy = gs.make(gs.straight(), duration_s=8.0, gnss_lever=LEVER, seed=1)
+    f = GnssInsFusion(FusionConfig(**CFG), gnss_lever_arm_m=LEVER)
+    gs.feed(f, sy)
+    assert f.initialised
+    return sy, f
+
+
+def test_nan_fix_rejected():
+    _, f = _started()
+    r = f.add_fix(f.t_ns, [np.nan, 1.0, 2.0], np.eye(3) * 0.01)
+    assert r is not None and r.reason == "non_finite"
+
+
+def test_nan_height_gives_horizontal_update():
+    sy, f = _started()
+    n = f.stats["fix_2d"]
+    z = f.p + f.R @ np.asarray(LEVER)
+    assert f.add_fix(f.t_ns, [z[0], z[1], np.nan], np.eye(3) * 1e-4) is None
+    assert f.stats["fix_2d"] == n + 1 and np.all(np.isfinite(f.p))
+
+
+def test_no_fix_status_rejected():
+    _, f = _started()
+    r = f.add_fix(f.t_ns, f.p, np.eye(3) * 0.01, status=-1)
+    assert r is not None and r.reason == "no_fix"
+
+
+def test_unknown_covariance_uses_status_default():
+    cfg = FusionConfig(**CFG, fix_sigma_unknown_m=[3.0, 1.0, 0.05])
+    f = GnssInsFusion(cfg)
+    assert f._fix_covariance(None, 2, 0)[0, 0] == pytest.approx(0.05**2)
+    assert f._fix_covariance(np.eye(3) * 9.0, 0, 0)[0, 0] == pytest.approx(9.0)  # type 0
+    assert f._fix_covariance(np.full(9, np.nan), 1, 2)[0, 0] == pytest.approx(1.0)
+    sy = gs.make(gs.turning(), duration_s=20.0, gnss_lever=LEVER, seed=2)
+    f = GnssInsFusion(cfg, gnss_lever_arm_m=LEVER)
+    assert not gs.feed(f, sy, fix_cov=False)
+    assert f.stats["fix_covariance_defaulted"] == len(sy.fix_t_ns)
+    _, ep, _, _ = gs.errors(f.trajectory(), sy)
+    assert _rms(ep[-1000:]) < 0.1
+
+
+def test_imu_time_backwards_rejected():
+    _, f = _started()
+    t = f.t_ns
+    r = f.add_imu(t - 1_000_000, [0, 0, 9.8], [0, 0, 0])
+    assert r is not None and r.reason == "time_backwards"
+    r = f.add_imu(t, [0, 0, 9.8], [0, 0, 0])
+    assert r is not None and r.reason == "duplicate_stamp"
+    r = f.add_imu(t + 5_000_000, [np.nan, 0, 9.8], [0, 0, 0])
+    assert r is not None and r.reason == "non_finite"
+    assert f.t_ns == t
+
+
+def test_missing_imu():
+    f = GnssInsFusion(FusionConfig(**CFG, max_pending_s=2.0))
+    reasons = [f.add_fix(gs.T0_NS + int(i * 0.2e9), [i * 2.0, 0, 0], np.eye(3) * 1e-4)
+               for i in range(30)]
+    assert not f.initialised
+    assert any(r is not None and r.reason == "no_imu" for r in reasons)
+    # after initialisation, IMU going silent: fixes far ahead are dropped, not queued forever
+    _, f = _started()
+    r = f.add_fix(f.t_ns + int(10e9), f.p, np.eye(3) * 1e-4)
+    assert r is not None and r.reason == "no_imu"
+
+
+def test_imu_gap_is_counted_and_covariance_grows():
+    _, f = _started()
+    s0 = f.trajectory().sigmas[-1, :3].sum()
+    t = f.t_ns
+    f.add_imu(t + int(2e9), f.R.T @ np.array([0, 0, 9.80665]), [0, 0, 0])
+    assert f.stats["imu_gap"] == 1
+    assert f.trajectory().sigmas[-1, :3].sum() > s0
+
+
+def test_outlier_fix_gated():
+    _, f = _started()
+    z = f.p + f.R @ np.asarray(LEVER) + np.array([30.0, 0, 0])
+    r = f.add_fix(f.t_ns, z, np.eye(3) * 1e-4)
+    assert r is not None and r.reason == "innovation_gate"
+
+
+def test_late_fix_uses_history():
+    """A fix that arrives after the IMU has moved on is applied against the past state."""
+    sy = gs.make(gs.turning(), duration_s=20.0, gnss_lever=LEVER, seed=4, **NOISY)
+    f = GnssInsFusion(FusionConfig(**CFG), gnss_lever_arm_m=LEVER)
+    ev = [(int(t), 0, i) for i, t in enumerate(sy.imu_t_ns)]
+    ev += [(int(t) + int(0.3e9), 1, i) for i, t in enumerate(sy.fix_t_ns)]  # 0.3 s latency
+    ev.sort()
+    for t_arr, kind, i in ev:
+        if kind == 0:
+            f.add_imu(t_arr, sy.accel[i], sy.gyro[i])
+        else:
+            assert f.add_fix(int(sy.fix_t_ns[i]), sy.fix_enu[i], np.eye(3) * 4e-4) is None
+    _, ep, _, _ = gs.errors(f.trajectory(), sy)
+    assert _rms(ep[-1000:]) < 0.05
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        FusionConfig(accel_noise=-1.0)
+    with pytest.raises(ValueError):
+        FusionConfig(odometry_mode="sometimes")

@@ -1,0 +1,254 @@
+"""Deskew core against exact synthetic ground truth (constant-twist drives)."""
+
+import dataclasses
+import pathlib
+
+import numpy as np
+import pytest
+
+from lidar_registration import motion
+from lidar_registration import motion_synthetic as ms
+
+DATA = pathlib.Path(__file__).resolve().parents[3] / "shared" / "data"
+T0 = 1_700_000_000_000_000_000
+
+
+def _rmse(a, b):
+    return float(np.sqrt(np.mean(np.sum((np.asarray(a, float) - b) ** 2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return ms.make_scene(np.random.default_rng(7), 12000)
+
+
+def _corrector(drive, start, cfg=None, imu=True, odom=True, imu_drop=None):
+    mc = motion.MotionCorrector(cfg or motion.MotionCorrectionConfig())
+    if imu:
+        for s, w in zip(*drive.imu(start - 200_000_000, start + 300_000_000), strict=True):
+            if imu_drop is None or not (imu_drop[0] < s < imu_drop[1]):
+                mc.ego.add_imu(int(s), w)
+    if odom:
+        for s, T, v in zip(*drive.odometry(start - 200_000_000, start + 300_000_000),
+                           strict=True):
+            mc.ego.add_odometry(int(s), T, v)
+    return mc
+
+
+def _drive(v=(0, 0, 0), w_deg=(0, 0, 0)):
+    return ms.SyntheticDrive(v_base=np.asarray(v, float), w_base=np.radians(w_deg),
+                             T_base_lidar=ms.make_T_base_lidar(), t0_ns=T0)
+
+
+CASES = {
+    "stationary": ((0, 0, 0), (0, 0, 0)),
+    "rotation": ((0, 0, 0), (0, 0, 30)),
+    "translation": ((15, 0, 0), (0, 0, 0)),
+    "both": ((15, 0.5, 0.2), (3, -2, 30)),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("target", ["start", "middle", "end", "header"])
+def test_deskew_matches_truth(scene, case, target):
+    drive = _drive(*CASES[case])
+    rng = np.random.default_rng(1)
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, rng)
+    cfg = motion.MotionCorrectionConfig(target_time=target)
+    mc = _corrector(drive, start, cfg)
+    res = mc.correct(pts.astype(np.float32), st, np.ones(len(st), bool), start, "field:time",
+                     drive.T_base_lidar)
+    expected_target = {"start": st.min(), "end": st.max(), "header": start,
+                       "middle": st.min() + (st.max() - st.min()) // 2}[target]
+    assert res.target_ns == expected_target
+    assert res.motion_source == "imu+odom_pose"
+    truth = drive.truth_at(pts, st, res.target_ns)
+    raw = _rmse(pts, truth)
+    err = _rmse(res.points, truth)
+    assert err < 2e-3
+    if case == "stationary":
+        assert raw < 1e-9 and err < 1e-5   # no change (float32 rounding only)
+    else:
+        assert raw > 0.05 and err < raw / 50
+
+
+def test_twist_translation_and_exact_mode(scene):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(2))
+    cfg = motion.MotionCorrectionConfig(translation_source="twist", time_quantum_ns=0)
+    res = _corrector(drive, start, cfg).correct(pts, st, np.ones(len(st), bool), start,
+                                                "field", drive.T_base_lidar)
+    assert res.motion_source == "imu+odom_twist"
+    assert _rmse(res.points, drive.truth_at(pts, st, res.target_ns)) < 1e-4
+
+
+def test_odometry_only_and_imu_only(scene):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(3))
+    ok = np.ones(len(st), bool)
+    res = _corrector(drive, start, imu=False).correct(pts, st, ok, start, "f",
+                                                      drive.T_base_lidar)
+    assert res.motion_source == "odom_pose"
+    truth = drive.truth_at(pts, st, res.target_ns)
+    assert _rmse(res.points, truth) < 5e-3
+    # IMU only: rotation corrected, translation (1.5 m per sweep) not: said so
+    res = _corrector(drive, start, odom=False).correct(pts, st, ok, start, "f",
+                                                       drive.T_base_lidar)
+    assert res.motion_source == "imu_only"
+
+
+def test_imu_gap_during_sweep_uses_odometry_rotation(scene):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(4))
+    mc = _corrector(drive, start, imu_drop=(start + 20_000_000, start + 90_000_000))
+    res = mc.correct(pts, st, np.ones(len(st), bool), start, "f", drive.T_base_lidar)
+    assert "imu_gap" in res.motion_source and res.warnings
+    assert _rmse(res.points, drive.truth_at(pts, st, res.target_ns)) < 5e-3
+
+
+def test_unsorted_times_give_the_same_points(scene):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(5))
+    perm = np.random.default_rng(0).permutation(len(st))
+    ok = np.ones(len(st), bool)
+    a = _corrector(drive, start).correct(pts, st, ok, start, "f", drive.T_base_lidar)
+    b = _corrector(drive, start).correct(pts[perm], st[perm], ok, start, "f",
+                                         drive.T_base_lidar)
+    assert a.target_ns == b.target_ns
+    np.testing.assert_allclose(b.points, a.points[perm], atol=1e-9)
+
+
+def test_cloud_spanning_more_than_one_sweep(scene):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(6), span_s=0.25)
+    ok = np.ones(len(st), bool)
+    res = _corrector(drive, start).correct(pts, st, ok, start, "f", drive.T_base_lidar)
+    assert res.span_s == pytest.approx(0.25, abs=1e-3)
+    assert _rmse(res.points, drive.truth_at(pts, st, res.target_ns)) < 3e-3
+    cfg = motion.MotionCorrectionConfig(max_sweep_s=0.2)
+    with pytest.raises(motion.MotionUnavailable) as exc:
+        _corrector(drive, start, cfg).correct(pts, st, ok, start, "f", drive.T_base_lidar)
+    assert exc.value.reason == "sweep_too_long"
+
+
+@pytest.mark.parametrize("direction", ["cw", "ccw"])
+@pytest.mark.parametrize("convention", ["start", "middle", "end"])
+def test_time_field_absent_uses_azimuth(scene, direction, convention):
+    drive = _drive(*CASES["both"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(8), direction=direction,
+                          start_azimuth_deg=90.0)
+    header = motion.sweep_start_ns(start, 0.1, "start") + {"start": 0, "middle": 50_000_000,
+                                                          "end": 100_000_000}[convention]
+    cfg = motion.MotionCorrectionConfig(rotation_direction=direction,
+                                        sweep_start_azimuth_deg=90.0,
+                                        stamp_convention=convention)
+    mc = _corrector(drive, start, cfg)
+    stamps, valid, source = mc.per_point_times(pts, header, None, None, "none")
+    assert source == "azimuth" and valid.all()
+    # derived times equal the true firing times except a few points at the sweep seam
+    close = np.abs(stamps - st) < 20_000
+    assert close.mean() > 0.99
+    res = mc.correct(pts, stamps, valid, header, source, drive.T_base_lidar)
+    truth = drive.truth_at(pts[close], st[close], res.target_ns)
+    assert _rmse(res.points[close], truth) < 3e-3
+    # the wrong rotation direction is visibly worse
+    wrong = dataclasses.replace(cfg, rotation_direction="ccw" if direction == "cw" else "cw")
+    stamps_w, _, _ = motion.MotionCorrector(wrong).per_point_times(pts, header, None, None, "")
+    assert np.mean(np.abs(stamps_w - st) < 20_000) < 0.2
+
+
+def test_column_quantised_azimuth_times():
+    cfg = motion.MotionCorrectionConfig(fov_deg=145.0, n_columns=580, rotation_direction="cw",
+                                        sweep_start_azimuth_deg=72.5, scan_period_s=0.08)
+    az = np.radians(np.linspace(72.5, -72.5, 580, endpoint=False) - 0.05)
+    pts = np.column_stack([np.cos(az), np.sin(az), np.zeros(580)]) * 20
+    st = motion.azimuth_stamps_ns(pts, 10**9, cfg)
+    expected = 10**9 + np.round(np.arange(580) * 0.08e9 / 580).astype(np.int64)
+    np.testing.assert_array_equal(st, expected)
+
+
+def test_constant_velocity_fallback_improves_over_raw(scene):
+    drive = _drive((10, 0, 0), (0, 0, 20))
+    cfg = motion.MotionCorrectionConfig(cv_voxel_m=0.4)
+    mc = motion.MotionCorrector(cfg)
+    errs, raws, sources = [], [], []
+    rng = np.random.default_rng(9)
+    for k in range(5):
+        start = T0 + 1_000_000_000 + k * 100_000_000
+        pts, st = drive.sweep(scene, start, rng)
+        res = mc.correct(pts, st, np.ones(len(st), bool), start, "f", None)
+        truth = drive.truth_at(pts, st, res.target_ns)
+        errs.append(_rmse(res.points, truth))
+        raws.append(_rmse(pts, truth))
+        sources.append(res.motion_source)
+    assert sources[0] == "constant_velocity(init)" and sources[-1] == "constant_velocity"
+    assert errs[0] == pytest.approx(raws[0])
+    assert max(errs[2:]) < 0.1 * min(raws[2:])
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ValueError):
+        motion.MotionCorrectionConfig(target_time="later")
+    with pytest.raises(ValueError):
+        motion.MotionCorrectionConfig(scan_period_s=0.0)
+
+
+def test_no_motion_at_all_without_fallback(scene):
+    cfg = motion.MotionCorrectionConfig(constant_velocity_fallback=False)
+    pts = np.ones((10, 3))
+    st = T0 + np.arange(10) * 1000
+    with pytest.raises(motion.MotionUnavailable) as exc:
+        motion.MotionCorrector(cfg).correct(pts, st, np.ones(10, bool), T0, "f", None)
+    assert exc.value.reason == "no_ego_motion"
+
+
+def _read_first_cloud(folder):
+    from rosbags.highlevel import AnyReader
+
+    from lidar_registration import msgs
+    from lidar_registration.msgs import pointcloud2 as pc2
+    with AnyReader([folder]) as reader:
+        conn = [c for c in reader.connections if c.msgtype == "sensor_msgs/msg/PointCloud2"]
+        for c, _t, raw in reader.messages(connections=conn):
+            msg = msgs.deserialize(raw, c.msgtype) if hasattr(msgs, "deserialize") else None
+            return msg, pc2
+
+
+@pytest.mark.parametrize("folder,field,period_s", [
+    ("vlp16_velodyne_driver_layout", "time", 0.1),      # 600 rpm
+    ("vlp32_autoware_layout", "time_stamp", 0.05),      # this sample spins at 1200 rpm
+])
+def test_real_clouds_per_point_time_span(folder, field, period_s):
+    path = DATA / folder
+    if not path.exists():
+        pytest.skip("real recordings not present")
+    cloud, pc2 = _read_first_cloud(path)
+    arr = pc2.read_points(cloud)
+    times = pc2.point_stamps_ns(cloud, arr)
+    assert times.field == field
+    mc = motion.MotionCorrector()
+    xyz = np.column_stack([arr["x"], arr["y"], arr["z"]]).astype(np.float64)
+    header = int(cloud.header.stamp.sec) * 10**9 + int(cloud.header.stamp.nanosec)
+    stamps, valid, source = mc.per_point_times(xyz, header, times.stamps_ns, times.valid,
+                                               times.source)
+    span = (stamps[valid].max() - stamps[valid].min()) * 1e-9
+    assert source == f"field:{field}"
+    # the times must describe one revolution at the sensor's rate: the azimuth swept
+    # over the derived span gives the period (a unit error would be off by 1e3..1e9)
+    order = np.argsort(stamps[valid], kind="stable")
+    az = np.unwrap(np.arctan2(xyz[valid, 1], xyz[valid, 0])[order])
+    swept = abs(az[-1] - az[0])
+    period = span * 2 * np.pi / swept
+    assert span == pytest.approx(period_s, rel=0.05)
+    assert period == pytest.approx(period_s, rel=0.05)
+    assert az[-1] < az[0]                  # clockwise seen from above: rotation_direction cw
+    # relative to the header stamp (velodyne driver: stamp at the sweep end, negative
+    # offsets; nebula: stamp at the sweep start): every time is within one sweep of it
+    assert np.all(np.abs(stamps[valid] - header) < 120_000_000)

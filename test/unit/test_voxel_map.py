@@ -1,0 +1,110 @@
+"""Voxel hash map: bounded per voxel, memory bounded by area, queries and removal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
+
+
+def _ring_scan(rng, centre, n=3000):
+    """Points on a ground disc and a circular wall (radius 30 m) seen from ``centre``."""
+    ang = rng.uniform(0, 2 * np.pi, n)
+    r = rng.uniform(2, 25, n)
+    ground = np.c_[centre[0] + r * np.cos(ang), centre[1] + r * np.sin(ang), np.zeros(n)]
+    ang2 = rng.uniform(0, 2 * np.pi, n)
+    wall = np.c_[30 * np.cos(ang2), 30 * np.sin(ang2), rng.uniform(0, 5, n)]
+    return np.r_[ground, wall]
+
+
+def test_at_most_k_points_per_voxel_and_counts_match():
+    rng = np.random.default_rng(1)
+    cfg = VoxelMapConfig(voxel_size_m=1.0, max_points_per_voxel=5)
+    vmap = VoxelHashMap(cfg)
+    pts = rng.uniform(0, 3, size=(2000, 3))  # 27 voxels, ~74 points each
+    stored = vmap.insert(pts)
+    assert stored == 27 * 5
+    out = vmap.points()
+    assert len(out) == vmap.n_points == 27 * 5
+    ijk = np.floor(out).astype(int)
+    _, counts = np.unique(ijk, axis=0, return_counts=True)
+    assert counts.max() == 5 and len(counts) == 27
+    # every stored point is one of the inserted points
+    assert np.isin(out.view([("", float)] * 3), pts.view([("", float)] * 3)).all()
+
+
+def test_nan_and_dynamic_points_are_not_stored():
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.5, max_points_per_voxel=4))
+    pts = np.array([[0.1, 0.1, 0.1], [np.nan, 0, 0], [5.1, 5.1, 5.1]])
+    assert vmap.insert(pts, dynamic=np.array([False, False, True])) == 1
+    np.testing.assert_allclose(vmap.points(), [[0.1, 0.1, 0.1]])
+
+
+def test_memory_bounded_when_driving_in_circles():
+    rng = np.random.default_rng(2)
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.5, max_points_per_voxel=4))
+    sizes = []
+    for lap in range(6):
+        for k in range(12):
+            a = 2 * np.pi * k / 12
+            vmap.insert(_ring_scan(rng, (10 * np.cos(a), 10 * np.sin(a))), tag=lap)
+        sizes.append((vmap.nbytes, vmap.n_points, vmap.n_voxels))
+    # the first lap maps the area; later laps (same area) add less and less: the voxels
+    # saturate, the voxel count converges, and the points never exceed K x voxels
+    growth = [sizes[i + 1][1] - sizes[i][1] for i in range(len(sizes) - 1)]
+    assert growth[-1] < 0.15 * sizes[0][1]
+    assert growth[-1] <= growth[0]
+    assert sizes[-1][1] <= 4 * sizes[-1][2]
+    # the area: a ground disc of radius 35 m + a wall of radius 30 m, 5 m high (at most
+    # 2 voxels thick): the voxel count is bounded by the area, whatever the laps
+    area_bound = np.pi * 35**2 / 0.25 + (2 * np.pi * 30 / 0.5) * (5 / 0.5) * 2
+    assert sizes[-1][2] < area_bound
+
+
+def test_local_map_returns_only_voxels_in_radius():
+    rng = np.random.default_rng(3)
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=1.0, max_points_per_voxel=3))
+    pts = rng.uniform(-50, 50, size=(20000, 3))
+    vmap.insert(pts)
+    local = vmap.local_map(np.array([10.0, -5.0, 0.0]), 15.0)
+    d = np.linalg.norm(local - [10, -5, 0], axis=1)
+    assert len(local) > 0 and d.max() <= 15.0 + np.sqrt(3) * 0.5 + 1e-9
+    allp = vmap.points()
+    d_all = np.linalg.norm(allp - [10, -5, 0], axis=1)
+    # everything clearly inside the radius is returned
+    assert np.count_nonzero(d_all < 15.0 - 1.0) <= len(local)
+    one = vmap.local_map(np.array([10.0, -5.0, 0.0]), 15.0, max_per_voxel=1)
+    assert len(one) < len(local)
+
+
+def test_remove_tagged_dynamic_and_near():
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=1.0, max_points_per_voxel=4,
+                                       drop_dynamic=False))
+    a = np.array([[0.5, 0.5, 0.5], [0.6, 0.5, 0.5], [3.5, 0.5, 0.5]])
+    b = np.array([[0.7, 0.5, 0.5], [10.5, 0.5, 0.5]])
+    vmap.insert(a, tag=1)
+    vmap.insert(b, tag=2, dynamic=np.array([False, True]))
+    assert vmap.n_points == 5
+    assert vmap.remove_dynamic() == 1
+    assert vmap.remove_tagged([1]) == 3
+    np.testing.assert_allclose(vmap.points(), [[0.7, 0.5, 0.5]])
+    # a later insert refills the emptied voxel
+    vmap.insert(np.array([[0.2, 0.2, 0.2]]), tag=3)
+    assert vmap.n_points == 2
+    assert vmap.remove_near(np.array([[0.9, 0.9, 0.9]])) == 2
+    assert vmap.n_points == 0
+
+
+def test_large_coordinates_keep_precision():
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.1, max_points_per_voxel=2))
+    pts = np.array([[500000.123456, 5400000.654321, 312.0001]])
+    vmap.insert(pts + [[0, 0, 0]])
+    np.testing.assert_array_equal(vmap.points(), pts)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        VoxelMapConfig(voxel_size_m=0.0)
+    with pytest.raises(ValueError):
+        VoxelMapConfig(max_points_per_voxel=0)
