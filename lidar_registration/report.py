@@ -140,7 +140,8 @@ def _plot_gnss(series: dict[str, Any], out: Path) -> Path | None:
     axes[1].set_ylabel("trajectory σ (m)")
     axes[1].set_xlabel("time (s); orange: GNSS outages")
     for ax in axes:
-        ax.legend(loc="upper right", fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_title("GNSS quality and outages along the track")
     return _fig_to_png(fig, out)

@@ -1,0 +1,104 @@
+"""End to end: `process` over a simulated drive writes every product, accounts for every
+input, is deterministic, and its report renders with its pictures."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lidar_registration.io.bags import BagReader
+from lidar_registration.nodes import NODE_MODULES, node_class
+
+
+def _available_nodes() -> list[str]:
+    out = []
+    for name in NODE_MODULES:
+        try:
+            node_class(name)
+            out.append(name)
+        except ImportError:
+            pass
+    return out
+
+
+def test_summary_accounts_for_every_input(processed_run: Path, short_drive: Path) -> None:
+    summary = json.loads((processed_run / "summary.json").read_text())
+    bag_counts = {t: i.count for t, i in BagReader(short_drive).topics().items()}
+    assert summary["replay"]["bag_messages"] == sum(bag_counts.values())
+    for name, node in summary["nodes"].items():
+        assert node["accounting_balanced"], name
+        for topic, c in node["inputs"].items():
+            assert c["received"] == c["used"] + c["rejected"] + c["pending"], (name, topic)
+            # a node subscribed to a bag topic got every message of it
+            if topic.lstrip("/") in {t.lstrip("/") for t in bag_counts} and topic != "/tf_static":
+                assert c["received"] == bag_counts["/" + topic.lstrip("/")], (name, topic)
+    assert set(summary["nodes"]) == set(_available_nodes())
+    assert summary["software"]["version"]
+    assert (processed_run / "params_effective.yaml").exists()
+
+
+def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: Path) -> None:
+    out_topics = BagReader(processed_run / "output.mcap").topics()
+    for topic, info in BagReader(short_drive).topics().items():
+        assert out_topics[topic].count == info.count, topic
+    if "georeference" in _available_nodes():
+        assert out_topics["/points/georeferenced"].count > 0
+        assert out_topics["/odometry/georeferenced"].count > 0
+    assert out_topics["/diagnostics"].count > 0
+
+
+def test_rerun_with_effective_config_reproduces(processed_run: Path, short_drive: Path,
+                                                tmp_path: Path) -> None:
+    from lidar_registration.offline import process_bag
+
+    process_bag(short_drive, tmp_path, params_file=processed_run / "params_effective.yaml",
+                progress=False, report=False)
+    a = list(BagReader(processed_run / "output.mcap").messages())
+    b = list(BagReader(tmp_path / "output.mcap").messages())
+    assert len(a) == len(b)
+    diffs = [(x.topic) for x, y in zip(a, b)
+             if (x.topic, x.log_time_ns, bytes(x.data)) != (y.topic, y.log_time_ns, bytes(y.data))]
+    # the only non-deterministic content allowed: diagnostics carrying wall-clock timings
+    assert {d for d in diffs} <= {"/diagnostics"}, set(diffs)
+
+
+def test_report_has_pictures(processed_run: Path) -> None:
+    from PIL import Image
+
+    html = (processed_run / "report.html").read_text()
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
+    assert images, "no embedded pictures"
+    for b64 in images:
+        img = Image.open(io.BytesIO(base64.b64decode(b64)))
+        arr = np.asarray(img.convert("L"))
+        assert arr.shape[0] > 100 and arr.shape[1] > 100
+        assert arr.std() > 5, "a blank picture"
+    for png in processed_run.glob("report_*.png"):
+        assert png.stat().st_size > 5000
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium not installed "
+                    "(CI installs it: apt-get install chromium)")
+def test_report_renders_in_headless_chromium(processed_run: Path, tmp_path: Path) -> None:
+    from PIL import Image
+
+    shot = tmp_path / "shot.png"
+    cmd = ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+           "--no-first-run", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}",
+           "--window-size=1100,3000", f"--screenshot={shot}",
+           (processed_run / "report.html").resolve().as_uri()]
+    subprocess.run(cmd, check=True, timeout=120, capture_output=True)
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    assert img.shape[0] >= 2000
+    # coloured pixels: the plots rendered (a text-only page is grey/black on white)
+    saturation = img.max(axis=2) - img.min(axis=2)
+    assert (saturation > 60).mean() > 0.01
