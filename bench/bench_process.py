@@ -1,0 +1,97 @@
+"""End-to-end benchmark of ``lidar-registration process``.
+
+For a simulated urban drive per sensor (vlp16, hdl64; 30 s by default), run the
+real command as a subprocess (start-up included) and report: wall time, replay
+speed as a multiple of real time, per-node time per scan (callback means from
+``summary.json``), and peak RSS (``resource.getrusage`` of the child).
+
+    python -m bench.bench_process [--duration 30] [--sensors vlp16,hdl64]
+
+Writes ``bench/results/process.json``. Drives are cached in
+``~/.cache/lidar_registration/bench`` (same seed -> same drive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / \
+    "lidar_registration" / "bench"
+
+
+def make_drive(sensor: str, duration: float, seed: int = 11) -> Path:
+    out = CACHE / f"urban_{sensor}_{int(duration)}s_seed{seed}"
+    if (out / "metadata.yaml").exists():
+        return out
+    subprocess.run([sys.executable, "-m", "lidar_registration.cli", "simulate",
+                    "--scenario", "urban", "--sensor", sensor, "--duration", str(duration),
+                    "--seed", str(seed), "--gnss-grade", "rtk", "--out", str(out)],
+                   check=True)
+    return out
+
+
+def run_process(bag: Path, out: Path) -> dict:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "lidar_registration.cli", "process",
+                           str(bag), "--out", str(out), "--no-progress"],
+                          capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    if proc.returncode != 0:
+        raise RuntimeError(f"process failed: {proc.stderr[-2000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    rep = summary["replay"]
+    per_node = {}
+    for name, node in summary["nodes"].items():
+        per_node[name] = {topic: {"mean_ms": t["mean_ms"], "p95_ms": t["p95_ms"],
+                                  "count": t["count"]}
+                          for topic, t in node["timing"].items()}
+        per_node[name]["finalize_s"] = node["finalize_s"]
+    return {
+        "bag_duration_s": rep["bag_duration_s"],
+        "wall_s_including_startup": wall,
+        "speed_x_realtime_including_startup": rep["bag_duration_s"] / wall,
+        "replay_speed_x_realtime": rep["speed_x_realtime"],
+        "peak_rss_mb": max(peak_kb, before) / 1024.0,
+        "per_node": per_node,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--sensors", default="vlp16,hdl64")
+    args = ap.parse_args()
+    results = {"duration_s": args.duration, "cpu": os.cpu_count(), "runs": {}}
+    for sensor in args.sensors.split(","):
+        bag = make_drive(sensor, args.duration)
+        out = CACHE / f"run_{bag.name}"
+        results["runs"][sensor] = run_process(bag, out)
+        r = results["runs"][sensor]
+        print(f"{sensor}: {r['bag_duration_s']:.1f} s drive in {r['wall_s_including_startup']:.1f}"
+              f" s wall = {r['speed_x_realtime_including_startup']:.2f}x real time "
+              f"(replay only {r['replay_speed_x_realtime']:.2f}x), peak RSS "
+              f"{r['peak_rss_mb']:.0f} MB")
+        for name, topics in r["per_node"].items():
+            for topic, t in topics.items():
+                if isinstance(t, dict):
+                    print(f"    {name:<20} {topic:<26} {t['mean_ms']:8.2f} ms mean "
+                          f"{t['p95_ms']:8.2f} ms p95  (n={t['count']})")
+    dest = REPO / "bench" / "results" / "process.json"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(json.dumps(results, indent=2))
+    print(f"wrote {dest}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
