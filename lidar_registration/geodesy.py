@@ -32,18 +32,30 @@ _TO_ECEF = Transformer.from_crs(_LLH, _ECEF, always_xy=True)
 _FROM_ECEF = Transformer.from_crs(_ECEF, _LLH, always_xy=True)
 
 
+def _transform3(tr: Transformer, a, b, c) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pyproj transform of broadcast arrays, keeping the input shape (0-d included)."""
+    a, b, c = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float),
+                                  np.asarray(c, float))
+    shape = a.shape
+    if a.size == 1:  # pyproj's scalar path wants Python floats
+        x, y, z = tr.transform(float(a.ravel()[0]), float(b.ravel()[0]), float(c.ravel()[0]))
+        return (np.full(shape, x), np.full(shape, y), np.full(shape, z))
+    x, y, z = tr.transform(a.ravel(), b.ravel(), c.ravel())
+    return (np.asarray(x).reshape(shape), np.asarray(y).reshape(shape),
+            np.asarray(z).reshape(shape))
+
+
 def geodetic_to_ecef(lat_deg, lon_deg, h_m) -> np.ndarray:
     """WGS84 geodetic (degrees, ellipsoidal metres) -> ECEF (..., 3) metres."""
-    x, y, z = _TO_ECEF.transform(np.asarray(lon_deg, float), np.asarray(lat_deg, float),
-                                 np.asarray(h_m, float))
-    return np.stack([np.asarray(x), np.asarray(y), np.asarray(z)], axis=-1)
+    x, y, z = _transform3(_TO_ECEF, lon_deg, lat_deg, h_m)
+    return np.stack([x, y, z], axis=-1)
 
 
 def ecef_to_geodetic(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ECEF (..., 3) -> (lat_deg, lon_deg, h_m)."""
     xyz = np.asarray(xyz, float)
-    lon, lat, h = _FROM_ECEF.transform(xyz[..., 0], xyz[..., 1], xyz[..., 2])
-    return np.asarray(lat), np.asarray(lon), np.asarray(h)
+    lon, lat, h = _transform3(_FROM_ECEF, xyz[..., 0], xyz[..., 1], xyz[..., 2])
+    return lat, lon, h
 
 
 def utm_epsg_for(lat_deg: float, lon_deg: float) -> int:
@@ -109,10 +121,8 @@ class LocalFrame:
     def to_map(self, lat_deg, lon_deg, h_m) -> np.ndarray:
         """WGS84 -> map coordinates (..., 3)."""
         if self.kind == "utm":
-            e, n, h = self._cache["to_utm"].transform(np.asarray(lon_deg, float),
-                                                      np.asarray(lat_deg, float),
-                                                      np.asarray(h_m, float))
-            return np.stack([np.asarray(e), np.asarray(n), np.asarray(h)], axis=-1)
+            e, n, h = _transform3(self._cache["to_utm"], lon_deg, lat_deg, h_m)
+            return np.stack([e, n, h], axis=-1)
         ecef = geodetic_to_ecef(lat_deg, lon_deg, h_m)
         return (ecef - self._cache["origin_ecef"]) @ self._cache["R_enu_ecef"].T
 
@@ -120,9 +130,9 @@ class LocalFrame:
         """Map coordinates (..., 3) -> (lat_deg, lon_deg, h_m)."""
         xyz = np.asarray(xyz, float)
         if self.kind == "utm":
-            lon, lat, h = self._cache["from_utm"].transform(xyz[..., 0], xyz[..., 1],
-                                                            xyz[..., 2])
-            return np.asarray(lat), np.asarray(lon), np.asarray(h)
+            lon, lat, h = _transform3(self._cache["from_utm"], xyz[..., 0], xyz[..., 1],
+                                      xyz[..., 2])
+            return lat, lon, h
         ecef = xyz @ self._cache["R_enu_ecef"] + self._cache["origin_ecef"]
         return ecef_to_geodetic(ecef)
 

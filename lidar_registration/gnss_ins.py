@@ -323,6 +323,8 @@ class GnssInsFusion:
                                       "fix_covariance_defaulted": 0, "fix_2d": 0}
         self.init_info: dict = {}
         self.last_fix_residual: np.ndarray | None = None
+        #: (stamp_ns, east, north, up) innovation of every applied fix (pre-update residual)
+        self.fix_residuals: list[tuple[int, float, float, float]] = []
 
     # ------------------------------------------------------------------ inputs
     def add_imu(self, stamp_ns: int, accel: np.ndarray, gyro: np.ndarray) -> Rejection | None:
@@ -731,6 +733,9 @@ class GnssInsFusion:
         self._inject(dx)
         if m.kind == "fix":
             self.last_fix_residual = y
+            r3 = (m.z - h) if len(y) == 3 else np.array([y[0], y[1], np.nan])
+            self.fix_residuals.append((int(m.stamp_ns), float(r3[0]), float(r3[1]),
+                                       float(r3[2])))
             if self.in_outage:
                 self.in_outage = False
                 self.outages[-1][1] = int(m.stamp_ns)

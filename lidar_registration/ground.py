@@ -81,7 +81,7 @@ class GroundConfig:
     sector_deg: float = 10.0
     """Azimuth sector width for the per-sector road profile."""
     band_edges_m: list[float] = field(
-        default_factory=lambda: [0.0, 6.0, 12.0, 20.0, 30.0, 42.0, 60.0]
+        default_factory=lambda: [0.0, 6.0, 12.0, 20.0, 30.0, 42.0, 60.0, 85.0, 120.0]
     )
     """Distance bands (horizontal range) of the chained road profile."""
     min_support: int = 4
@@ -174,21 +174,22 @@ def estimate_sensor_height(
         x, z = x[:: x.size // max_points + 1], z[:: z.size // max_points + 1]
     if x.size < min_points:
         return float(prior_m)
-    cands = prior_m + np.arange(-search_m, search_m + 1e-9, 0.025)
+    cands = prior_m + np.arange(-search_m, search_m + 1e-9, 0.05)
     step = math.radians(0.25)
     n_bins = int(2 * max_pitch_deg / 0.25) + 1
     theta_min = -math.radians(max_pitch_deg)
     # negative x: the same road line seen behind; mirror to positive distance
     sgn = np.sign(x)
     dr = np.abs(x)
-    best = (-1, prior_m, 0.0)
-    for h in cands:
-        dz = (z + h) * sgn  # mirrored points behind keep the same slope sign
-        counts = _sweep_histogram(np.zeros(x.size, dtype=np.int64), dr, dz, 0.5 * band_m,
-                                  theta_min, step, n_bins, 1)[0]
-        j = int(np.argmax(counts))
-        if counts[j] > best[0]:
-            best = (int(counts[j]), float(h), math.tan(theta_min + j * step))
+    nc = cands.size
+    # one histogram row per candidate height (all candidates in one pass)
+    dz_all = ((z[None, :] + cands[:, None]) * sgn[None, :]).ravel()
+    rows = np.repeat(np.arange(nc), x.size)
+    counts = _sweep_histogram(rows, np.tile(dr, nc), dz_all, 0.5 * band_m, theta_min, step,
+                              n_bins, nc)
+    flat_best = int(np.argmax(counts))
+    ib, jb = divmod(flat_best, n_bins)
+    best = (int(counts[ib, jb]), float(cands[ib]), math.tan(theta_min + jb * step))
     n_best, h, tan_t = best
     if n_best < min_points:
         return float(prior_m)
@@ -296,6 +297,7 @@ def line_sweep_ground(
             keep |= bright[sl]
         s, dr, dr_true, dz = s[keep], dr[keep], dr_true[keep], dz[keep]
         off = np.zeros(n_sectors)
+        sec_r = np.zeros(n_sectors)
         best_tan = tan_prev.copy()
         sup = np.zeros(n_sectors, dtype=np.int64)
         trusted = np.zeros(n_sectors, dtype=bool)
@@ -314,7 +316,8 @@ def line_sweep_ground(
             sup = np.maximum(counts[all_rows, best], 0)
             nb_best = _plateau_centre(nb)
             nb_sup = nb[all_rows, nb_best]
-            sec_off, sec_tan = _refine(s, dr_true, dz, tan_bins[best], half_w, n_sectors)
+            sec_off, sec_tan, sec_r = _refine(s, dr_true, dz, tan_bins[best], half_w,
+                                              n_sectors)
             trusted = sup >= config.min_support
             nb_ok = nb_sup >= config.min_support
             best_tan = np.where(trusted, sec_tan, np.where(nb_ok, tan_bins[nb_best], tan_prev))
@@ -322,8 +325,11 @@ def line_sweep_ground(
         z0[:, k] = anchor_z + off + (r_k - anchor_r) * best_tan
         tan_pitch[:, k] = best_tan
         support[:, k] = sup
-        anchor_z = np.where(trusted, z0[:, k] + (edges[k + 1] - r_k) * best_tan, anchor_z)
-        anchor_r = np.where(trusted, edges[k + 1], anchor_r)
+        # next anchor: the line at its inliers' mean distance (where data supports it;
+        # extrapolating a one-ring band to its far edge would bend the next band)
+        new_r = np.maximum(anchor_r + sec_r, r_k)
+        anchor_z = np.where(trusted, z0[:, k] + (new_r - r_k) * best_tan, anchor_z)
+        anchor_r = np.where(trusted, new_r, anchor_r)
         anchored |= trusted
         tan_prev = best_tan
 
@@ -372,13 +378,15 @@ def _plateau_centre(counts: np.ndarray) -> np.ndarray:
     return np.where(ok, centre, first)
 
 
-def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0) -> tuple[np.ndarray, np.ndarray]:
+def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares road line ``dz = a + b dr`` over the inliers of each sector's line.
 
     Inliers are the points within ``±half_w`` of ``dz = tan0 dr``. With at least 3
     inliers spread over >= 1 m in ``dr`` both offset and slope are fitted (so a curb or
     a grade change re-anchors the profile); otherwise only the slope (through the
     origin); with no inliers ``(0, tan0)``. The offset stays within ``±half_w``.
+    Also returns the inliers' mean ``dr`` (where the line is best determined).
     """
     inl = np.abs(dz - dr * tan0[s]) <= half_w
     si, x, y = s[inl], dr[inl], dz[inl]
@@ -396,7 +404,8 @@ def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0) -> tuple[np.ndarray
     slope[two] = (n[two] * sxy[two] - sx[two] * sy[two]) / det[two]
     off[two] = (sy[two] - slope[two] * sx[two]) / n[two]
     off = np.clip(off, -half_w, half_w)
-    return off, slope
+    mean_dr = np.divide(sx, n, out=np.zeros(n_sectors), where=n > 0)
+    return off, slope, mean_dr
 
 
 def zvar_ground(

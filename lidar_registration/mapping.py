@@ -87,8 +87,8 @@ class MapBuildingConfig:
     min_range_m: float = 2.0
     max_range_m: float = 80.0
     local_map_radius_m: float = 40.0
-    target_voxel_m: float = 0.5
-    target_update_distance_m: float = 4.0
+    target_voxel_m: float = 0.6
+    target_update_distance_m: float = 6.0
     target_update_scans: int = 20
     min_fitness: float = 0.3
     icp_sigma_floor_m: float = 0.02
@@ -219,6 +219,7 @@ class Mapper:
         self._last_coarse = -10**9
         self._gnss_ok_prev: bool | None = None
         self._C_at_loss: np.ndarray | None = None
+        self._reacquired = False
         self._last_key_pos: np.ndarray | None = None
         self.planar_map = None
         if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
@@ -370,6 +371,9 @@ class Mapper:
         q = np.array([np.deg2rad(cfg.drift_deg_per_metre)] * 3 + [cfg.drift_per_metre] * 3)
         self.P = self.P + np.diag((q * max(step_dist, 0.01)) ** 2)
 
+        if self._reacquired:
+            self._measure_drift(C_new)
+
         # 3. GNSS anchoring (rate-limited Kalman pull, gated by the covariance)
         if gnss_ok:
             x = _vec(C_new)
@@ -433,13 +437,24 @@ class Mapper:
             self.outages.append(OutageRecord(start_ns=int(stamp_ns)))
             self._C_at_loss = self.C.copy()
         elif not self._gnss_ok_prev and gnss_ok and self.outages:
-            o = self.outages[-1]
-            o.end_ns = int(stamp_ns)
-            if self._C_at_loss is not None and o.distance_m > 0:
-                o.drift_m = float(np.linalg.norm(self.C[:3, 3] - self._C_at_loss[:3, 3]))
-                o.drift_percent = 100.0 * o.drift_m / o.distance_m
-            _log.info("GNSS reacquired after %.0f m: drift %s m", o.distance_m, o.drift_m)
+            self.outages[-1].end_ns = int(stamp_ns)
+            self._reacquired = True  # drift measured after this scan's ICP
         self._gnss_ok_prev = gnss_ok
+
+    def _measure_drift(self, C_icp: np.ndarray) -> None:
+        """At reacquisition: the LiDAR-carried pose vs the GNSS pose, per metre driven.
+
+        ``C_icp`` (the first reacquired scan registered to the map, before any GNSS pull)
+        is where the map says the vehicle is relative to GNSS; compared with the
+        correction held when GNSS was lost, the difference is the drift accumulated by
+        LiDAR odometry over the outage (plus the change of the GNSS error itself).
+        """
+        o = self.outages[-1]
+        self._reacquired = False
+        if self._C_at_loss is not None and o.distance_m > 0:
+            o.drift_m = float(np.linalg.norm(C_icp[:3, 3] - self._C_at_loss[:3, 3]))
+            o.drift_percent = 100.0 * o.drift_m / o.distance_m
+        _log.info("GNSS reacquired after %.0f m: drift %s m", o.distance_m, o.drift_m)
 
     # ------------------------------------------------------------------ outputs
     def points(self) -> np.ndarray:

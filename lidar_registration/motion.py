@@ -82,6 +82,10 @@ class MotionCorrectionConfig:
     fov_deg: float = 360.0
     #: > 0: quantise the azimuth into N columns (TS_i = TS + column_i dt / N); 0: continuous
     n_columns: int = 0
+    #: time_source column_index: the point field holding column_i ("" = index in the row)
+    column_field: str = ""
+    #: LiDAR clock -> IMU/odometry clock: t_true = t_lidar + offset (s)
+    lidar_clock_offset_s: float = 0.0
     #: use the IMU angular rate for the rotation during the sweep
     use_imu: bool = True
     #: translation during the sweep from the odometry: pose | twist | none
@@ -170,21 +174,21 @@ def azimuth_stamps_ns(points_lidar: np.ndarray, header_ns: int,
     else:
         swept = np.mod(az - config.sweep_start_azimuth_deg, 360.0)
     frac = np.clip(swept / config.fov_deg, 0.0, 1.0)
-    if config.n_columns > 0:
-        frac = np.minimum(np.floor(frac * config.n_columns), config.n_columns - 1)
+    if config.n_columns > 0:   # nearest column: a column fires at its own azimuth
+        frac = np.clip(np.round(frac * config.n_columns), 0, config.n_columns - 1)
         frac = frac / config.n_columns
     frac = np.where(np.isfinite(frac), frac, 0.0)
     t0 = sweep_start_ns(header_ns, config.scan_period_s, config.stamp_convention)
     return t0 + np.round(frac * config.scan_period_s * 1e9).astype(np.int64)
 
 
-def column_index_stamps_ns(n_points: int, width: int, header_ns: int,
+def column_index_stamps_ns(columns: np.ndarray, n_columns: int, header_ns: int,
                            config: MotionCorrectionConfig) -> np.ndarray:
-    """Per-point times from the column of an organised cloud (columns in firing order)."""
-    width = max(int(width), 1)
-    col = np.arange(n_points) % width
+    """``TS_i = TS_frame + column_i * dt / N_columns`` from per-point column indices."""
+    n = max(int(n_columns), 1)
+    col = np.asarray(columns, dtype=np.float64)
     t0 = sweep_start_ns(header_ns, config.scan_period_s, config.stamp_convention)
-    return t0 + np.round(col * (config.scan_period_s * 1e9 / width)).astype(np.int64)
+    return t0 + np.round(col * (config.scan_period_s * 1e9 / n)).astype(np.int64)
 
 
 def target_stamp_ns(stamps_ns: np.ndarray, header_ns: int, target_time: str,
@@ -611,8 +615,14 @@ class MotionCorrector:
     def per_point_times(self, points_lidar: np.ndarray, header_ns: int,
                         field_stamps_ns: np.ndarray | None, field_valid: np.ndarray | None,
                         field_source: str, width: int = 0,
+                        columns: np.ndarray | None = None,
                         ) -> tuple[np.ndarray, np.ndarray, str]:
-        """``(stamps_ns, valid, source)`` from the time field or the sweep geometry."""
+        """``(stamps_ns, valid, source)`` (LiDAR clock) from the time field or the sweep.
+
+        ``columns``: per-point column indices (the ``column_field``) for
+        ``time_source == "column_index"``; without them the column is the index in the
+        row of an organised cloud of ``width`` columns.
+        """
         cfg = self.config
         n = len(points_lidar)
         if cfg.time_source in ("auto", "field") and field_stamps_ns is not None:
@@ -622,8 +632,13 @@ class MotionCorrector:
             raise MotionUnavailable("no_time_field", "time_source=field but the layout has none")
         finite = np.all(np.isfinite(points_lidar), axis=1)
         if cfg.time_source == "column_index":
-            return (column_index_stamps_ns(n, width or n, header_ns, cfg), finite,
-                    "column_index")
+            if columns is not None:
+                n_col = cfg.n_columns or int(np.max(columns)) + 1 if len(columns) else 1
+                return (column_index_stamps_ns(columns, n_col, header_ns, cfg), finite,
+                        f"column_index:{cfg.column_field}")
+            width = max(int(width or n), 1)
+            return (column_index_stamps_ns(np.arange(n) % width, cfg.n_columns or width,
+                                           header_ns, cfg), finite, "column_index")
         return azimuth_stamps_ns(points_lidar, header_ns, cfg), finite, "azimuth"
 
     def correct(self, points_lidar: np.ndarray, stamps_ns: np.ndarray, valid: np.ndarray,
@@ -642,16 +657,21 @@ class MotionCorrector:
             raise MotionUnavailable("sweep_too_long",
                                     f"per-point times span {span_s:.3f} s > {cfg.max_sweep_s}")
         target = target_stamp_ns(stamps_ns, header_ns, cfg.target_time, use)
-        t_lo, t_hi = min(lo, target), max(hi, target)
+        # ego-motion is on the IMU/odometry clock: t_true = t_lidar + offset
+        off = round(cfg.lidar_clock_offset_s * 1e9)
+        stamps_ns = np.asarray(stamps_ns, np.int64)
+        stamps_true = stamps_ns + off if off else stamps_ns
+        target_true = target + off
+        t_lo, t_hi = min(lo, target) + off, max(hi, target) + off
         T_bl = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
         T_out = T_bl if cfg.output_frame else None
-        out = np.asarray(points_lidar).copy()
+        out = np.array(points_lidar, copy=True)
         try:
             traj, source = self.ego.trajectory(t_lo, t_hi)
         except MotionUnavailable as exc:
             if exc.reason != "no_ego_motion" or not cfg.constant_velocity_fallback:
                 raise
-            pts = self.cv.deskew(points_lidar[use], stamps_ns[use], target,
+            pts = self.cv.deskew(points_lidar[use], stamps_true[use], target_true,
                                  np.ones(int(use.sum()), bool))
             source = "constant_velocity" if self.cv.has_velocity else "constant_velocity(init)"
             if T_out is not None:
@@ -663,8 +683,12 @@ class MotionCorrector:
             return DeskewResult(out, stamps_ns, use, target, time_source, source, span_s, warnings)
         if "imu_gap" in source:
             warnings.append("IMU gap inside the sweep: rotation from the odometry")
-        out[use] = deskew_points(points_lidar[use], stamps_ns[use], target, traj, T_bl, T_out,
-                                 cfg.time_quantum_ns)
+        if use.all():
+            out = deskew_points(points_lidar, stamps_true, target_true, traj, T_bl, T_out,
+                                cfg.time_quantum_ns)
+        else:
+            out[use] = deskew_points(points_lidar[use], stamps_true[use], target_true, traj,
+                                     T_bl, T_out, cfg.time_quantum_ns)
         if T_out is not None and (~use).any():
             out[~use] = se3.apply_T(T_out, points_lidar[~use])
         self.last_motion_source = source

@@ -148,6 +148,7 @@ class Scene:
         gid = ans["geometry_ids"].numpy()
         hit = np.isfinite(t) & (t <= pat.max_range_m)
         rng = np.random.default_rng(seed)
+        t = np.where(hit, t, 0.0)
         t = t + rng.normal(0.0, noise_m, t.shape) if noise_m > 0 else t
         # points in the sensor frame: sensor level (its own pitch removed), origin at mount
         pts_world = origin + d * t[:, None]

@@ -66,6 +66,7 @@ class PlanarMapConfig:
     seed_min_points: int = 40        # minimal support of a new surface
     seed_min_width_m: float = 0.5    # smallest in-plane spread (second axis, std) of a seed
     seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component
+    seed_max_rms_factor: float = 0.5  # a seed's rms distance to its plane <= this * sigma
     seed_ransac_iterations: int = 150
     seed_max_per_step: int = 8
     min_support_points: int = 40     # surfaces below this support are removed ...
@@ -268,6 +269,8 @@ class OnlinePlanarMap:
         if not np.all(np.isfinite(origin)):
             LOG.warning("planar map: non-finite sensor origin, update skipped")
             return
+        if len(pts) == 0 and len(self._P) == 0:
+            return
         if self._origin is None:
             self._origin = origin.copy()
         viewpoint = origin - self._origin
@@ -352,6 +355,7 @@ class OnlinePlanarMap:
         cand = self._candidates()
         N = len(self._P)
         if len(cand) == 0:
+            self._pbest = np.ones(N)
             return cand, np.zeros((N, 0)), np.full(N, -1, np.int64)
         logl = -0.5 * self._sq_dist(self._P, cand) / self.config.sigma_m ** 2
         top = np.maximum(logl.max(axis=1), self._log_star)
@@ -545,6 +549,8 @@ class OnlinePlanarMap:
             pool = np.setdiff1d(pool, members, assume_unique=True)
             if np.sqrt(vals[0, 1]) < c.seed_min_width_m:
                 continue  # a line-like group (pole, edge): not a surface
+            if np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m:
+                continue  # a thick slab of clutter, not a flat surface
             k = self._append_planes(1)
             nrm = vecs[0, :, 0]
             if nrm @ (viewpoint - mu[0]) < 0:

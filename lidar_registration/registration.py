@@ -50,10 +50,11 @@ class RegistrationConfig:
     """Fine and coarse registration parameters."""
 
     method: str = "point_to_plane"  # or "gicp"
-    source_voxel_m: float = 0.5  # scan downsampling before ICP
+    source_voxel_m: float = 0.6  # scan downsampling before ICP
     max_correspondence_m: float = 1.0
     max_iterations: int = 20
-    relative_rmse: float = 1e-6
+    relative_rmse: float = 1e-5
+    max_source_points: int = 2000
     kernel: str = "tukey"
     kernel_scale_m: float = 0.3
     normals_knn: int = 12
@@ -211,7 +212,10 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     if len(src) < cfg.min_inliers or len(target) < cfg.normals_knn:
         return empty
     reg = o3d.pipelines.registration
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=cfg.relative_rmse,
+    if len(src) > cfg.max_source_points:  # deterministic uniform subsample
+        src = src[np.linspace(0, len(src) - 1, cfg.max_source_points).astype(np.int64)]
+    crit = reg.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse,
+                                      relative_rmse=cfg.relative_rmse,
                                       max_iteration=cfg.max_iterations)
     s = _cloud(src)
     if cfg.method == "gicp":
@@ -242,8 +246,11 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     n_eff = float(w.sum()) if w is not None else float(len(corr))
     rng = float(np.linalg.norm(p - o, axis=1).mean())
     deg = degeneracy(H, max(int(round(n_eff)), 1), rng, cfg.degeneracy_threshold)
-    return IcpResult(T, float(res.fitness), float(res.inlier_rmse), int(len(corr)), H, deg,
-                     True)
+    # the point-to-plane residual RMS of the kernel inliers (open3d's inlier_rmse is
+    # the point-to-point distance, dominated by the sampling of the target)
+    inl = np.abs(r) < k
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float(res.inlier_rmse)
+    return IcpResult(T, float(res.fitness), rmse, int(len(corr)), H, deg, True)
 
 
 def remove_ground_zvar(points: np.ndarray, cell_m: float = 1.0,

@@ -138,11 +138,18 @@ class VoxelHashMap:
             self.origin = np.floor(points[0] / self._vs) * self._vs
         keys = self.voxel_keys(points)
         order = np.argsort(keys, kind="stable")
-        keys, points, dyn = keys[order], points[order], dyn[order]
-        ukeys, start, counts = np.unique(keys, return_index=True, return_counts=True)
-        group = np.repeat(np.arange(len(ukeys)), counts)
+        keys = keys[order]
+        first = np.empty(len(keys), bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        start = np.flatnonzero(first)
+        group = np.cumsum(first) - 1
         rank = np.arange(len(keys)) - start[group]
-
+        # at most K candidates per voxel go further
+        cand = rank < self._K
+        order, group, rank = order[cand], group[cand], rank[cand]
+        points, dyn = points[order], dyn[order]
+        ukeys = keys[start]
         pos = np.searchsorted(self._keys, ukeys)
         found = np.zeros(len(ukeys), bool)
         inb = pos < len(self._keys)
@@ -168,7 +175,9 @@ class VoxelHashMap:
         self._points[pslot, dest] = points[keep]
         self._tag[pslot, dest] = tag
         self._dynamic[pslot, dest] = dyn[keep]
-        np.add.at(self._count, pslot, 1)
+        # pslot is sorted by voxel: count per voxel from the run lengths
+        u, c = np.unique(pslot, return_counts=True) if len(pslot) else (pslot, pslot)
+        self._count[u] += c.astype(np.int32)
         return int(np.count_nonzero(keep))
 
     # ------------------------------------------------------------------ queries

@@ -91,6 +91,8 @@ class SimConfig:
     stationary_start_s: float = 1.0        # vehicle stands still first (IMU alignment, targets)
     speed_mps: float | None = None         # cruise speed; None: scenario default
     lane_offset_m: float = 0.0             # lateral shift of the driven line (left positive)
+    initial_speed_mps: float = 0.0         # speed at t = 0 (only with stationary_start_s = 0)
+    start_offset_m: float = 0.0            # start this far further along the route
     lidar_rate_hz: float | None = None     # None: sensor default
     horizontal_resolution_deg: float | None = None  # vlp16/hdl64 column spacing
     layout: str = "velodyne"               # velodyne | ouster (t uint32 ns)

@@ -117,15 +117,15 @@ def simulate_drive(config: SimConfig) -> Drive:
     # Route long enough for the drive at the fastest plausible speed.
     probe_speed = config.speed_mps or {"urban": 10.0, "highway": 20.0, "corridor": 1.8}[
         config.scenario]
-    world = build_world(config.scenario, probe_speed * 1.3 * config.duration_s + 30.0,
-                        config.effective_world_seed)
+    world = build_world(config.scenario, probe_speed * 1.3 * config.duration_s + 30.0 +
+                        config.start_offset_m, config.effective_world_seed)
     cruise = config.speed_mps or world.cruise_mps
-    t, s, v, a = speed_profile(world.centerline, config.duration_s, cruise,
-                               config.stationary_start_s, config.stationary,
-                               [(s0 - world.start_station, s1 - world.start_station, vz)
-                                for s0, s1, vz in world.slow_zones],
-                               a_lat_max=world.a_lat_max)
-    s_abs = s + world.start_station
+    t, s_abs, v, a = speed_profile(world.centerline, config.duration_s, cruise,
+                                   config.stationary_start_s, config.stationary,
+                                   world.slow_zones, a_lat_max=world.a_lat_max,
+                                   initial_speed=config.initial_speed_mps,
+                                   s_start=world.start_station + config.start_offset_m)
+    s = s_abs - world.start_station
     traj = Trajectory.from_centerline(world.centerline, world.terrain, t, s_abs, v, a,
                                       world.lane_offset + config.lane_offset_m)
     add_traffic(world, t, s, config.effective_world_seed * 1000 + config.seed)

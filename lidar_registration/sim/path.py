@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 
 
@@ -57,6 +58,10 @@ class Centerline:
         x = start_xy[0] + np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * ds)])
         y = start_xy[1] + np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * ds)])
         self.xy = np.column_stack([x, y])
+        # C2 interpolation in s: the trajectory (and so the IMU) must not see the 0.25 m
+        # sampling of the path as acceleration spikes.
+        self._spline = CubicSpline(self.s, np.column_stack([x, y, self.heading, self.kappa]),
+                                   axis=0)
 
     @property
     def length(self) -> float:
@@ -65,11 +70,9 @@ class Centerline:
 
     def at(self, s):
         """(xy (N, 2), heading (N,), curvature (N,)) at arc lengths s (clamped)."""
-        s = np.clip(np.asarray(s, dtype=float), 0.0, self.s[-1])
-        x = np.interp(s, self.s, self.xy[:, 0])
-        y = np.interp(s, self.s, self.xy[:, 1])
-        return np.column_stack([x, y]), np.interp(s, self.s, self.heading), np.interp(
-            s, self.s, self.kappa)
+        s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, self.s[-1])
+        v = self._spline(s)
+        return v[:, :2], v[:, 2], v[:, 3]
 
     def offset(self, s, lateral):
         """Points at arc length s and lateral offset (left positive) -> (N, 2)."""

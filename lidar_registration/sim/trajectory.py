@@ -17,7 +17,8 @@ BASE_HEIGHT_M = 0.6  # base_link (IMU) above the ground
 
 
 def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, stationary,
-                  slow_zones=(), a_lat_max=2.5, a_max=2.0, a_min=-3.0, dt=1e-3):
+                  slow_zones=(), a_lat_max=2.5, a_max=2.0, a_min=-3.0, dt=1e-3,
+                  initial_speed=0.0, s_start=0.0):
     """Arc length s(t), speed v(t), longitudinal acceleration a(t) on a dt grid.
 
     A lookahead speed controller: the target is the cruise speed capped by the curvature
@@ -30,7 +31,7 @@ def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, statio
     v = np.zeros(n)
     a = np.zeros(n)
     if stationary:
-        return t, s, v, a
+        return t, s + s_start, v, a
     kap = np.abs(centerline.kappa)
     v_curve = np.sqrt(a_lat_max / np.maximum(kap, 1e-6))
     v_cap = np.minimum(v_curve, cruise_mps)
@@ -42,9 +43,13 @@ def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, statio
     ds = centerline.ds
     for i in range(len(v_cap) - 2, -1, -1):
         v_cap[i] = min(v_cap[i], np.sqrt(v_cap[i + 1] ** 2 + 2 * b * ds))
-    si, vi, ai = 0.0, 0.0, 0.0
+    si, vi, ai = s_start, 0.0, 0.0
+    if stationary_start_s <= 0.0:
+        vi = float(initial_speed)
+    s[0], v[0] = si, vi
     for k in range(1, n):
         if t[k] < stationary_start_s:
+            s[k] = si
             continue
         target = np.interp(si + vi * 0.5, centerline.s, v_cap)
         a_cmd = np.clip(1.2 * (target - vi), a_min, a_max)

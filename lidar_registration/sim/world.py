@@ -176,7 +176,7 @@ def _build_urban(route_length_m, rng):
     planes, targets, target_tris, static_objects = [], [], {}, []
     L = cl.length
     road, park, walk = 3.5, 5.5, 14.0
-    tunnel = (start + 30.0, start + 58.0)
+    tunnel = (start + 18.0, start + 44.0)
     # Ground: road (asphalt), curb faces, sidewalks / plazas.
     mb.add(*ribbon(cl, terrain, 0, L, [-park, -road, 0.0, road, park], 0.0), LABEL_GROUND, 0.12)
     for side in (-1, 1):

@@ -60,6 +60,19 @@ def scan_array(scan, sensor: str, layout: str) -> np.ndarray:
     return arr
 
 
+def _rounded(obj: dict) -> dict:
+    """Object box with coordinates rounded to 0.1 mm (keeps the JSON small)."""
+    out = {}
+    for k, v in obj.items():
+        if isinstance(v, (list, tuple)):
+            out[k] = [round(float(x), 4) for x in v]
+        elif isinstance(v, float):
+            out[k] = round(v, 6)
+        else:
+            out[k] = v
+    return out
+
+
 def _stamp_str(ns: int) -> str:
     return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
 
@@ -211,7 +224,8 @@ def write_truth(drive, truth_dir) -> dict:
                                compressed=False, print_progress=False)
     np.save(truth_dir / "scene_labels.npy", world.labels.astype(np.int32))
     # Objects per scan.
-    objs = [{"stamp_ns": s.stamp_ns, "objects": s.objects} for s in drive.scans]
+    objs = [{"stamp_ns": s.stamp_ns, "objects": [_rounded(o) for o in s.objects]}
+            for s in drive.scans]
     (truth_dir / "objects.json").write_text(json.dumps(objs))
     # Per-point truth.
     offsets = np.concatenate([[0], np.cumsum([len(s.true_range_m) for s in drive.scans])])

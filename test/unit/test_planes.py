@@ -25,8 +25,7 @@ def _normal_errors_deg(planes, truth):
         for t in truth:
             ang = np.rad2deg(np.arctan2(np.linalg.norm(np.cross(p.normal, t["normal"])),
                                         abs(p.normal @ t["normal"])))
-            off = abs(abs(p.normal @ t["normal"]) * t["offset"] * np.sign(p.normal @ t["normal"])
-                      - p.offset)
+            off = abs(p.center @ t["normal"] - t["offset"])  # estimated centre to true plane
             if ang < 5 and off < 0.2 and (best is None or ang < best):
                 best = ang
         errs.append(np.inf if best is None else best)

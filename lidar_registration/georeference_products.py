@@ -1,0 +1,75 @@
+"""Trajectory products of the georeference node: ``trajectory.tum`` and ``trajectory.csv``.
+
+Both start with ``#`` header lines naming the map frame (kind, WGS84 datum, EPSG for
+UTM) so the coordinates can be reprojected; :func:`read_trajectory_tum` parses them back.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lidar_registration.geodesy import LocalFrame
+
+__all__ = ["read_trajectory_tum", "write_trajectory_products"]
+
+
+def write_trajectory_products(output_dir: Path, frame: LocalFrame, stamps_ns: np.ndarray,
+                              positions: np.ndarray, R_map_base: np.ndarray,
+                              sigmas: np.ndarray, source: str) -> dict[str, str]:
+    """Write the TUM and CSV files; returns ``{product: file name}``.
+
+    ``sigmas`` (N, 6): east, north, up [m] and attitude errors about east, north, up [rad].
+    The CSV has WGS84 latitude / longitude / ellipsoidal height, roll / pitch / yaw (deg,
+    ZYX of ``R_map_base``; yaw from east, counter-clockwise) and the 1-sigma values.
+    """
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    stamps_ns = np.asarray(stamps_ns, np.int64)
+    q = Rotation.from_matrix(R_map_base).as_quat()
+    t_s = stamps_ns // 1_000_000_000 + (stamps_ns % 1_000_000_000) * 1e-9
+    head = [f"# map_frame: {frame.header_line()}", f"# trajectory: T_map_base, {source}"]
+    tum = output_dir / "trajectory.tum"
+    with tum.open("w") as fh:
+        fh.write("\n".join(head) + "\n# t_s x y z qx qy qz qw\n")
+        data = np.column_stack([t_s, positions, q])
+        np.savetxt(fh, data, fmt=["%.9f"] + ["%.6f"] * 3 + ["%.9f"] * 4)
+    lat, lon, h = frame.from_map(positions)
+    rpy = Rotation.from_matrix(R_map_base).as_euler("ZYX", degrees=True)[:, ::-1]
+    sig = np.asarray(sigmas, float)
+    csv = output_dir / "trajectory.csv"
+    cols = ("stamp_ns,lat_deg,lon_deg,height_m,roll_deg,pitch_deg,yaw_deg,sigma_east_m,"
+            "sigma_north_m,sigma_up_m,sigma_roll_deg,sigma_pitch_deg,sigma_yaw_deg")
+    with csv.open("w") as fh:
+        fh.write("\n".join(head) + "\n" + cols + "\n")
+        for i in range(len(stamps_ns)):
+            fh.write(f"{stamps_ns[i]},{lat[i]:.10f},{lon[i]:.10f},{h[i]:.4f},"
+                     f"{rpy[i, 0]:.5f},{rpy[i, 1]:.5f},{rpy[i, 2]:.5f},"
+                     f"{sig[i, 0]:.4f},{sig[i, 1]:.4f},{sig[i, 2]:.4f},"
+                     f"{np.degrees(sig[i, 3]):.5f},{np.degrees(sig[i, 4]):.5f},"
+                     f"{np.degrees(sig[i, 5]):.5f}\n")
+    return {"trajectory_tum": tum.name, "trajectory_csv": csv.name}
+
+
+def read_trajectory_tum(path: Path) -> tuple[LocalFrame | None, np.ndarray, np.ndarray]:
+    """``(frame or None, stamps_ns (N,), T_map_base (N, 4, 4))`` from a trajectory.tum."""
+    frame = None
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("# map_frame:"):
+            frame = LocalFrame.parse_header_line(line.split(":", 1)[1])
+        elif line and not line.startswith("#"):
+            rows.append(line.split())
+    if not rows:
+        return frame, np.zeros(0, np.int64), np.zeros((0, 4, 4))
+    sec_str = [r[0] for r in rows]
+    stamps = np.array([int(s.split(".")[0]) * 1_000_000_000 +
+                       int((s.split(".") + ["0"])[1].ljust(9, "0")[:9]) for s in sec_str],
+                      np.int64)
+    vals = np.array([[float(x) for x in r[1:8]] for r in rows])
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(vals[:, 3:7]).as_matrix()
+    T[:, :3, 3] = vals[:, :3]
+    return frame, stamps, T

@@ -1,0 +1,141 @@
+"""Messages and records of the obstacle detection node (MarkerArray, OccupancyGrid, clouds).
+
+Kept apart from the node so the conversions are unit-testable: the node wires
+topics and calls these.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from lidar_registration import msgs
+from lidar_registration.msgs.pointcloud2 import create_cloud_from_array
+from lidar_registration.obstacles import Detection, ObstacleDetectionConfig
+
+__all__ = [
+    "cluster_cloud",
+    "grid_message",
+    "make_marker",
+    "markers_message",
+    "subset_cloud",
+]
+
+_COLORS = np.array([
+    [0.90, 0.10, 0.10], [0.10, 0.60, 0.90], [0.20, 0.80, 0.20], [0.95, 0.60, 0.05],
+    [0.60, 0.20, 0.80], [0.00, 0.75, 0.75], [0.85, 0.85, 0.10], [0.90, 0.40, 0.60],
+])
+
+
+def _quat_yaw(yaw: float) -> Any:
+    return msgs.get_type("geometry_msgs/msg/Quaternion")(
+        x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
+
+
+def _pose(x: float, y: float, z: float, yaw: float = 0.0) -> Any:
+    return msgs.get_type("geometry_msgs/msg/Pose")(
+        position=msgs.get_type("geometry_msgs/msg/Point")(x=float(x), y=float(y), z=float(z)),
+        orientation=_quat_yaw(float(yaw)))
+
+
+def make_marker(header: Any, ns: str, marker_id: int, marker_type: int, action: int,
+                pose: Any = None, scale: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0), text: str = "",
+                points: list | None = None) -> Any:
+    """A ``visualization_msgs/Marker`` with every field set (rosbags needs them all)."""
+    T = msgs.get_type
+    return T("visualization_msgs/msg/Marker")(
+        header=header, ns=ns, id=int(marker_id), type=int(marker_type), action=int(action),
+        pose=pose if pose is not None else _pose(0.0, 0.0, 0.0),
+        scale=T("geometry_msgs/msg/Vector3")(x=float(scale[0]), y=float(scale[1]),
+                                             z=float(scale[2])),
+        color=T("std_msgs/msg/ColorRGBA")(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]),
+                                          a=float(rgba[3])),
+        lifetime=T("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
+        frame_locked=False, points=points or [], colors=[], texture_resource="",
+        texture=T("sensor_msgs/msg/CompressedImage")(
+            header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8)),
+        uv_coordinates=[], text=text, mesh_resource="",
+        mesh_file=T("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, np.uint8)),
+        mesh_use_embedded_materials=False)
+
+
+def markers_message(header: Any, det: Detection, det_track: np.ndarray,
+                    velocities: np.ndarray, confirmed: np.ndarray,
+                    stale_ids: list[int]) -> Any:
+    """MarkerArray: per detection a box (ns ``boxes``), its track id text (``ids``) and a
+    velocity arrow (``velocity``, confirmed tracks only), all with the track id as marker
+    id; DELETE markers (all three namespaces) for ``stale_ids``.
+
+    ``velocities`` (K, 2) in the cloud frame, ``confirmed`` (K,) bool.
+    """
+    M = msgs.get_type("visualization_msgs/msg/Marker")
+    P = msgs.get_type("geometry_msgs/msg/Point")
+    out = []
+    for k in range(det.n_objects):
+        tid = int(det_track[k])
+        c, s, yaw = det.centers[k], det.sizes[k], float(det.yaws[k])
+        rgb = _COLORS[tid % len(_COLORS)]
+        alpha = 0.6 if confirmed[k] else 0.25
+        out.append(make_marker(header, "boxes", tid, M.CUBE, M.ADD, _pose(*c, yaw),
+                               (max(s[0], 0.05), max(s[1], 0.05), max(s[2], 0.05)),
+                               (*rgb, alpha)))
+        out.append(make_marker(header, "ids", tid, M.TEXT_VIEW_FACING, M.ADD,
+                               _pose(c[0], c[1], c[2] + 0.5 * s[2] + 0.4), (0.0, 0.0, 0.6),
+                               (1.0, 1.0, 1.0, 1.0), text=str(tid)))
+        if confirmed[k]:
+            v = velocities[k]
+            start = P(x=float(c[0]), y=float(c[1]), z=float(c[2]))
+            end = P(x=float(c[0] + v[0]), y=float(c[1] + v[1]), z=float(c[2]))
+            out.append(make_marker(header, "velocity", tid, M.ARROW, M.ADD, None,
+                                   (0.15, 0.3, 0.3), (1.0, 1.0, 0.0, 1.0), points=[start, end]))
+    for tid in stale_ids:
+        for ns in ("boxes", "ids", "velocity"):
+            out.append(make_marker(header, ns, int(tid), M.CUBE, M.DELETE))
+    return msgs.get_type("visualization_msgs/msg/MarkerArray")(markers=out)
+
+
+def grid_message(header: Any, det: Detection, config: ObstacleDetectionConfig,
+                 ground_z_m: float) -> Any:
+    """``nav_msgs/OccupancyGrid`` of the elevation-grid labels.
+
+    OccupancyGrid cells are square: the 0.6 x 0.4 m cells are repeated onto a
+    resolution of their greatest common divisor (0.2 m by default). Values: -1 no
+    point, 0 free, 50 rejected obstacle cell, 100 object cell. Row-major with x along
+    the width; origin at the grid's rear-right corner at road height ``ground_z_m``.
+    """
+    cm_l = int(round(config.cell_length_m * 100))
+    cm_w = int(round(config.cell_width_m * 100))
+    res_cm = math.gcd(cm_l, cm_w) or 1
+    rx, ry = cm_l // res_cm, cm_w // res_cm
+    # (nx, ny) -> rows along y, columns along x
+    up = np.repeat(np.repeat(det.grid, rx, axis=0), ry, axis=1).T
+    info = msgs.get_type("nav_msgs/msg/MapMetaData")(
+        map_load_time=header.stamp, resolution=res_cm / 100.0, width=int(up.shape[1]),
+        height=int(up.shape[0]), origin=_pose(config.x_min_m, -config.lateral_m, ground_z_m))
+    return msgs.get_type("nav_msgs/msg/OccupancyGrid")(
+        header=header, info=info, data=np.ascontiguousarray(up, dtype=np.int8).reshape(-1))
+
+
+def subset_cloud(header: Any, array: np.ndarray, mask: np.ndarray) -> Any:
+    """PointCloud2 of the points of structured ``array`` selected by ``mask`` (all fields
+    of the input kept)."""
+    return create_cloud_from_array(header, np.ascontiguousarray(array[mask]))
+
+
+def cluster_cloud(header: Any, points: np.ndarray, cluster: np.ndarray, track_id: np.ndarray,
+                  extra: dict[str, np.ndarray] | None = None) -> Any:
+    """PointCloud2 of obstacle points: x, y, z float32, ``cluster`` int32 (object index in
+    this frame), ``track_id`` int32 (stable tracker id), plus ``extra`` float32 fields."""
+    extra = extra or {}
+    dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("cluster", "<i4"), ("track_id", "<i4")]
+    dt += [(k, "<f4") for k in extra]
+    arr = np.zeros(points.shape[0], dtype=dt)
+    arr["x"], arr["y"], arr["z"] = points[:, 0], points[:, 1], points[:, 2]
+    arr["cluster"] = cluster
+    arr["track_id"] = track_id
+    for k, v in extra.items():
+        arr[k] = v
+    return create_cloud_from_array(header, arr)

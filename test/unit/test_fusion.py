@@ -1,0 +1,127 @@
+"""Temporal fusion against exact synthetic ground truth."""
+
+import numpy as np
+import pytest
+
+from lidar_registration import fusion, se3
+from lidar_registration import motion_synthetic as ms
+
+T0 = 1_700_000_000_000_000_000
+DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
+                  "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+                  "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
+
+
+def _clouds(n_clouds=8, period_ns=100_000_000, v=(12.0, 0.3, 0.0), w_deg=(0, 0, 25.0)):
+    rng = np.random.default_rng(0)
+    world = ms.make_scene(rng, 3000)
+    drive = ms.SyntheticDrive(v_base=np.asarray(v), w_base=np.radians(w_deg),
+                              T_base_lidar=ms.make_T_base_lidar(), t0_ns=T0)
+    out = []
+    for k in range(n_clouds):
+        stamp = T0 + 1_000_000_000 + k * period_ns
+        T_wl = drive.T_world_lidar(np.array([stamp]))[0]
+        pts = se3.apply_T(se3.invert_T(T_wl), world)
+        arr = np.zeros(len(pts), DTYPE)
+        arr["x"], arr["y"], arr["z"] = pts.T
+        arr["intensity"] = k
+        arr["time"] = -rng.uniform(0, 0.1, len(pts))
+        stamps = stamp + np.round(arr["time"].astype(float) * 1e9).astype(np.int64)
+        out.append((stamp, arr, T_wl, stamps))
+    return world, drive, out
+
+
+def test_fused_points_land_on_the_world_points():
+    world, drive, clouds = _clouds()
+    tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=6))
+    for stamp, arr, T_wl, st in clouds:
+        assert tf.add(stamp, "lidar", arr, T_wl, "time", "relative", st) == []
+    fused = tf.fuse()
+    assert fused.n_frames == 6 and fused.stamp_ns == clouds[-1][0]
+    assert len(fused.points) == 6 * len(world)
+    assert fused.points.dtype.names == DTYPE.names + ("age",)
+    assert fused.points["age"].dtype == np.uint8
+    xyz = np.column_stack([fused.points[c] for c in "xyz"]).astype(float)
+    in_world = se3.apply_T(clouds[-1][2], xyz)
+    for age in range(6):
+        sel = fused.points["age"] == age
+        np.testing.assert_allclose(in_world[sel], world, atol=5e-4)
+        # age k carries the clouds k steps back (intensity tagged with the cloud index)
+        assert np.all(fused.points["intensity"][sel] == 7 - age)
+    # the per-point times are rewritten relative to the fused stamp, absolute times kept
+    sel = fused.points["age"] == 3
+    rel = fused.points["time"][sel].astype(float)
+    np.testing.assert_allclose(fused.stamp_ns + rel * 1e9, clouds[4][3], atol=200)
+
+
+def test_uint_time_field_becomes_signed_in_the_fused_cloud():
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("time_stamp", "<u4")])
+    tf = fusion.TemporalFusion()
+    for k in range(3):
+        arr = np.zeros(5, dt)
+        arr["time_stamp"] = np.arange(5) * 1000
+        stamp = T0 + k * 100_000_000
+        tf.add(stamp, "l", arr, np.eye(4), "time_stamp", "relative",
+               stamp + arr["time_stamp"].astype(np.int64))
+    fused = tf.fuse().points
+    assert fused.dtype.fields["time_stamp"][0] == np.dtype("<i4")
+    assert fused.dtype.fields["time_stamp"][1] == 12       # same offset
+    oldest = fused["age"] == 2
+    np.testing.assert_array_equal(fused["time_stamp"][oldest], np.arange(5) * 1000 - 200_000_000)
+
+
+def test_window_is_bounded_and_resets_on_gap_and_time_jump():
+    _, _, clouds = _clouds(12)
+    tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=4, max_gap_s=0.25))
+    for stamp, arr, T, st in clouds[:7]:
+        tf.add(stamp, "lidar", arr, T)
+        assert len(tf) <= 4
+    assert tf.fuse().n_frames == 4
+    # skip two clouds: a 0.3 s gap
+    events = tf.add(clouds[9][0], "lidar", clouds[9][1], clouds[9][2])
+    assert any(e.startswith("gap") for e in events) and len(tf) == 1
+    events = tf.add(clouds[8][0], "lidar", clouds[8][1], clouds[8][2])
+    assert any(e.startswith("time_jump") for e in events) and len(tf) == 1
+    assert tf.resets == {"gap": 1, "time_jump": 1}
+
+
+def test_max_age_trims_old_clouds():
+    _, _, clouds = _clouds(6)
+    cfg = fusion.TemporalFusionConfig(window_size=6, max_age_s=0.25, max_gap_s=1.0)
+    tf = fusion.TemporalFusion(cfg)
+    events = []
+    for stamp, arr, T, _ in clouds:
+        events += tf.add(stamp, "lidar", arr, T)
+    assert len(tf) == 3                     # 0.0, 0.1, 0.2 s old
+    assert any("older than" in e for e in events)
+
+
+def test_layout_change_resets():
+    _, _, clouds = _clouds(2)
+    tf = fusion.TemporalFusion()
+    tf.add(clouds[0][0], "lidar", clouds[0][1], clouds[0][2])
+    other = np.zeros(10, [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    events = tf.add(clouds[1][0], "lidar", other, clouds[1][2])
+    assert events and events[0].startswith("layout_changed")
+    assert tf.fuse().n_frames == 1
+
+
+def test_pose_buffer_interpolates_and_extrapolates_briefly():
+    _, drive, _ = _clouds(1)
+    buf = fusion.PoseBuffer(buffer_s=5.0, max_extrapolation_s=0.05)
+    st = T0 + np.arange(0, 1_000_000_001, 20_000_000)
+    for s in st:
+        buf.add(int(s), drive.T_world_base(np.array([s]))[0])
+    q = int(T0 + 333_333_333)
+    np.testing.assert_allclose(buf.pose_at(q), drive.T_world_base(np.array([q]))[0], atol=5e-3)
+    q = int(st[-1] + 30_000_000)        # constant twist: extrapolation is exact
+    np.testing.assert_allclose(buf.pose_at(q), drive.T_world_base(np.array([q]))[0], atol=1e-6)
+    assert buf.pose_at(int(st[-1] + 80_000_000)) is None
+    assert buf.pose_at(int(T0 - 1)) is None
+
+
+def test_bad_config():
+    with pytest.raises(ValueError):
+        fusion.TemporalFusionConfig(window_size=0)
+    with pytest.raises(ValueError):
+        fusion.TemporalFusionConfig(window_size=300, age_dtype="uint8")

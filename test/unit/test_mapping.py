@@ -1,0 +1,194 @@
+"""Mapper: GNSS-anchored scan-to-map registration, LiDAR odometry, outages, degeneracy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lidar_registration.mapping import MapBuildingConfig, Mapper
+from lidar_registration.mapping_synthetic import (
+    cast_scan,
+    corridor_scene,
+    mesh_to_scene,
+    street_scene,
+)
+from lidar_registration.se3 import invert_T, make_T
+
+SPS_COV = np.diag([1.5**2, 1.5**2, 0.8**2, 1e-4, 1e-4, 1e-4])
+LOST_COV = np.diag([50.0**2] * 3 + [1e-2] * 3)
+
+
+@pytest.fixture(scope="module")
+def street():
+    return mesh_to_scene(street_scene(length_m=160.0, seed=2))
+
+
+def _truth(i, v=1.0):
+    """Truth T_map_base: a gentle weave along the street, ``v`` metres per scan."""
+    x = 10.0 + v * i
+    return make_T(Rotation.from_euler("z", 0.03 * np.sin(x / 15.0)),
+                  [x, 0.8 * np.sin(x / 25.0), 1.8])
+
+
+def _gm_bias(n, sigma, tau_scans, rng):
+    """Gauss-Markov (correlated) position error, like SPS GNSS."""
+    a = np.exp(-1.0 / tau_scans)
+    b = np.zeros((n, 3))
+    b[0] = rng.normal(0, sigma, 3)
+    for i in range(1, n):
+        b[i] = a * b[i - 1] + np.sqrt(1 - a * a) * sigma * rng.normal(size=3)
+    return b
+
+
+def _rel_step_errors(T_est, T_true):
+    """Per-scan relative translation errors of a trajectory (consistency)."""
+    out = []
+    for k in range(1, len(T_est)):
+        D_est = invert_T(T_est[k - 1]) @ T_est[k]
+        D_true = invert_T(T_true[k - 1]) @ T_true[k]
+        out.append(np.linalg.norm((invert_T(D_true) @ D_est)[:3, 3]))
+    return np.array(out)
+
+
+def test_sps_noise_is_removed_from_relative_geometry(street):
+    rng = np.random.default_rng(0)
+    n = 50
+    bias = _gm_bias(n, 1.2, 30.0, rng) + rng.normal(0, 0.1, (n, 3))
+    mapper = Mapper()
+    T_true, T_prior, T_mapped = [], [], []
+    for i in range(n):
+        T = _truth(i)
+        Tn = T.copy()
+        Tn[:3, 3] += bias[i]
+        scan = cast_scan(street, T, rng=rng)
+        rec = mapper.process(i * 100_000_000, scan @ Tn[:3, :3].T + Tn[:3, 3], Tn, SPS_COV)
+        T_true.append(T)
+        T_prior.append(Tn)
+        T_mapped.append(rec.T_map_base)
+    assert sum(r.accepted for r in mapper.records) == n - 1
+    raw = _rel_step_errors(T_prior, T_true)
+    mapped = _rel_step_errors(T_mapped, T_true)
+    assert np.sqrt(np.mean(mapped**2)) < 0.03
+    assert np.sqrt(np.mean(mapped**2)) < np.sqrt(np.mean(raw**2)) / 3
+    # the map is internally consistent: the offset to truth barely changes over the drive
+    off = np.array([Tm[:3, 3] - Tt[:3, 3] for Tm, Tt in zip(T_mapped, T_true)])
+    assert np.ptp(off[:, :2], axis=0).max() < 0.25
+    assert np.ptp(bias[:, :2], axis=0).max() > 0.5  # while the GNSS error wandered
+    s = mapper.summary()
+    assert s["modes"]["gnss"] == n - 1 and s["map_points"] > 0
+
+
+def test_gnss_free_lidar_odometry_drift_below_one_percent(street):
+    rng = np.random.default_rng(1)
+    n = 60
+    mapper = Mapper()
+    T0 = _truth(0)
+    for i in range(n):
+        rec = mapper.process(i * 100_000_000, cast_scan(street, _truth(i), rng=rng))
+    # no prior: poses are relative to the first scan
+    T_rel_true = invert_T(T0) @ _truth(n - 1)
+    err = np.linalg.norm(rec.T_map_base[:3, 3] - T_rel_true[:3, 3])
+    assert err / 59.0 < 0.01
+    assert mapper.records[-1].mode == "lidar_odometry"
+
+
+def test_outage_reanchors_without_tearing_and_reports_drift(street):
+    rng = np.random.default_rng(2)
+    n = 90
+    cfg = MapBuildingConfig(reanchor_step_m=0.05)
+    mapper = Mapper(cfg)
+    rtk = np.diag([0.03**2] * 3 + [1e-5] * 3)
+    steps = []
+    for i in range(n):
+        T = _truth(i)
+        Tn = T.copy()
+        outage = 20 <= i < 50
+        if outage:  # INS dead reckoning drifting 4 cm per scan along x and y
+            Tn[:3, 3] += [0.04 * (i - 19), 0.03 * (i - 19), 0.0]
+        rec = mapper.process(i * 100_000_000,
+                             cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3],
+                             Tn, LOST_COV if outage else rtk)
+        steps.append(rec)
+        if outage:
+            assert rec.mode == "lidar_odometry"
+            # LiDAR odometry holds the pose although the prior drifts
+            assert np.linalg.norm(rec.T_map_base[:3, 3] - T[:3, 3]) < 0.3
+    assert len(mapper.outages) == 1
+    o = mapper.outages[0]
+    assert o.end_ns == 50 * 100_000_000 and o.distance_m == pytest.approx(30.0, abs=1.5)
+    assert o.drift_percent is not None and o.drift_percent < 1.0
+    # the GNSS pull never moves the map more than the rate limit per scan
+    assert max(r.anchor_step_m for r in steps) <= cfg.reanchor_step_m + 1e-9
+    final = np.linalg.norm(steps[-1].T_map_base[:3, 3] - _truth(n - 1)[:3, 3])
+    assert final < 0.1
+
+
+def test_correction_is_bounded_by_the_gnss_covariance(street):
+    rng = np.random.default_rng(3)
+    mapper = Mapper(MapBuildingConfig(max_correction_sigma=3.0, reanchor_step_m=0.2))
+    rtk = np.diag([0.02**2] * 3 + [1e-5] * 3)
+    for i in range(40):
+        T = _truth(i)
+        Tn = T.copy()
+        if i >= 10:  # the prior jumps by 1 m and stays there, "RTK" says it is good
+            Tn[:3, 3] += [0.0, 1.0, 0.0]
+        rec = mapper.process(i * 100_000_000,
+                             cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3],
+                             Tn, rtk)
+    # the map follows the (confident) GNSS: correction within 3 sigma = 6 cm
+    assert rec.correction_m <= 3.0 * 0.02 * np.sqrt(3) + 1e-6
+    assert abs(rec.T_map_base[1, 3] - Tn[1, 3]) < 0.07
+
+
+def test_corridor_degeneracy_keeps_the_prior_along_the_axis():
+    rng = np.random.default_rng(4)
+    scene = mesh_to_scene(corridor_scene())
+    mapper = Mapper()
+    cov = np.diag([0.05**2] * 3 + [1e-5] * 3)
+    for i in range(25):
+        T = make_T(Rotation.identity(), [50.0 + i, 0.0, 1.5])
+        Tn = T.copy()
+        Tn[:3, 3] += [0.02 * np.sin(i), 0.0, 0.0]
+        rec = mapper.process(i * 100_000_000,
+                             cast_scan(scene, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3], Tn,
+                             cov)
+        if i > 0:
+            assert rec.degenerate
+            # along the axis nothing constrains ICP: the estimate stays near the prior
+            assert abs(rec.T_map_base[0, 3] - Tn[0, 3]) < 0.1
+    assert mapper.summary()["degenerate_scans"] == 24
+
+
+def test_nan_points_and_empty_scans_are_handled(street):
+    mapper = Mapper()
+    T = _truth(0)
+    pts = cast_scan(street, T, rng=np.random.default_rng(5)) + T[:3, 3]
+    pts[::3] = np.nan
+    rec = mapper.process(0, pts, T, SPS_COV)
+    assert rec.n_points == np.isfinite(pts).all(axis=1).sum()
+    rec2 = mapper.process(100_000_000, np.full((10, 3), np.nan), T, SPS_COV)
+    assert rec2.n_points == 0 and not rec2.accepted
+
+
+def test_planar_map_hook_runs_on_keyframes(street):
+    planes = pytest.importorskip("lidar_registration.planes")
+    cfg = MapBuildingConfig(planes=planes.PlanarMapConfig(enabled=True))
+    mapper = Mapper(cfg)
+    rng = np.random.default_rng(6)
+    for i in range(4):
+        T = _truth(2 * i)
+        mapper.process(i * 100_000_000, cast_scan(street, T, rng=rng) @ T[:3, :3].T + T[:3, 3],
+                       T, SPS_COV)
+    assert mapper.planar_map is not None
+    assert len(mapper.planar_map.planes) > 0
+    assert "planes" in mapper.planar_map.to_json()
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        MapBuildingConfig(outage_prior="imu")
+    with pytest.raises(ValueError):
+        MapBuildingConfig(min_range_m=10.0, max_range_m=5.0)
+    with pytest.raises(ValueError):
+        MapBuildingConfig(min_fitness=2.0)
