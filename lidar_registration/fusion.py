@@ -50,6 +50,8 @@ class TemporalFusionConfig:
     buffer_s: float = 5.0
     #: the vehicle frame of the odometry (child frame)
     base_frame: str = "base_link"
+    #: true distance = odom_scale x odometry distance (calibration ``odom_scale``)
+    odom_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.window_size < 1:
@@ -63,6 +65,8 @@ class TemporalFusionConfig:
                 raise ValueError(f"{name} must be > 0")
         if self.max_extrapolation_s < 0.0 or self.max_wait_s < 0.0:
             raise ValueError("max_extrapolation_s and max_wait_s must be >= 0")
+        if not 0.5 <= self.odom_scale <= 2.0:
+            raise ValueError("odom_scale must be within [0.5, 2]")
         if not self.age_field:
             raise ValueError("age_field must not be empty")
 
@@ -75,7 +79,9 @@ class PoseBuffer:
     most ``max_extrapolation_ns``.
     """
 
-    def __init__(self, buffer_s: float = 5.0, max_extrapolation_s: float = 0.05) -> None:
+    def __init__(self, buffer_s: float = 5.0, max_extrapolation_s: float = 0.05,
+                 odom_scale: float = 1.0) -> None:
+        self.odom_scale = float(odom_scale)
         self.buffer_ns = int(buffer_s * 1e9)
         self.max_extrapolation_ns = int(max_extrapolation_s * 1e9)
         self._stamps: deque[int] = deque()
@@ -90,8 +96,10 @@ class PoseBuffer:
         return self._stamps[-1] if self._stamps else None
 
     def add(self, stamp_ns: int, T_odom_base: np.ndarray) -> bool:
-        """Add a pose; False (ignored) for a non-increasing stamp or a non-finite pose."""
-        T = np.asarray(T_odom_base, float)
+        """Add a pose (position scaled by ``odom_scale``); False (ignored) for a
+        non-increasing stamp or a non-finite pose."""
+        T = np.array(T_odom_base, dtype=float)
+        T[:3, 3] *= self.odom_scale
         if not np.all(np.isfinite(T)) or (self._stamps and stamp_ns <= self._stamps[-1]):
             return False
         self._stamps.append(int(stamp_ns))

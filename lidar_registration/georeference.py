@@ -48,7 +48,7 @@ MAX_NODES = 200_000
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """Mounting and clock calibration (the DEVELOPING.md calibration YAML, section ``calibration``).
+    """Mounting and clock calibration: the DEVELOPING.md calibration YAML (``calibration.*``).
 
     ``lever_arm_m``: LiDAR origin in base_link; ``boresight_rpy_deg``: ``R_base_lidar =
     Rotation.from_euler("xyz", rpy, degrees=True)``; ``gnss_lever_arm_m``: antenna phase

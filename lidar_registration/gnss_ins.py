@@ -87,7 +87,7 @@ class FusionConfig:
     init_gyro_bias_sigma: float = 0.002    # rad/s
     init_velocity_sigma: float = 0.5       # m/s
     init_roll_pitch_sigma_deg: float = 1.0
-    init_yaw_sigma_deg: float = 5.0
+    init_yaw_sigma_deg: float = 0.5        # heading source error (plus the fix noise term)
     initial_yaw_deg: float = float("nan")  # known yaw at the first fix (ENU, from east)
     alignment_s: float = 1.0               # window of the static alignment
     heading_init_distance_m: float = 5.0   # track length for the heading
@@ -100,7 +100,7 @@ class FusionConfig:
     fix_gate_chi2: float = 40.0            # 0 disables the innovation gate
     use_gnss_velocity: bool = True
     gnss_velocity_sigma_mps: float = 0.05  # when the message covariance is unknown
-    odometry_mode: str = "outage"          # forward speed used: always | outage | off
+    odometry_mode: str = "outage"          # forward speed used: always | outage | never
     odom_sigma_mps: float = 0.05           # when the message covariance is unknown
     nonholonomic_sigma_mps: float = 0.1    # lateral / vertical body speed (0 disables)
     outage_after_s: float = 1.5            # no fix for this long = outage
@@ -123,8 +123,8 @@ class FusionConfig:
                      "max_measurement_delay_s", "max_pending_s", "heading_init_min_speed_mps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"fusion.{name} must be >= 0")
-        if self.odometry_mode not in ("always", "outage", "off"):
-            raise ValueError("fusion.odometry_mode must be always | outage | off")
+        if self.odometry_mode not in ("always", "outage", "never"):
+            raise ValueError("fusion.odometry_mode must be always | outage | never")
         if len(self.imu_rotation_rpy_deg) != 3:
             raise ValueError("fusion.imu_rotation_rpy_deg needs 3 values")
         if len(self.fix_sigma_unknown_m) != 3 or min(self.fix_sigma_unknown_m) <= 0:
@@ -392,7 +392,7 @@ class GnssInsFusion:
         var = variance if (variance is not None and math.isfinite(variance)
                            and variance > 0) else self.cfg.odom_sigma_mps ** 2
         nh = self.cfg.nonholonomic_sigma_mps
-        if self.cfg.odometry_mode == "off" and nh <= 0:
+        if self.cfg.odometry_mode == "never" and nh <= 0:
             return Rejection("odometry_disabled", "fusion.odometry_mode is off")
         z = np.array([s * self.odom_scale, 0.0, 0.0])
         C = np.diag([var, nh * nh, nh * nh])
@@ -493,21 +493,30 @@ class GnssInsFusion:
         yaw = math.nan
         if math.isfinite(cfg.initial_yaw_deg):
             yaw, yaw_at_ns, yaw_src = math.radians(cfg.initial_yaw_deg), f0.stamp_ns, "config"
+        yaw_sigma = math.radians(cfg.init_yaw_sigma_deg)
         if yaw_src is None:
             for m in sorted((m for m in self._pre_meas if m.kind == "vel"),
                             key=lambda m: m.stamp_ns):
-                if m.stamp_ns >= f0.stamp_ns and \
-                        math.hypot(m.z[0], m.z[1]) >= max(cfg.heading_init_min_speed_mps, 1e-3):
+                speed = math.hypot(m.z[0], m.z[1])
+                sig_v = math.sqrt(max(0.5 * (m.cov[0, 0] + m.cov[1, 1]), 0.0))
+                if m.stamp_ns >= f0.stamp_ns and speed >= max(cfg.heading_init_min_speed_mps,
+                                                              10.0 * sig_v, 1e-3):
                     yaw, yaw_at_ns, yaw_src = math.atan2(m.z[1], m.z[0]), m.stamp_ns, \
                         "gnss_velocity"
+                    yaw_sigma = math.hypot(yaw_sigma, sig_v / speed)
                     break
         if yaw_src is None:
             for m in fixes[1:]:
                 d = m.z[:2] - f0.z[:2]
-                if math.hypot(d[0], d[1]) >= cfg.heading_init_distance_m:
+                dist = math.hypot(d[0], d[1])
+                # the chord must be long against the fix noise: sigma_yaw ~ sigma_h / d
+                sig_h = math.sqrt(0.5 * (f0.cov[0, 0] + f0.cov[1, 1] + m.cov[0, 0]
+                                         + m.cov[1, 1]))
+                if dist >= max(cfg.heading_init_distance_m, 10.0 * sig_h):
                     yaw = math.atan2(d[1], d[0])
                     yaw_at_ns = (f0.stamp_ns + m.stamp_ns) // 2
                     yaw_src = "gnss_track"
+                    yaw_sigma = math.hypot(yaw_sigma, sig_h / dist)
                     break
         if yaw_src is None or imu_t[-1] < yaw_at_ns:
             return
@@ -560,7 +569,7 @@ class GnssInsFusion:
         vs = cfg.init_velocity_sigma
         P[_V, _V] = np.eye(3) * vs * vs
         rp = math.radians(cfg.init_roll_pitch_sigma_deg)
-        ys = math.radians(cfg.init_yaw_sigma_deg)
+        ys = yaw_sigma
         P[_TH, _TH] = np.diag([rp * rp, rp * rp, ys * ys])
         P[_BA, _BA] = np.eye(3) * cfg.init_accel_bias_sigma ** 2
         P[_BG, _BG] = np.eye(3) * cfg.init_gyro_bias_sigma ** 2
@@ -568,6 +577,7 @@ class GnssInsFusion:
         self.kf = kf
         self.initialised = True
         self.init_info = {"t0_ns": t0, "yaw_source": yaw_src,
+                          "yaw_sigma_deg": math.degrees(yaw_sigma),
                           "yaw_deg": math.degrees(yaw0), "roll_deg": math.degrees(roll),
                           "pitch_deg": math.degrees(pitch)}
         log.info("GNSS/INS initialised at %d: yaw %.2f deg from %s, roll %.2f pitch %.2f",

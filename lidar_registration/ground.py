@@ -71,6 +71,9 @@ class GroundConfig:
     """Search window around the prior for the height estimate."""
     prefilter_height_m: float = 0.5
     """Points higher than this above the expected road stay out of the histogram."""
+    prefilter_slope_deg: float = 1.0
+    """The pre-filter height grows by tan(this) per metre from the anchor (the road line
+    is extrapolated from the last supported band, so far bands allow more)."""
     band_m: float = 0.2
     """Full width of the band around a swept line in which points are counted."""
     ground_tolerance_m: float = 0.2
@@ -89,9 +92,17 @@ class GroundConfig:
     max_pitch_change_deg: float = 5.0
     """Largest pitch change of the road line from one distance band to the next."""
     fit_max_points: int = 12000
-    """The profile is fitted on a stride subsample of at most this many points."""
+    """The profile is fitted on a random subsample of about this many points."""
     neighbour_sectors: int = 2
+    sector_outlier_deg: float = 1.0
+    """A sector's road pitch deviating more than this from its neighbours' median is
+    replaced (an object's lowest ring taken for road)."""
     """A sector with too little support takes the line of its ±N neighbouring sectors."""
+    step_height_m: float = 0.0
+    """Ground candidates more than this above the lowest point of their ``step_cell_m``
+    cell are not ground (curb faces, façade and object feet); 0 disables."""
+    step_cell_m: float = 0.25
+    step_extent_m: float = 60.0
     use_reflectance: bool = False
     """Keep high-reflectance points (lane markings) in the histogram regardless of height."""
     reflectance_threshold: float = 0.8
@@ -170,8 +181,9 @@ def estimate_sensor_height(
     sel = (np.abs(pts[:, 1]) < corridor_m) & (ax > 1.0) & (ax < x_max_m)
     sel &= pts[:, 2] < -prior_m + search_m + 0.5
     x, z = pts[sel, 0], pts[sel, 2]
-    if x.size > max_points:  # stride subsample: the fit needs a few hundred points
-        x, z = x[:: x.size // max_points + 1], z[:: z.size // max_points + 1]
+    if x.size > max_points:  # subsample: the fit needs a few hundred points
+        pick = np.random.default_rng(0).random(x.size) < max_points / x.size
+        x, z = x[pick], z[pick]
     if x.size < min_points:
         return float(prior_m)
     cands = prior_m + np.arange(-search_m, search_m + 1e-9, 0.05)
@@ -222,9 +234,46 @@ def classify_ground(
     else:
         h = prior
     if config.method == "zvar":
-        return zvar_ground(pts, config, valid=valid, sensor_height_m=h)
-    return line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
-                             sensor_height_m=h)
+        res = zvar_ground(pts, config, valid=valid, sensor_height_m=h)
+    else:
+        res = line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
+                                sensor_height_m=h)
+    if config.step_height_m > 0.0:
+        step = local_step_points(pts, res.is_ground, config.step_cell_m, config.step_height_m,
+                                 config.step_extent_m)
+        res.is_ground &= ~step
+        res.profile["n_step_points"] = int(np.count_nonzero(step))
+    return res
+
+
+def local_step_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
+                      step_m: float, extent_m: float, neighbourhood: int = 3) -> np.ndarray:
+    """Candidates more than ``step_m`` above the lowest point around their ``cell_m`` cell
+    (``neighbourhood`` x ``neighbourhood`` cells).
+
+    A road surface is locally flat: within a 25 cm cell its points lie within the noise
+    of the lowest one. Points on a small vertical step that the road line's tolerance
+    would accept (a curb face, the foot of a façade or of a car, the lowest ring on an
+    object) stand above the cell's lowest point. Cells cover ``|x|, |y| < extent_m``.
+    """
+    pts = np.asarray(points, dtype=float)
+    out = np.zeros(pts.shape[0], dtype=bool)
+    n_side = int(math.ceil(2.0 * extent_m / cell_m))
+    with np.errstate(invalid="ignore"):
+        ij = np.floor((pts[:, :2] + extent_m) / cell_m)
+    ok = np.all((ij >= 0) & (ij < n_side), axis=1) & np.isfinite(pts[:, 2])
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    flat = ij[idx, 0].astype(np.int64) * n_side + ij[idx, 1].astype(np.int64)
+    cell_min = np.full(n_side * n_side, np.inf)
+    np.minimum.at(cell_min, flat, pts[idx, 2])
+    if neighbourhood > 1:
+        cell_min = ndimage.minimum_filter(cell_min.reshape(n_side, n_side), size=neighbourhood,
+                                          mode="constant", cval=np.inf).reshape(-1)
+    above = pts[idx, 2] - cell_min[flat] > step_m
+    out[idx] = above & candidates[idx]
+    return out
 
 
 def line_sweep_ground(
@@ -268,15 +317,18 @@ def line_sweep_ground(
         refl = np.asarray(reflectance, dtype=float).reshape(-1)[vidx]
         bright = np.nan_to_num(refl, nan=0.0) > config.reflectance_threshold
 
-    # fit on a stride subsample (the profile is smooth; classification uses all points)
+    # fit on a random subsample (fixed seed: deterministic); a stride would alias with
+    # the ring order of organised clouds and drop whole rings
     fit = np.arange(vidx.size)
     if vidx.size > config.fit_max_points:
-        fit = fit[:: int(math.ceil(vidx.size / config.fit_max_points))]
+        keep_fit = np.random.default_rng(0).random(vidx.size) < config.fit_max_points / vidx.size
+        fit = fit[keep_fit]
     fband = band[fit]
     order = fit[np.argsort(fband, kind="stable")]
     bounds = np.searchsorted(band[order], np.arange(n_bands + 1))
     half_w = 0.5 * config.band_m
     max_change = math.radians(config.max_pitch_change_deg)
+    prefilter_growth = math.tan(math.radians(config.prefilter_slope_deg))
     # per sector, lines are swept through an anchor: the end of the last band whose own
     # fit was trusted (initially the ground point under the origin, (0, -h))
     anchor_r = np.zeros(n_sectors)
@@ -292,7 +344,7 @@ def line_sweep_ground(
         dr = np.maximum(dr_true, 0.5)
         dz = z[sl] - anchor_z[s]
         # height pre-filter: relative to the road line continued from the anchor
-        keep = (dz - dr * tan_prev[s]) < config.prefilter_height_m
+        keep = (dz - dr * tan_prev[s]) < config.prefilter_height_m + dr * prefilter_growth
         if bright is not None:
             keep |= bright[sl]
         s, dr, dr_true, dz = s[keep], dr[keep], dr_true[keep], dz[keep]
@@ -322,6 +374,11 @@ def line_sweep_ground(
             nb_ok = nb_sup >= config.min_support
             best_tan = np.where(trusted, sec_tan, np.where(nb_ok, tan_bins[nb_best], tan_prev))
             off = np.where(trusted, sec_off, 0.0)
+            # a sector whose road ends far from its neighbours' (an object's lowest ring
+            # taken for road) takes the neighbours' median height instead
+            best_tan, off, trusted = _sector_outliers(
+                anchor_r, anchor_z, off, best_tan, trusted, edges[k + 1],
+                config.neighbour_sectors, config.sector_outlier_deg)
         z0[:, k] = anchor_z + off + (r_k - anchor_r) * best_tan
         tan_pitch[:, k] = best_tan
         support[:, k] = sup
@@ -360,6 +417,27 @@ def _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors) -> n
     diff = np.bincount(so * width + lo, minlength=n_sectors * width)
     diff -= np.bincount(so * width + hi + 1, minlength=n_sectors * width)
     return np.cumsum(diff.reshape(n_sectors, width), axis=1)[:, :n_bins]
+
+
+def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_deg):
+    """Replace sector lines whose pitch deviates from the median pitch of the trusted
+    sectors within ``±nb`` by more than ``max_dev_deg`` (an object's lowest ring taken
+    for road tilts one sector; a real slope or roll tilts its neighbours alike). The
+    replaced sector takes the median pitch from its anchor and becomes untrusted (its
+    anchor does not move)."""
+    if nb < 1:
+        return tan, off, trusted
+    win = np.stack([np.roll(np.where(trusted, tan, np.nan), j) for j in range(-nb, nb + 1)])
+    n_ok = np.sum(np.isfinite(win), axis=0)
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(np.where(n_ok[None, :] >= 3, win, 0.0), axis=0)
+    bad = trusted & (n_ok >= 3) & (np.abs(np.arctan(tan) - np.arctan(med))
+                                   > np.radians(max_dev_deg))
+    if not bad.any():
+        return tan, off, trusted
+    tan = np.where(bad, med, tan)
+    off = np.where(bad, 0.0, off)
+    return tan, off, trusted & ~bad
 
 
 def _plateau_centre(counts: np.ndarray) -> np.ndarray:
@@ -451,7 +529,8 @@ def zvar_ground(
     mean2 = mean.reshape(shape)
     low = ndimage.minimum_filter(mean2, size=size, mode="constant", cval=np.inf).ravel()
     flat_cell = occupied & (var <= config.zvar_max_std_m ** 2)
-    ground_cell = flat_cell & (mean - low <= config.zvar_max_step_m)
+    with np.errstate(invalid="ignore"):  # empty cells: inf - inf
+        ground_cell = flat_cell & (mean - low <= config.zvar_max_step_m)
     gmean = np.where(ground_cell, mean, np.inf).reshape(shape)
     level = ndimage.minimum_filter(gmean, size=size, mode="constant", cval=np.inf).ravel()
     level = np.where(np.isfinite(level), level, -h)

@@ -68,7 +68,8 @@ except ImportError:  # pragma: no cover - exercised only without planes.py
         enabled: bool = False
 
 
-__all__ = ["MapBuildingConfig", "Mapper", "ScanRecord", "OutageRecord", "PlanarMapConfig"]
+__all__ = ["MapBuildingConfig", "Mapper", "ScanRecord", "OutageRecord", "PlanarMapConfig",
+           "map_crs"]
 
 _log = logging.getLogger(__name__)
 
@@ -81,6 +82,18 @@ class MapBuildingConfig:
 
     map_frame: str = "map"
     base_frame: str = "base_link"
+    input_mode: str = "georeferenced"  # or "sensor": raw clouds, pure LiDAR odometry
+    # CRS of the map frame (same names as the georeference node's, share them via /**)
+    map_projection: str = "enu"  # enu | utm
+    datum_lat_deg: float = float("nan")
+    datum_lon_deg: float = float("nan")
+    datum_h_m: float = float("nan")
+    utm_epsg: int = 0  # 0: the zone of the datum
+    output_dir: str = ""
+    map_publish_period_s: float = 5.0
+    map_publish_points_per_voxel: int = 1
+    odometry_buffer_s: float = 10.0
+    max_wait_s: float = 1.0
     voxel_map: VoxelMapConfig = VoxelMapConfig()
     registration: RegistrationConfig = RegistrationConfig()
     planes: PlanarMapConfig = PlanarMapConfig(enabled=False)
@@ -94,6 +107,7 @@ class MapBuildingConfig:
     icp_sigma_floor_m: float = 0.02
     prior_step_sigma_m: float = 0.3  # per-scan uncertainty of the predicted correction
     prior_step_sigma_deg: float = 0.5
+    cv_step_sigma_m: float = 1.0  # per-scan uncertainty of a constant-velocity prediction
     drift_per_metre: float = 0.005  # random-walk drift of scan-to-map registration
     drift_deg_per_metre: float = 0.005
     gnss_correlation_time_s: float = 30.0
@@ -109,6 +123,13 @@ class MapBuildingConfig:
     max_path_poses: int = 100000
 
     def __post_init__(self) -> None:
+        if self.input_mode not in ("georeferenced", "sensor"):
+            raise ValueError(f"input_mode must be georeferenced or sensor, got "
+                             f"{self.input_mode!r}")
+        if self.map_projection not in ("enu", "utm"):
+            raise ValueError("map_projection must be 'enu' or 'utm'")
+        if self.map_publish_period_s < 0 or self.map_publish_points_per_voxel < 1:
+            raise ValueError("map_publish_period_s must be >= 0, points_per_voxel >= 1")
         if self.outage_prior not in ("constant_velocity", "georeferenced"):
             raise ValueError("outage_prior must be constant_velocity or georeferenced, got "
                              f"{self.outage_prior!r}")
@@ -116,6 +137,7 @@ class MapBuildingConfig:
             raise ValueError("need 0 < min_range_m < max_range_m")
         for name in ("local_map_radius_m", "target_voxel_m", "target_update_distance_m",
                      "icp_sigma_floor_m", "prior_step_sigma_m", "prior_step_sigma_deg",
+                     "cv_step_sigma_m",
                      "gnss_correlation_time_s", "gnss_lost_sigma_m", "max_correction_sigma",
                      "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m"):
             if not getattr(self, name) > 0:
@@ -148,6 +170,7 @@ class ScanRecord:
     drift_sigma_m: float = 0.0
     accepted: bool = False
     keyframe: bool = False
+    gated: bool = False  # the correction hit the covariance gate
     time_ms: float = 0.0
     T_map_base: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
 
@@ -197,6 +220,29 @@ def rt_cov_to_ros(cov6: np.ndarray) -> np.ndarray:
     """[rx ry rz x y z] -> ROS order [x y z rx ry rz]."""
     idx = np.array([3, 4, 5, 0, 1, 2])
     return np.asarray(cov6, float)[np.ix_(idx, idx)]
+
+
+def map_crs(cfg: MapBuildingConfig):
+    """The :class:`~lidar_registration.map_io.MapCRS` of the map frame, or None if unknown.
+
+    UTM: ``utm_epsg``, or the WGS84 zone of the datum (EPSG 326zz north / 327zz south).
+    ENU: the datum; unknown (None) while the datum parameters are NaN.
+    """
+    from lidar_registration.map_io import MapCRS
+
+    lat, lon, h = cfg.datum_lat_deg, cfg.datum_lon_deg, cfg.datum_h_m
+    known = bool(np.isfinite([lat, lon]).all())
+    if cfg.map_projection == "utm":
+        if cfg.utm_epsg:
+            return MapCRS(epsg=cfg.utm_epsg)
+        if not known:
+            return None
+        zone = int((lon + 180.0) // 6.0) % 60 + 1
+        return MapCRS(epsg=(32600 if lat >= 0 else 32700) + zone)
+    if not known:
+        return None
+    return MapCRS(origin_lat_deg=lat, origin_lon_deg=lon,
+                  origin_h_m=float(h) if np.isfinite(h) else 0.0)
 
 
 class Mapper:
@@ -300,7 +346,10 @@ class Mapper:
         self._track_outage(stamp_ns, gnss_ok)
 
         # 1. prediction of C
-        use_cv = (not have_prior) or (not gnss_ok and cfg.outage_prior == "constant_velocity")
+        # constant velocity without a prior, in an outage, and on the first scan after one
+        # (the georeferenced pose jumps back to GNSS there: the map keeps the LiDAR pose)
+        use_cv = (not have_prior) or self._reacquired or (
+            not gnss_ok and cfg.outage_prior == "constant_velocity")
         C_pred = self.C.copy()
         if use_cv:
             T_cv = self._predict_cv(stamp_ns)
@@ -347,11 +396,21 @@ class Mapper:
                 C_icp = _Tr(self._target_centre - p0) @ res.T
                 d_icp = _vec(C_icp @ invert_T(C_pred))
                 s2 = max(res.inlier_rmse_m, cfg.icp_sigma_floor_m) ** 2
-                W_icp = res.hessian / s2
+                if use_cv:
+                    # constant-velocity prior: weaker, and none before two poses exist;
+                    # ICP keeps its full information (a weak direction is still ICP's)
+                    W = res.hessian / s2
+                    Wp = W_prior * (cfg.prior_step_sigma_m / cfg.cv_step_sigma_m) ** 2 \
+                        if len(self._T_hist) >= 2 else np.zeros((6, 6))
+                else:
+                    # georeferenced prior: degenerate directions keep the prior
+                    H = res.degeneracy.constrained_hessian
+                    W = (res.hessian if H is None else H) / s2
+                    Wp = W_prior
                 if rec.mode == "coarse":
                     d = d_icp  # no prior to speak of
                 else:
-                    d = np.linalg.solve(W_prior + W_icp, W_icp @ d_icp)
+                    d = np.linalg.lstsq(Wp + W, W @ d_icp, rcond=None)[0]
                 C_new = _mat(d) @ C_pred
                 rec.icp_step_m = float(np.linalg.norm(d[3:]))
                 rec.accepted = True
@@ -379,22 +438,31 @@ class Mapper:
             x = _vec(C_new)
             S_eff = S_g * max(1.0, cfg.gnss_correlation_time_s / dt_s)
             K = self.P @ np.linalg.inv(self.P + S_eff)
-            x_target = x - K @ x
-            # bounded by the GNSS covariance: pull inside the Mahalanobis gate
-            m2 = float(x_target[3:] @ np.linalg.solve(S_g[3:, 3:], x_target[3:]))
-            gate = cfg.max_correction_sigma
-            if m2 > gate ** 2:
-                x_target[3:] *= gate / np.sqrt(m2)
-            step = x_target - x
+            step_des = -K @ x
+            step = step_des.copy()
+            f = 1.0
             st = np.linalg.norm(step[3:])
             if st > cfg.reanchor_step_m:
-                step[3:] *= cfg.reanchor_step_m / st
+                f = min(f, cfg.reanchor_step_m / st)
             sr = np.linalg.norm(step[:3])
             lim_r = np.deg2rad(cfg.reanchor_step_deg)
             if sr > lim_r:
-                step[:3] *= lim_r / sr
-            C_new = _mat(x + step)
-            self.P = (np.eye(6) - K) @ self.P
+                f = min(f, lim_r / sr)
+            step *= f
+            x_new = x + step
+            # only the applied fraction of the GNSS update is information gained
+            self.P = (np.eye(6) - f * K) @ self.P
+            # the correction is bounded by the covariance: a hard Mahalanobis gate on the
+            # translation with the GNSS covariance plus the mapper's own drift covariance
+            G = S_g[3:, 3:] + self.P[3:, 3:]
+            m2 = float(x_new[3:] @ np.linalg.solve(G, x_new[3:]))
+            gate = cfg.max_correction_sigma
+            if m2 > gate ** 2:
+                x_new[3:] *= gate / np.sqrt(m2)
+                rec.gated = True
+                _log.warning("map/GNSS disagreement %.1f sigma: correction clamped to the "
+                             "%.0f-sigma gate", np.sqrt(m2), gate)
+            C_new = _mat(x_new)
             rec.anchor_step_m = float(np.linalg.norm(step[3:]))
         self.C = C_new
         if rec.mode == "init" and self.map.n_points > 0:

@@ -86,6 +86,8 @@ class MotionCorrectionConfig:
     column_field: str = ""
     #: LiDAR clock -> IMU/odometry clock: t_true = t_lidar + offset (s)
     lidar_clock_offset_s: float = 0.0
+    #: true distance = odom_scale x odometry distance (calibration ``odom_scale``)
+    odom_scale: float = 1.0
     #: use the IMU angular rate for the rotation during the sweep
     use_imu: bool = True
     #: translation during the sweep from the odometry: pose | twist | none
@@ -130,6 +132,8 @@ class MotionCorrectionConfig:
             raise ValueError("scan_period_s must be in (0, 10]")
         if not 0.0 < self.fov_deg <= 360.0:
             raise ValueError("fov_deg must be in (0, 360]")
+        if not 0.5 <= self.odom_scale <= 2.0:
+            raise ValueError("odom_scale must be within [0.5, 2]")
         if self.n_columns < 0 or self.time_quantum_ns < 0:
             raise ValueError("n_columns and time_quantum_ns must be >= 0")
         for name in ("max_imu_gap_s", "max_extrapolation_s", "max_wait_s", "buffer_s",
@@ -220,16 +224,31 @@ def relative_sweep_poses(trajectory: se3.PoseTrajectory, stamps_ns: np.ndarray, 
     T_ob_target = trajectory.pose_T(int(target_ns))
     # left factor L = T_out_L T_bl^-1 T_ob(target)^-1, right factor T_bl
     L = T_out @ se3.invert_T(T_bl) @ se3.invert_T(T_ob_target)
-    R = Rotation.from_quat(quat).as_matrix() if len(quat) else np.zeros((0, 3, 3))
+    R = _quat_to_matrix(quat)
     R_bl, t_bl = T_bl[:3, :3], T_bl[:3, 3]
     # T_ob(t) T_bl = [R R_bl, R t_bl + t]
-    R_full = L[:3, :3] @ R @ R_bl
-    t_full = np.einsum("ij,nj->ni", L[:3, :3], np.einsum("nij,j->ni", R, t_bl) + trans) \
-        + L[:3, 3]
+    R_full = np.matmul(np.matmul(L[:3, :3], R), R_bl)
+    t_full = (R @ t_bl + trans) @ L[:3, :3].T + L[:3, 3]
     out = np.empty((len(quat), 3, 4))
     out[:, :, :3] = R_full
     out[:, :, 3] = t_full
     return out
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit scalar-last quaternions (K, 4) -> rotation matrices (K, 3, 3)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def _apply_per_point(A: np.ndarray, idx: np.ndarray | None, points: np.ndarray,
@@ -364,14 +383,19 @@ class EgoMotion:
     def add_odometry(self, stamp_ns: int, T_odom_base: np.ndarray,
                      linear_velocity: np.ndarray | None = None,
                      angular_velocity: np.ndarray | None = None) -> bool:
-        """Add one odometry sample (pose ``T_odom_base``, twist in the base frame)."""
+        """Add one odometry sample (pose ``T_odom_base``, twist in the base frame).
+
+        Positions and velocities are multiplied by ``odom_scale`` (true distance =
+        scale x odometry distance).
+        """
         T = np.asarray(T_odom_base, float)
         v = np.zeros(3) if linear_velocity is None else np.asarray(linear_velocity, float)
         w = np.zeros(3) if angular_velocity is None else np.asarray(angular_velocity, float)
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
             return False
         q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        ok = self.odom.add(stamp_ns, np.concatenate([T[:3, 3], q, v, w]))
+        k = self.config.odom_scale          # distances scaled at ingestion
+        ok = self.odom.add(stamp_ns, np.concatenate([k * T[:3, 3], q, k * v, w]))
         self.odom.trim_before(stamp_ns - int(self.config.buffer_s * 1e9))
         return ok
 
@@ -647,16 +671,19 @@ class MotionCorrector:
         """Deskew one sweep with known per-point times; raises :class:`MotionUnavailable`."""
         cfg = self.config
         warnings: list[str] = []
-        use = valid & np.all(np.isfinite(points_lidar), axis=1)
-        if not use.any():
+        use = np.isfinite(points_lidar).all(axis=1)
+        use &= valid
+        all_used = bool(use.all())
+        if not all_used and not use.any():
             raise MotionUnavailable("no_valid_points", "no finite point with a valid time")
-        s = stamps_ns[use]
+        s = stamps_ns if all_used else stamps_ns[use]
         lo, hi = int(s.min()), int(s.max())
         span_s = (hi - lo) * 1e-9
         if span_s > cfg.max_sweep_s:
             raise MotionUnavailable("sweep_too_long",
                                     f"per-point times span {span_s:.3f} s > {cfg.max_sweep_s}")
-        target = target_stamp_ns(stamps_ns, header_ns, cfg.target_time, use)
+        target = {"start": lo, "middle": lo + (hi - lo) // 2, "end": hi,
+                  "header": int(header_ns)}[cfg.target_time]
         # ego-motion is on the IMU/odometry clock: t_true = t_lidar + offset
         off = round(cfg.lidar_clock_offset_s * 1e9)
         stamps_ns = np.asarray(stamps_ns, np.int64)
@@ -665,7 +692,6 @@ class MotionCorrector:
         t_lo, t_hi = min(lo, target) + off, max(hi, target) + off
         T_bl = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
         T_out = T_bl if cfg.output_frame else None
-        out = np.array(points_lidar, copy=True)
         try:
             traj, source = self.ego.trajectory(t_lo, t_hi)
         except MotionUnavailable as exc:
@@ -676,6 +702,7 @@ class MotionCorrector:
             source = "constant_velocity" if self.cv.has_velocity else "constant_velocity(init)"
             if T_out is not None:
                 pts = se3.apply_T(T_out, pts).astype(pts.dtype)
+            out = np.array(points_lidar, copy=True)
             out[use] = pts
             if not self.cv.has_velocity:
                 warnings.append("constant-velocity fallback has no velocity yet: sweep unchanged")
@@ -687,9 +714,10 @@ class MotionCorrector:
             out = deskew_points(points_lidar, stamps_true, target_true, traj, T_bl, T_out,
                                 cfg.time_quantum_ns)
         else:
+            out = np.array(points_lidar, copy=True)
             out[use] = deskew_points(points_lidar[use], stamps_true[use], target_true, traj,
                                      T_bl, T_out, cfg.time_quantum_ns)
-        if T_out is not None and (~use).any():
+        if T_out is not None and not all_used:
             out[~use] = se3.apply_T(T_out, points_lidar[~use])
         self.last_motion_source = source
         return DeskewResult(out, stamps_ns, use, target, time_source, source, span_s, warnings)

@@ -10,7 +10,10 @@ Steps after motion correction and temporal fusion (done upstream):
    cell when its count is at least the density threshold, scaled with the number of
    fused frames (``density_threshold`` at ``density_reference_frames``), and its
    maximum height is below ``max_height_m``;
-5. 8-connected components of obstacle cells (``scipy.ndimage.label``);
+5. 8-connected components of obstacle cells (``scipy.ndimage.label``); cells without
+   any point next to obstacle cells bridge them (``gap_fill_cells``: a sparse sensor
+   leaves empty cells between its rings on one car roof; observed free cells, with
+   road points, never bridge, so a pedestrian next to a pole stays two objects);
 6. filtering: objects of at most ``max_width_m`` by ``max_length_m`` and at least
    ``min_cells`` cells, each reported as an oriented bounding box (minimum-area
    rectangle of its points, searched over ``box_angle_steps`` orientations) with its
@@ -79,6 +82,9 @@ class ObstacleDetectionConfig:
     max_width_m: float = 3.0
     max_length_m: float = 12.0
     min_cells: int = 2
+    gap_fill_cells: int = 2
+    """Unobserved cells (no point) within this many cells of an obstacle cell connect
+    obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
     age_field: str = "age"
@@ -102,6 +108,8 @@ class ObstacleDetectionConfig:
             raise ValueError("range_behind_m must be >= 0")
         if self.density_threshold < 1 or self.min_density < 1:
             raise ValueError("density_threshold and min_density must be >= 1")
+        if self.gap_fill_cells < 0:
+            raise ValueError("gap_fill_cells must be >= 0")
         if self.density_reference_frames < 1 or self.min_cells < 1:
             raise ValueError("density_reference_frames and min_cells must be >= 1")
         if self.box_angle_steps < 1:
@@ -195,8 +203,18 @@ def detect_obstacles(
     count = np.bincount(flat[ci], minlength=nx * ny)
     max_h = np.full(nx * ny, -np.inf)
     np.maximum.at(max_h, flat[ci], ground.height_m[ci])
-    obstacle = (count >= thr) & (max_h < config.max_height_m)
-    labels, n_comp = ndimage.label(obstacle.reshape(nx, ny), structure=np.ones((3, 3), bool))
+    obstacle = ((count >= thr) & (max_h < config.max_height_m)).reshape(nx, ny)
+    eight = np.ones((3, 3), bool)
+    connect = obstacle
+    if config.gap_fill_cells > 0:
+        # cells with no point at all next to obstacle cells (between the rings on a car
+        # roof, occluded by the object) connect its parts; observed free cells do not
+        # geodesic dilation: grow only through unobserved cells
+        unknown = ~seen.reshape(nx, ny)
+        connect = ndimage.binary_dilation(obstacle, eight, iterations=config.gap_fill_cells,
+                                          mask=unknown | obstacle)
+    labels, n_comp = ndimage.label(connect, structure=eight)
+    labels[~obstacle] = 0
     empty = _empty(n, grid, ground, thr, point_cluster)
     if n_comp == 0:
         empty.grid = grid

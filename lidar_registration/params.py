@@ -119,7 +119,7 @@ def config_from_dict(cls: type, values: dict[str, Any] | None = None, prefix: st
         name = prefix + f.name
         if dataclasses.is_dataclass(tp):
             sub = {k: v for k, v in values.items() if k.startswith(name + ".")}
-            kwargs[f.name] = config_from_dict(tp, sub, name + ".", strict=False)
+            kwargs[f.name] = config_from_dict(tp, sub, name + ".", strict=strict)
             consumed.update(sub)
             continue
         if name in values:
@@ -128,7 +128,7 @@ def config_from_dict(cls: type, values: dict[str, Any] | None = None, prefix: st
     if strict:
         unknown = sorted(set(values) - consumed)
         if unknown:
-            known = ", ".join(n for n, _, _ in config_fields(cls))
+            known = ", ".join(n for n, _, _ in config_fields(cls, prefix))
             raise ParameterError(unknown[0], f"unknown parameter (known: {known})")
     try:
         return cls(**kwargs)

@@ -65,10 +65,12 @@ class PlanarMapConfig:
     max_active_points: int = 30000   # hard bound of the active set (oldest retired first)
     seed_min_points: int = 40        # minimal support of a new surface
     seed_min_width_m: float = 0.5    # smallest in-plane spread (second axis, std) of a seed
-    seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component
+    seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component ...
+    seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
     seed_max_rms_factor: float = 0.5  # a seed's rms distance to its plane <= this * sigma
     seed_ransac_iterations: int = 150
     seed_max_per_step: int = 8
+    max_rms_factor: float = 1.0      # surfaces thicker than this * sigma are removed
     min_support_points: int = 40     # surfaces below this support are removed ...
     remove_after_steps: int = 3      # ... once they are this many steps old
     merge_angle_deg: float = 6.0
@@ -504,9 +506,15 @@ class OnlinePlanarMap:
             d = n @ mu
         return n, d, np.abs(P @ n - d) < thresh
 
-    def _component(self, Q: np.ndarray, n: np.ndarray) -> np.ndarray:
-        """Mask of the largest 2-D connected component of in-plane points Q."""
-        cell = self.config.seed_cell_m
+    def _component(self, Q: np.ndarray, n: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+        """Mask of the largest 2-D connected component of in-plane points Q.
+
+        The cell grows with the median range so that the scan lines of a far surface
+        connect.
+        """
+        c = self.config
+        rng_m = float(np.median(np.linalg.norm(Q - viewpoint, axis=1)))
+        cell = max(c.seed_cell_m, c.seed_cell_per_m * rng_m)
         ref = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
         e1 = np.cross(n, ref)
         e1 /= np.linalg.norm(e1)
@@ -537,7 +545,7 @@ class OnlinePlanarMap:
                 break
             n, d, inl = found
             members = pool[inl]
-            comp = self._component(self._P[members], n)
+            comp = self._component(self._P[members], n, viewpoint)
             members = members[comp]
             if len(members) < c.seed_min_points:
                 # not enough connected support: drop these hypothesis inliers from the pool
@@ -628,7 +636,8 @@ class OnlinePlanarMap:
             return
         old = (self._step - self._born) >= c.remove_after_steps
         weak = self._support() < c.min_support_points
-        drop = old & weak
+        thick = self._rms > c.max_rms_factor * c.sigma_m
+        drop = (old & weak) | thick
         if np.any(drop):
             self._keep_planes(~drop)
 

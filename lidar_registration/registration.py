@@ -58,7 +58,8 @@ class RegistrationConfig:
     kernel: str = "tukey"
     kernel_scale_m: float = 0.3
     normals_knn: int = 12
-    degeneracy_threshold: float = 0.01  # min normalised eigenvalue of H (translation)
+    degeneracy_threshold: float = 0.03  # min eigenvalue of H_tt / n (normal spread)
+    degeneracy_min_lever_m: float = 0.3  # min RMS lever arm of a rotation
     min_inliers: int = 50
     # coarse (FPFH + RANSAC)
     coarse_voxel_m: float = 0.8
@@ -86,12 +87,13 @@ class RegistrationConfig:
 class Degeneracy:
     """Eigen-analysis of the point-to-plane information matrix."""
 
-    eigenvalues: np.ndarray  # of the normalised 6x6 H (ascending)
+    eigenvalues: np.ndarray  # of H / n (ascending)
     min_eig_translation: float  # smallest eigenvalue of H_tt / n (0..1)
-    min_eig_rotation: float  # smallest eigenvalue of H_rr / (n r^2)
+    min_lever_rotation_m: float  # smallest RMS lever arm sqrt(eig(H_rr / n))
     degenerate: bool
     directions: list[list[float]] = field(default_factory=list)  # unconstrained [rx..tz]
     condition: float = float("inf")
+    constrained_hessian: np.ndarray | None = None  # H with the degenerate part removed
 
 
 @dataclass
@@ -171,26 +173,36 @@ def point_to_plane_hessian(points: np.ndarray, normals: np.ndarray,
     return J.T @ J
 
 
-def degeneracy(H: np.ndarray, n: int, mean_range_m: float,
-               threshold: float = 0.01) -> Degeneracy:
+def degeneracy(H: np.ndarray, n: int, threshold: float = 0.03,
+               min_lever_m: float = 0.3) -> Degeneracy:
     """Eigen-analysis of a point-to-plane information matrix from ``n`` inliers.
 
-    The translation block divided by ``n`` has eigenvalues in [0, 1] (the spread of
-    the surface normals); the rotation block is normalised by ``n r^2``. An
-    eigenvalue below ``threshold`` marks an unconstrained direction (reported in
-    ``directions`` as 6-vectors ``[rx, ry, rz, tx, ty, tz]``).
+    Translation: the eigenvalues of ``H_tt / n`` lie in [0, 1] (the spread of the surface
+    normals along each direction); one below ``threshold`` is an unconstrained
+    translation (a corridor's axis). Rotation: ``sqrt(eig(H_rr / n))`` is the RMS lever
+    arm (m) that turns a rotation into a residual; below ``min_lever_m`` the rotation
+    is unconstrained. Reported ``directions`` are 6-vectors ``[rx, ry, rz, tx, ty, tz]``;
+    ``constrained_hessian`` is ``H`` with them projected out, so a fusion with a prior
+    keeps the prior along them (solution remapping).
     """
     if n <= 0:
-        return Degeneracy(np.zeros(6), 0.0, 0.0, True, [], float("inf"))
-    r2 = max(mean_range_m, 1e-3) ** 2
-    S = np.diag([1 / np.sqrt(r2)] * 3 + [1.0] * 3)
-    Hn = S @ H @ S / n
-    w, V = np.linalg.eigh(Hn)
-    et = np.linalg.eigvalsh(H[3:, 3:] / n)
-    er = np.linalg.eigvalsh(H[:3, :3] / (n * r2))
-    dirs = [V[:, i].tolist() for i in range(6) if w[i] < threshold]
+        return Degeneracy(np.zeros(6), 0.0, 0.0, True, [], float("inf"), np.zeros((6, 6)))
+    et, Vt = np.linalg.eigh(H[3:, 3:] / n)
+    er, Vr = np.linalg.eigh(H[:3, :3] / n)
+    dirs = []
+    for i in range(3):
+        if et[i] < threshold:
+            dirs.append(np.r_[np.zeros(3), Vt[:, i]])
+        if np.sqrt(max(er[i], 0.0)) < min_lever_m:
+            dirs.append(np.r_[Vr[:, i], np.zeros(3)])
+    P = np.eye(6)
+    for d in dirs:
+        P -= np.outer(d, d)
+    Hc = P @ H @ P
+    w = np.linalg.eigvalsh(H / n)
     cond = float(w[-1] / w[0]) if w[0] > 0 else float("inf")
-    return Degeneracy(w, float(et[0]), float(er[0]), bool(dirs), dirs, cond)
+    return Degeneracy(w, float(et[0]), float(np.sqrt(max(er[0], 0.0))), bool(dirs),
+                      [d.tolist() for d in dirs], cond, Hc)
 
 
 def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarray,
@@ -208,7 +220,7 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
         src = downsample(src, cfg.source_voxel_m)
     T_init = np.asarray(T_init, float)
     empty = IcpResult(T_init.copy(), 0.0, float("inf"), 0, np.zeros((6, 6)),
-                      degeneracy(np.zeros((6, 6)), 0, 1.0), False)
+                      degeneracy(np.zeros((6, 6)), 0), False)
     if len(src) < cfg.min_inliers or len(target) < cfg.normals_knn:
         return empty
     reg = o3d.pipelines.registration
@@ -244,8 +256,8 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     o = T[:3, 3] if hessian_origin is None else np.asarray(hessian_origin, float)
     H = point_to_plane_hessian(p - o, nrm, w)
     n_eff = float(w.sum()) if w is not None else float(len(corr))
-    rng = float(np.linalg.norm(p - o, axis=1).mean())
-    deg = degeneracy(H, max(int(round(n_eff)), 1), rng, cfg.degeneracy_threshold)
+    deg = degeneracy(H, max(int(round(n_eff)), 1), cfg.degeneracy_threshold,
+                     cfg.degeneracy_min_lever_m)
     # the point-to-plane residual RMS of the kernel inliers (open3d's inlier_rmse is
     # the point-to-point distance, dominated by the sampling of the target)
     inl = np.abs(r) < k

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
+import tempfile
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -68,6 +70,10 @@ class GeoreferenceNode(Node):
         self._products: dict[str, list] = {"t": [], "p": [], "R": [], "sig": []}
         self.clouds_out = 0
         self.clouds_without_times = 0
+        # offline mode: clouds are spooled to disk and georeferenced in finalize() with the
+        # RTS-smoothed trajectory (one publication per cloud, at the end of the run)
+        self._spool_dir: Path | None = None
+        self._spool: list[tuple[Path, int]] = []
 
         self.pub_points = self.create_publisher("sensor_msgs/msg/PointCloud2",
                                                 "points/georeferenced", QoS.default())
@@ -206,6 +212,14 @@ class GeoreferenceNode(Node):
         t_min, t_max = (int(stamps.min()) + off, int(stamps.max()) + off) if len(stamps) \
             else (header_ns + off, header_ns + off)
         item = (msg, arr, stamps, t_min, t_max, self.get_clock().now_ns())
+        if self.cfg.offline_smoothing:
+            if self._spool_dir is None:
+                self._spool_dir = Path(tempfile.mkdtemp(prefix="georef_spool_"))
+            path = self._spool_dir / f"{len(self._spool):07d}.cdr"
+            path.write_bytes(msgs.serialize(msg, "sensor_msgs/msg/PointCloud2"))
+            self._spool.append((path, header_ns))
+            self.inputs.deferred("points")
+            return
         if self._ready(item):
             self._georeference(item)
             return
@@ -240,15 +254,20 @@ class GeoreferenceNode(Node):
                                  f"cloud at {msgs.stamp_to_ns(item[0].header.stamp)} waited "
                                  f"{(now - item[5]) * 1e-9:.1f} s: {why}")
 
-    def _georeference(self, item: tuple) -> None:
+    def _georeference(self, item: tuple, nav_all: Any = None) -> None:
         msg, arr, stamps, t_min, t_max, _ = item
         self._mounting(msg.header.frame_id)
-        start = self.fusion.start_ns
+        nav_all = self.fusion.trajectory() if nav_all is None else nav_all
+        start = int(nav_all.stamps_ns[0]) if len(nav_all) else None
         if start is None or t_max < start:
             self.inputs.rejected("points", "before_trajectory",
                                  f"cloud ends {t_max} before the trajectory start {start}")
             return
-        nav = self.fusion.trajectory().slice_ns(t_min, t_max)
+        if t_min > int(nav_all.stamps_ns[-1]):
+            self.inputs.rejected("points", "no_trajectory",
+                                 f"cloud starts {t_min} after the trajectory end")
+            return
+        nav = nav_all.slice_ns(t_min, t_max)
         traj = nav.pose_trajectory()
         xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
         pts_enu, valid = georeference_points(traj, xyz, stamps, self.T_base_lidar,
@@ -357,10 +376,14 @@ class GeoreferenceNode(Node):
                                  f"cloud at {msgs.stamp_to_ns(item[0].header.stamp)} still "
                                  "waiting at the end of the run")
         self.waiting.clear()
+        smoothed = None
+        if self.cfg.offline_smoothing and self.fusion.initialised:
+            smoothed = self.fusion.smooth()
+        self._georeference_spool(smoothed)
         if self.out_frame is None or not self.fusion.initialised:
             return {}
-        if self.cfg.offline_smoothing and self.fusion._store is not None:
-            nav = self.fusion.smooth()
+        if smoothed is not None:
+            nav = smoothed
             stamps, pos, Rm, sig = nav.stamps_ns, self._to_output(nav.positions), \
                 nav.R_map_base, nav.sigmas
             source = "rts_smoothed"
@@ -373,6 +396,40 @@ class GeoreferenceNode(Node):
             source = "filtered"
         return write_trajectory_products(output_dir, self.out_frame, stamps, pos, Rm, sig,
                                          source)
+
+
+    def _georeference_spool(self, smoothed: Any) -> None:
+        """Offline mode: georeference every spooled cloud with the smoothed trajectory."""
+        spool, self._spool = self._spool, []
+        try:
+            for path, header_ns in spool:
+                if smoothed is None:
+                    self.inputs.rejected("points", "no_trajectory",
+                                         f"cloud at {header_ns}: the fusion never initialised")
+                    continue
+                msg = msgs.deserialize(path.read_bytes(), "sensor_msgs/msg/PointCloud2")
+                path.unlink()
+                arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+                times = pc2.point_stamps_ns(msg, arr)
+                if times.stamps_ns is None:
+                    self.clouds_without_times += 1
+                    stamps = np.full(len(arr), header_ns, np.int64)
+                else:
+                    stamps = np.where(times.valid, times.stamps_ns, header_ns).astype(np.int64)
+                off = int(round(self.calib.lidar_clock_offset_s * 1e9))
+                t_min = int(stamps.min()) + off if len(stamps) else header_ns + off
+                t_max = int(stamps.max()) + off if len(stamps) else header_ns + off
+                self._georeference((msg, arr, stamps, t_min, t_max, 0), smoothed)
+        finally:
+            if self._spool_dir is not None:
+                shutil.rmtree(self._spool_dir, ignore_errors=True)
+                self._spool_dir = None
+
+    def destroy_node(self) -> None:
+        if self._spool_dir is not None:
+            shutil.rmtree(self._spool_dir, ignore_errors=True)
+            self._spool_dir = None
+        super().destroy_node()
 
 
 NODE_CLASS = GeoreferenceNode

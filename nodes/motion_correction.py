@@ -1,4 +1,4 @@
-"""``motion_correction`` node: deskew each sweep to one target time (lidar_registration.motion).
+"""``motion_correction`` node: deskew each sweep to one target time (motion.py).
 
 Subscribes ``points`` (PointCloud2, sensor QoS), ``imu/data`` (Imu, angular rate),
 ``odom`` (Odometry: remap to ``odometry/georeferenced`` to use the georeference

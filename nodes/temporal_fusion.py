@@ -1,4 +1,4 @@
-"""``temporal_fusion`` node: the last K deskewed clouds in the newest frame (lidar_registration.fusion).
+"""``temporal_fusion`` node: the last K deskewed clouds in the newest frame (fusion.py).
 
 Subscribes ``points/deskewed`` (PointCloud2), ``odom`` (Odometry: remap to
 ``odometry/georeferenced`` for the georeference node's output) and ``/tf_static``;
@@ -35,7 +35,8 @@ class TemporalFusionNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self.config: TemporalFusionConfig = self.declare_config(TemporalFusionConfig)
         self.fusion = TemporalFusion(self.config)
-        self.poses = PoseBuffer(self.config.buffer_s, self.config.max_extrapolation_s)
+        self.poses = PoseBuffer(self.config.buffer_s, self.config.max_extrapolation_s,
+                                self.config.odom_scale)
         self.pub = self.create_publisher("sensor_msgs/msg/PointCloud2", "points/fused",
                                          QoS.default())
         self.create_subscription("sensor_msgs/msg/PointCloud2", "points/deskewed",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from datetime import datetime, timezone
 
 
@@ -34,7 +35,11 @@ def bag_info(path: str) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    info = bag_info(args.bag)
+    try:
+        info = bag_info(args.bag)
+    except Exception as exc:  # noqa: BLE001 - a missing or unreadable bag: say so, exit 2
+        print(f"lidar-registration info: cannot read {args.bag}: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(info, indent=2))
         return 0

@@ -52,13 +52,13 @@ class Recorder:
         from lidar_registration.runtime import QoS
 
         if self.qos_mode == "reliable":
-            qos = QoS.default(depth=100)
+            qos = QoS.default(depth=1000)
         elif self.qos_mode == "best_effort":
-            qos = QoS(reliable=False, depth=100)
+            qos = QoS(reliable=False, depth=1000)
         else:
             reliable = all(p["qos"].reliable for p in pubs) if pubs else True
             transient = bool(pubs) and all(p["qos"].transient_local for p in pubs)
-            qos = QoS(reliable=reliable, transient_local=transient, depth=100)
+            qos = QoS(reliable=reliable, transient_local=transient, depth=1000)
         self.counts[topic] = 0
         self.latency_ms[topic] = []
 

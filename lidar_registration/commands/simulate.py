@@ -56,9 +56,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stationary", action="store_true")
     parser.add_argument("--stationary-start", type=float, default=1.0,
                         help="seconds standing still at the start")
+    parser.add_argument("--stops", type=int, default=0,
+                        help="urban: 1-3 calibration stops with targets at other headings")
+    parser.add_argument("--stop-duration", type=float, default=2.0, help="seconds per stop")
     parser.add_argument("--speed", type=float, default=None, help="cruise speed m/s")
     parser.add_argument("--lane-offset", type=float, default=0.0,
                         help="lateral shift of the driven line (m, left positive)")
+    parser.add_argument("--start-offset", type=float, default=0.0,
+                        help="start this many metres further along the route")
+    parser.add_argument("--initial-speed", type=float, default=0.0,
+                        help="speed at t=0 (m/s; needs --stationary-start 0)")
     parser.add_argument("--lidar-rate", type=float, default=None, help="Hz")
     parser.add_argument("--horizontal-resolution", type=float, default=None,
                         help="vlp16/hdl64 column spacing (deg)")
@@ -81,8 +88,10 @@ def config_from_args(args):
               gnss_grade=args.gnss_grade, gnss_outages=tuple(args.gnss_outage),
               gnss_outage_mode=args.gnss_outage_mode, no_gnss=args.no_gnss,
               gnss_vel=not args.no_gnss_vel, stationary=args.stationary,
-              stationary_start_s=args.stationary_start, speed_mps=args.speed,
-              lane_offset_m=args.lane_offset, lidar_rate_hz=args.lidar_rate,
+              stationary_start_s=args.stationary_start, stops=args.stops,
+              stop_duration_s=args.stop_duration, speed_mps=args.speed,
+              lane_offset_m=args.lane_offset, start_offset_m=args.start_offset,
+              initial_speed_mps=args.initial_speed, lidar_rate_hz=args.lidar_rate,
               horizontal_resolution_deg=args.horizontal_resolution, layout=args.layout,
               full_truth=args.full_truth, raycast_threads=args.threads)
     if args.origin is not None:

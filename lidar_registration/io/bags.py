@@ -351,6 +351,20 @@ def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:
             log.info("MCAP %s ends early (%s): returned what was complete", path, exc)
 
 
+def _qos_list(qos: str) -> list:
+    """Metadata version 9 stores offered QoS profiles as a YAML sequence (MCAP channel
+    metadata keeps them as a YAML string)."""
+    import yaml
+
+    if not qos:
+        return []
+    try:
+        profiles = yaml.safe_load(qos)
+    except yaml.YAMLError:
+        return []
+    return profiles if isinstance(profiles, list) else []
+
+
 def write_rosbag2_metadata(bag_dir: str | Path) -> Path:
     """Write ``metadata.yaml`` for a folder holding ``.mcap`` files, so that
     ``ros2 bag play DIR`` and rosbags open it as a rosbag2 bag."""
@@ -390,7 +404,7 @@ def write_rosbag2_metadata(bag_dir: str | Path) -> Path:
         "storage_identifier": "mcap",
         "topics_with_message_count": [
             {"message_count": t.count,
-             "topic_metadata": {"name": t.name, "offered_qos_profiles": t.qos or [],
+             "topic_metadata": {"name": t.name, "offered_qos_profiles": _qos_list(t.qos),
                                 "serialization_format": "cdr", "type": t.typename,
                                 "type_description_hash": msgs.type_hash(t.typename)
                                 if t.typename in msgs.TYPESTORE.types else ""}}

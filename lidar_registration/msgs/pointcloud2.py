@@ -281,8 +281,13 @@ def read_xyz(cloud: Any, skip_nans: bool = True, **caps: int) -> tuple[np.ndarra
     xyz[:, 0] = arr["x"]
     xyz[:, 1] = arr["y"]
     xyz[:, 2] = arr["z"]
-    mask = np.isfinite(xyz).all(axis=1)
-    if skip_nans:
+    # the float64 sum of the coordinates is finite iff all three are (inf - inf is nan;
+    # only absurd float64 coordinates > 1e307 m could overflow, and count as invalid):
+    # cheaper than isfinite(xyz).all(axis=1)
+    total = xyz[:, 0] + xyz[:, 1]
+    total += xyz[:, 2]
+    mask = np.isfinite(total)
+    if skip_nans and not mask.all():
         return xyz[mask], mask
     return xyz, mask
 

@@ -640,7 +640,8 @@ class DdsContext(Context):
         P = cy.Policy
         out = []
         for s in self._pub_builtin.read(1024):
-            if s.participant_key == own or not s.topic_name.startswith("rt/"):
+            if (s.participant_key == own or not s.topic_name or not s.type_name
+                    or not s.topic_name.startswith("rt/")):
                 continue
             typename = None
             parts = s.type_name.split("::")

@@ -470,8 +470,8 @@ class Node:
         qos = QoS.default(qos) if isinstance(qos, int) else qos
         resolved = self.resolve_topic_name(topic)
         label = topic
-        internal = resolved in ("/tf", "/tf_static") and callback.__qualname__.startswith(
-            "TfBuffer.")
+        internal = resolved in ("/tf", "/tf_static") and getattr(
+            callback, "__qualname__", "").startswith("TfBuffer.")
 
         def wrapped(msg: Any) -> None:
             if internal:

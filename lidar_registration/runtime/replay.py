@@ -5,11 +5,13 @@
 - Timers fire on bag time: before a message at time t is delivered, every timer
   due at or before t fires, in due-time order (ties: creation order).
 - Publications are routed through the same topic graph as live backends: a
-  message published inside a callback is queued and delivered, in FIFO order,
-  after that callback returns and before the next bag message, at the same time.
+  message published inside a callback (subscription or timer) is queued and
+  delivered, in FIFO order, after that callback returns and before the next bag
+  message, at the same time.
 - QoS matching follows ROS 2 (a reliable subscription does not receive from a
   best-effort publisher; a warning is logged); transient-local publishers keep
-  their last ``depth`` messages for late subscriptions.
+  their last ``depth`` messages for late subscriptions, which get them at the next
+  executor step (never inside the subscribing node's constructor).
 - Optionally every topic (inputs and outputs) is recorded to an MCAP.
 
 No threads, no wall clock: the same bag and parameters give the same outputs.
@@ -158,11 +160,13 @@ class ReplayContext(Context):
         sub = _Sub(node, typename, topic, callback, qos)
         self._subs.setdefault(topic, []).append(sub)
         if qos.transient_local:
+            # queued, not delivered here: the subscribing node may still be in its
+            # constructor. They arrive at the next executor step (message, timer,
+            # publication or spin_until), before anything else.
             for pub in self._pubs.get(topic, []):
                 if pub.qos.transient_local and self._match(pub.qos, sub, topic):
                     for msg in pub.latched:
                         self._queue.append((sub, msg))
-            self._drain()
         return _ReplaySubscription(self, sub)
 
     def create_timer(self, node: Any, period_ns: int,
@@ -234,7 +238,12 @@ class ReplayContext(Context):
                 continue
             self._now_ns = timer.due_ns
             self.stats.timers_fired += 1
-            timer.callback()
+            self._drain()  # anything still queued comes first
+            self._delivering = True  # publications inside the timer queue up (FIFO)
+            try:
+                timer.callback()
+            finally:
+                self._delivering = False
             self._drain()
             timer.due_ns += timer.period_ns
             heapq.heappush(self._timers, timer)
@@ -248,6 +257,7 @@ class ReplayContext(Context):
             log.warning("log time went backwards on %s (%d < %d ns): delivered at %d",
                         topic, t_ns, self._now_ns, self._now_ns)
             t_ns = self._now_ns
+        self._drain()  # latched messages queued for new subscriptions
         if self.stats.start_ns is None:
             self.stats.start_ns = t_ns
             if self._now_ns == 0:
@@ -262,6 +272,8 @@ class ReplayContext(Context):
         self.stats.by_topic[topic] = self.stats.by_topic.get(topic, 0) + 1
         if raw is not None:
             self._record(topic, typename, data=raw)
+        elif msg is not None:
+            self._record(topic, typename, msg=msg)
         offered = _BAG_LATCHED_QOS if topic == "/tf_static" else _BAG_QOS
         subs = [s for s in self._subs.get(topic, []) if s.typename == typename]
         if msg is None and subs:
@@ -294,6 +306,7 @@ class ReplayContext(Context):
 
     def spin_until(self, t_ns: int) -> None:
         """Advance the clock to ``t_ns``, firing due timers (no messages)."""
+        self._drain()
         self._fire_timers_until(t_ns)
         self._now_ns = max(self._now_ns, t_ns)
 

@@ -89,6 +89,8 @@ class SimConfig:
     gnss_frame_offset: tuple = (0.0, 0.0, 0.0, 0.0)  # dE, dN, dU (m), dyaw (deg) of GNSS frame
     stationary: bool = False
     stationary_start_s: float = 1.0        # vehicle stands still first (IMU alignment, targets)
+    stops: int = 0                         # urban: calibration stops (targets, other headings)
+    stop_duration_s: float = 2.0
     speed_mps: float | None = None         # cruise speed; None: scenario default
     lane_offset_m: float = 0.0             # lateral shift of the driven line (left positive)
     initial_speed_mps: float = 0.0         # speed at t = 0 (only with stationary_start_s = 0)
@@ -120,6 +122,8 @@ class SimConfig:
             raise ValueError("gnss_outage_mode must be 'nofix' or 'silent'")
         if self.layout not in ("velodyne", "ouster"):
             raise ValueError("layout must be 'velodyne' or 'ouster'")
+        if not 0 <= self.stops <= 3:
+            raise ValueError("stops must be within [0, 3]")
         if self.speed_mps is not None and not 0.5 <= self.speed_mps <= 40.0:
             raise ValueError("speed_mps must be within [0.5, 40]")
 

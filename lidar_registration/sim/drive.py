@@ -118,13 +118,14 @@ def simulate_drive(config: SimConfig) -> Drive:
     probe_speed = config.speed_mps or {"urban": 10.0, "highway": 20.0, "corridor": 1.8}[
         config.scenario]
     world = build_world(config.scenario, probe_speed * 1.3 * config.duration_s + 30.0 +
-                        config.start_offset_m, config.effective_world_seed)
+                        config.start_offset_m, config.effective_world_seed, config.stops)
     cruise = config.speed_mps or world.cruise_mps
     t, s_abs, v, a = speed_profile(world.centerline, config.duration_s, cruise,
                                    config.stationary_start_s, config.stationary,
                                    world.slow_zones, a_lat_max=world.a_lat_max,
                                    initial_speed=config.initial_speed_mps,
-                                   s_start=world.start_station + config.start_offset_m)
+                                   s_start=world.start_station + config.start_offset_m,
+                                   stops=[(st, config.stop_duration_s) for st, _ in world.stops])
     s = s_abs - world.start_station
     traj = Trajectory.from_centerline(world.centerline, world.terrain, t, s_abs, v, a,
                                       world.lane_offset + config.lane_offset_m)
@@ -151,8 +152,7 @@ def simulate_drive(config: SimConfig) -> Drive:
     if not config.no_gnss:
         gnss = simulate_gnss(traj, t_gnss, np.asarray(calib.gnss_lever_arm_m), config.gnss_grade,
                              enu, outage, rng_gnss, config.gnss_frame_offset)
-        outages = [(t0, t1 + 1.0 / config.gnss_rate_hz) for t0, t1 in
-                   _intervals(outage, t_gnss)]
+        outages = _intervals(outage, t_gnss)    # [first, last] epoch without a fix
     # Odometry.
     t_odom = np.arange(0.0, config.duration_s, 1.0 / config.odom_rate_hz)
     odom = simulate_odometry(traj, t_odom, calib.odom_scale, rng_odom)
@@ -165,8 +165,10 @@ def simulate_drive(config: SimConfig) -> Drive:
 def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t_profile):
     dirs_l, rel_ns, ring, column = lidar.pattern()
     laser = np.tile(np.arange(lidar.n_lasers, dtype=np.uint8), lidar.n_columns)
+    rel_u, inv_u = np.unique(rel_ns, return_inverse=True)
     T_bl = _T_from_calib(calib)
     R_bl, a_bl = T_bl[:3, :3], T_bl[:3, 3]
+    dirs_bl = dirs_l @ R_bl.T
     period_ns = int(round(lidar.period_s * 1e9))
     phase_ns = 20_000_000
     offset_ns = int(round(calib.lidar_clock_offset_s * 1e9))
@@ -178,24 +180,27 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
         target_of[tris] = tid
     static_by_id = {o["id"]: o for o in world.static_objects}
     scans, control = [], []
-    for k in range(max(n_sweeps, 0)):
+    n_sweeps = max(n_sweeps, 0)
+    t_mids = (phase_ns + np.arange(n_sweeps) * period_ns + period_ns / 2) * 1e-9
+    obj_states = [obj.state(world.centerline, world.terrain, t_mids)
+                  for obj in world.moving_objects]
+    for k in range(n_sweeps):
         start_ns = phase_ns + k * period_ns                   # since the drive start
-        t_ray = (start_ns + rel_ns) * 1e-9
-        R_b = traj.rotation(t_ray)
-        origin = traj.position(t_ray) + R_b.apply(a_bl)
-        dirs_w = R_b.apply(dirs_l @ R_bl.T)
+        t_u = (start_ns + rel_u) * 1e-9                      # each distinct firing time
+        R_u = traj.rotation_matrices(t_u)
+        origin = (traj.position(t_u) + R_u @ a_bl)[inv_u]
+        dirs_w = np.einsum("nij,nj->ni", R_u[inv_u], dirs_bl)
         t_mid = (start_ns + period_ns / 2) * 1e-9
         p_mid = traj.position([t_mid])[0]
         dyn, dyn_objs = [], []
-        for obj in world.moving_objects:
-            pb, yaw, vel = obj.state(world.centerline, world.terrain, [t_mid])
-            if np.linalg.norm(pb[0, :2] - p_mid[:2]) > lidar.max_range_m + 10:
+        for obj, (pb_all, yaw_all, vel_all) in zip(world.moving_objects, obj_states):
+            pb, yaw, vel = pb_all[k], yaw_all[k], vel_all[k]
+            if np.linalg.norm(pb[:2] - p_mid[:2]) > lidar.max_range_m + 10:
                 continue
-            c, s_ = np.cos(yaw[0]), np.sin(yaw[0])
+            c, s_ = np.cos(yaw), np.sin(yaw)
             Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
-            verts = obj.template[0] @ Rz.T + pb[0]
-            dyn.append((verts, obj.template[1]))
-            dyn_objs.append((obj, pb[0], yaw[0], vel[0]))
+            dyn.append((obj.template[0] @ Rz.T + pb, obj.template[1]))
+            dyn_objs.append((obj, pb, yaw, vel))
         r, kind, prim, nrm = caster.cast(origin, dirs_w, dyn)
         hit = kind >= 0
         label = np.full(len(r), -1, np.int32)
@@ -239,7 +244,8 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
                           np.interp(t_sw[1], t_profile, v_profile) == 0.0)
         scan = Scan(stamp_ns=int(EPOCH_NS + start_ns - offset_ns),
                     start_true_ns=int(EPOCH_NS + start_ns), points_lidar=pts,
-                    intensity=inten.astype(np.float32), ring=ring[idx], laser=laser[idx], column=column[idx],
+                    intensity=inten.astype(np.float32), ring=ring[idx], laser=laser[idx],
+                    column=column[idx],
                     rel_time_ns=rel_ns[idx], true_range_m=r_true, label=lab, hit_enu=hit_enu,
                     objects=objects, stationary=stationary)
         scans.append(scan)
@@ -247,7 +253,7 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
             tgt = np.zeros(len(idx), np.int32)
             sp = kind[idx] == 0
             tgt[sp] = target_of[prim[idx][sp]]
-            R_L = (R_b[idx[0]] * Rotation.from_matrix(R_bl)) if len(idx) else None
+            R_L = Rotation.from_matrix(R_u[inv_u[idx[0]]] @ R_bl)
             for tid in np.unique(tgt[tgt > 0]):
                 sel = np.flatnonzero(tgt == tid)
                 c_enu = hit_enu[sel].mean(axis=0)

@@ -13,6 +13,18 @@ _GEODETIC_TO_ECEF = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=Tru
 _ECEF_TO_GEODETIC = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
 
 
+def _transform(transformer, a, b, c):
+    """Vectorised transform (pyproj 3.7 takes size-1 arrays down a deprecated scalar path,
+    so those are padded)."""
+    a, b, c = (np.ascontiguousarray(np.atleast_1d(v), dtype=np.float64).reshape(-1)
+               for v in (a, b, c))
+    n = len(a)
+    if n == 1:
+        a, b, c = (np.repeat(v, 2) for v in (a, b, c))
+    x, y, z = transformer.transform(a, b, c)
+    return np.asarray(x)[:n], np.asarray(y)[:n], np.asarray(z)[:n]
+
+
 class LocalEnu:
     """A local East-North-Up tangent frame at a WGS84 origin (ellipsoidal height)."""
 
@@ -20,8 +32,8 @@ class LocalEnu:
         self.lat_deg = float(lat_deg)
         self.lon_deg = float(lon_deg)
         self.h_m = float(h_m)
-        x0, y0, z0 = _GEODETIC_TO_ECEF.transform(self.lon_deg, self.lat_deg, self.h_m)
-        self.ecef0 = np.array([x0, y0, z0])
+        x0, y0, z0 = _transform(_GEODETIC_TO_ECEF, self.lon_deg, self.lat_deg, self.h_m)
+        self.ecef0 = np.array([x0[0], y0[0], z0[0]])
         lat, lon = np.radians(self.lat_deg), np.radians(self.lon_deg)
         sl, cl, so, co = np.sin(lat), np.cos(lat), np.sin(lon), np.cos(lon)
         # Rows: east, north, up unit vectors in ECEF.
@@ -35,15 +47,13 @@ class LocalEnu:
         """ENU (N, 3) metres -> (N, 3) [lat_deg, lon_deg, h_m]."""
         points_enu = np.atleast_2d(np.asarray(points_enu, dtype=np.float64))
         ecef = points_enu @ self.R_enu_ecef + self.ecef0
-        lon, lat, h = _ECEF_TO_GEODETIC.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+        lon, lat, h = _transform(_ECEF_TO_GEODETIC, ecef[:, 0], ecef[:, 1], ecef[:, 2])
         return np.column_stack([lat, lon, h])
 
     def from_geodetic(self, lat_deg, lon_deg, h_m) -> np.ndarray:
         """WGS84 arrays -> (N, 3) ENU metres."""
-        x, y, z = _GEODETIC_TO_ECEF.transform(
-            np.asarray(lon_deg, dtype=np.float64), np.asarray(lat_deg, dtype=np.float64),
-            np.asarray(h_m, dtype=np.float64))
-        ecef = np.column_stack([np.atleast_1d(x), np.atleast_1d(y), np.atleast_1d(z)])
+        x, y, z = _transform(_GEODETIC_TO_ECEF, lon_deg, lat_deg, h_m)
+        ecef = np.column_stack([x, y, z])
         return (ecef - self.ecef0) @ self.R_enu_ecef.T
 
     def as_dict(self) -> dict:

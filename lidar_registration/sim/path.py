@@ -12,7 +12,8 @@ class Terrain:
 
     def __init__(self, slope_e: float = 0.02, slope_n: float = 0.008, amp: float = 0.4,
                  wavelength: float = 160.0):
-        self.slope_e, self.slope_n, self.amp, self.k = slope_e, slope_n, amp, 2 * np.pi / wavelength
+        self.slope_e, self.slope_n, self.amp = slope_e, slope_n, amp
+        self.k = 2 * np.pi / wavelength
 
     def height(self, x, y):
         """Height (m) at ENU x, y."""

@@ -116,5 +116,6 @@ def simulate_odometry(traj, t_s, odom_scale, rng) -> OdomData:
         yr_sig * rng.standard_normal(len(t_s)) + 0.001)
     dt = np.diff(t_s, prepend=t_s[0])
     yaw = np.cumsum(yaw_rate * dt)
-    xy = np.column_stack([np.cumsum(speed * np.cos(yaw) * dt), np.cumsum(speed * np.sin(yaw) * dt)])
+    xy = np.column_stack([np.cumsum(speed * np.cos(yaw) * dt),
+                          np.cumsum(speed * np.sin(yaw) * dt)])
     return OdomData(t_s, xy, yaw, speed, yaw_rate, speed_sig, yr_sig)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
 GRAVITY = 9.80665
@@ -18,12 +19,13 @@ BASE_HEIGHT_M = 0.6  # base_link (IMU) above the ground
 
 def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, stationary,
                   slow_zones=(), a_lat_max=2.5, a_max=2.0, a_min=-3.0, dt=1e-3,
-                  initial_speed=0.0, s_start=0.0):
+                  initial_speed=0.0, s_start=0.0, stops=()):
     """Arc length s(t), speed v(t), longitudinal acceleration a(t) on a dt grid.
 
     A lookahead speed controller: the target is the cruise speed capped by the curvature
     ahead (lateral acceleration a_lat_max) and by slow zones [(s0, s1, v)], tracked with
-    bounded acceleration and a first-order jerk limit.
+    bounded acceleration and a first-order jerk limit. ``stops`` [(station, dwell_s)]: the
+    vehicle brakes (<= 2 m/s^2) to a standstill at each station and waits dwell_s.
     """
     n = int(np.ceil((duration_s + 2.0) / dt)) + 1
     t = np.arange(n) * dt
@@ -47,16 +49,30 @@ def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, statio
     if stationary_start_s <= 0.0:
         vi = float(initial_speed)
     s[0], v[0] = si, vi
+    pending = sorted((float(st), float(dw)) for st, dw in stops if st > s_start + 1.0)
+    hold_until = -1.0
     for k in range(1, n):
-        if t[k] < stationary_start_s:
+        if t[k] < stationary_start_s or t[k] < hold_until:
             s[k] = si
             continue
         target = np.interp(si + vi * 0.5, centerline.s, v_cap)
         a_cmd = np.clip(1.2 * (target - vi), a_min, a_max)
-        ai += (a_cmd - ai) * dt / 0.4
-        vi = max(vi + ai * dt, 0.0)
-        if vi == 0.0:
+        tau = 0.4
+        braking = False
+        if pending:
+            d = pending[0][0] - si
+            if vi ** 2 / (2 * 1.5) >= d - 0.5:          # constant-deceleration stop
+                braking = True
+                a_cmd = -min(vi ** 2 / (2 * max(d, 0.2)), -a_min)
+                tau = 0.15
+        ai += (a_cmd - ai) * dt / tau
+        vi += ai * dt
+        if vi <= 0.0:                                   # velocity stays continuous
+            vi = 0.0
             ai = max(ai, 0.0)
+            if braking:
+                hold_until = t[k] + pending.pop(0)[1]
+                ai = 0.0
         si += vi * dt
         s[k], v[k], a[k] = si, vi, ai
     return t, s, v, a
@@ -83,8 +99,12 @@ class Trajectory:
         gx, gy = terrain.gradient(xy[:, 0], xy[:, 1])
         slope_fwd = gx * np.cos(psi) + gy * np.sin(psi)
         slope_left = -gx * np.sin(psi) + gy * np.cos(psi)
-        pitch = -np.arctan(slope_fwd) - 0.003 * a          # nose dips when braking
-        roll = np.arctan(slope_left) + 0.004 * v ** 2 * kappa  # body rolls out of the turn
+        # Suspension (smoothed like a damped spring, so the attitude stays C2).
+        dt = float(t[1] - t[0])
+        a_susp = gaussian_filter1d(a, 0.15 / dt, mode="nearest")
+        lat_susp = gaussian_filter1d(v ** 2 * kappa, 0.15 / dt, mode="nearest")
+        pitch = -np.arctan(slope_fwd) - 0.003 * a_susp      # nose dips when braking
+        roll = np.arctan(slope_left) + 0.004 * lat_susp     # body rolls out of the turn
         euler = np.column_stack([psi, pitch, roll])
         R = Rotation.from_euler("ZYX", euler)
         ground = np.column_stack([xy, h])
@@ -99,6 +119,24 @@ class Trajectory:
     def rotation(self, t) -> Rotation:
         """R_map_base at t."""
         return Rotation.from_euler("ZYX", self._eul(t))
+
+    def rotation_matrices(self, t) -> np.ndarray:
+        """R_map_base (N, 3, 3), straight from the ZYX angles (fast path for ray casting)."""
+        e = np.atleast_2d(self._eul(t))
+        cy, sy = np.cos(e[:, 0]), np.sin(e[:, 0])
+        cp, sp = np.cos(e[:, 1]), np.sin(e[:, 1])
+        cr, sr = np.cos(e[:, 2]), np.sin(e[:, 2])
+        R = np.empty((len(e), 3, 3))
+        R[:, 0, 0] = cy * cp
+        R[:, 0, 1] = cy * sp * sr - sy * cr
+        R[:, 0, 2] = cy * sp * cr + sy * sr
+        R[:, 1, 0] = sy * cp
+        R[:, 1, 1] = sy * sp * sr + cy * cr
+        R[:, 1, 2] = sy * sp * cr - cy * sr
+        R[:, 2, 0] = -sp
+        R[:, 2, 1] = cp * sr
+        R[:, 2, 2] = cp * cr
+        return R
 
     def euler(self, t):
         """(N, 3) yaw, pitch, roll."""

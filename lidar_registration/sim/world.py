@@ -6,8 +6,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mesh import (LABEL_GROUND, LABEL_OBJECT_BASE, LABEL_STATIC, MeshBuilder, box,
-                   box_template, car_template, cylinder, place, quad, ribbon, wall)
+from .mesh import (
+    LABEL_GROUND,
+    LABEL_OBJECT_BASE,
+    LABEL_STATIC,
+    MeshBuilder,
+    box,
+    box_template,
+    car_template,
+    cylinder,
+    place,
+    quad,
+    ribbon,
+    wall,
+)
 from .path import Centerline, FlatTerrain, Terrain
 
 
@@ -61,6 +73,7 @@ class World:
     slow_zones: list
     a_lat_max: float
     moving_objects: list = field(default_factory=list)
+    stops: list = field(default_factory=list)     # [(station, None)]: calibration stops
     target_triangles: dict = field(default_factory=dict)  # target id -> triangle indices
 
 
@@ -92,11 +105,17 @@ def _truncate(base, total_needed):
     return segs
 
 
-def build_world(scenario: str, route_length_m: float, seed: int) -> World:
-    """The static world of a scenario, long enough for ``route_length_m`` of driving."""
+#: Stations (m from the urban start) of the optional calibration stops: after the first
+#: curve, after the right-angle turn and after the third curve (four headings with the start).
+URBAN_STOP_STATIONS = (190.0, 305.0, 475.0)
+
+
+def build_world(scenario: str, route_length_m: float, seed: int, n_stops: int = 0) -> World:
+    """The static world of a scenario, long enough for ``route_length_m`` of driving;
+    ``n_stops`` (urban) adds that many calibration stops with signalised targets."""
     rng = np.random.default_rng([seed, 7])
     if scenario == "urban":
-        return _build_urban(route_length_m, rng)
+        return _build_urban(route_length_m, rng, n_stops)
     if scenario == "highway":
         return _build_highway(route_length_m, rng)
     if scenario == "corridor":
@@ -129,6 +148,27 @@ def _add_target(mb, targets, target_tris, centerline, terrain, s, lateral, heigh
     target_tris[tid] = tri
     targets.append({"id": tid, "center_enu": (c + 0.02 * nrm).tolist(), "normal_enu":
                     nrm.tolist(), "size_m": 0.6})
+
+
+def _add_post_target(mb, targets, target_tris, centerline, terrain, s, lateral, height,
+                     look_at_xy):
+    """A signalised target on a thin post: a 0.6 m retro-reflective plate at ``height``,
+    facing the point ``look_at_xy`` (horizontal normal)."""
+    p = centerline.offset([s], [lateral])[0]
+    z0 = terrain.height(p[0], p[1]) + 0.15
+    mb.add(*cylinder(0.04, height, [p[0], p[1], z0], resolution=8), LABEL_STATIC, 0.4)
+    nrm = np.array([look_at_xy[0] - p[0], look_at_xy[1] - p[1], 0.0])
+    nrm /= np.linalg.norm(nrm)
+    side = np.array([-nrm[1], nrm[0], 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    c = np.array([p[0], p[1], z0 + height]) + 0.06 * nrm
+    h = 0.3
+    corners = [c - h * side - h * up, c + h * side - h * up, c + h * side + h * up,
+               c - h * side + h * up]
+    tid = len(targets) + 1
+    target_tris[tid] = mb.add(*quad(corners), LABEL_STATIC, 0.98)
+    targets.append({"id": tid, "center_enu": c.tolist(), "normal_enu": nrm.tolist(),
+                    "size_m": 0.6})
 
 
 def _buildings(mb, planes, rng, cl, terrain, s0, s1, side, setback, skip):
@@ -167,9 +207,10 @@ def _buildings(mb, planes, rng, cl, terrain, s0, s1, side, setback, skip):
                                                           [*pa, ha + height]]))
 
 
-def _build_urban(route_length_m, rng):
+def _build_urban(route_length_m, rng, n_stops=0):
     start = 25.0
-    total = start + route_length_m + 80.0
+    stops = [start + s for s in URBAN_STOP_STATIONS[:n_stops]]
+    total = max(start + route_length_m, stops[-1] if stops else 0.0) + 80.0
     cl = Centerline(_segments_urban(total))
     terrain = Terrain()
     mb = MeshBuilder()
@@ -216,6 +257,12 @@ def _build_urban(route_length_m, rng):
             if s < start + 40 and (k + (side > 0)) % 2 == 0:
                 _add_target(mb, targets, target_tris, cl, terrain, s, lat - side * 0.1, 2.4,
                             -side)
+    # Signalised control targets on posts around the start (seen from the stationary scans).
+    for here in [start] + stops:
+        look = cl.offset([here], [-1.75])[0]
+        for ds, lat, hgt in [(-16, -6.6, 1.4), (-9, 7.0, 2.6), (-3, -7.4, 3.2), (5, 6.8, 1.2),
+                             (9, -6.9, 2.2), (14, 7.6, 3.0)]:
+            _add_post_target(mb, targets, target_tris, cl, terrain, here + ds, lat, hgt, look)
     # Parked cars in the parking strips (static objects).
     template = car_template()
     for side in (-1, 1):
@@ -236,7 +283,8 @@ def _build_urban(route_length_m, rng):
                                    "yaw_rad": float(psi[0])})
     return _finish("urban", mb, cl, terrain, planes, static_objects, targets, target_tris,
                    start_station=start, lane_offset=-1.75, cruise_mps=10.0,
-                   slow_zones=[(start + 110, start + 125, 4.0)], a_lat_max=2.5)
+                   slow_zones=[(start + 110, start + 125, 4.0)], a_lat_max=2.5,
+                   stops=[(s, None) for s in stops])
 
 
 def _build_highway(route_length_m, rng):
@@ -307,7 +355,7 @@ def _build_corridor(rng):
     terrain = FlatTerrain()
     mb = MeshBuilder()
     planes, targets, target_tris = [], [], {}
-    H, x0, x1, xa, xb, y0, y1, ya = 3.0, -15.0, 40.0, 34.0, 40.0, -3.0, 70.0, 3.0
+    H, x0, xa, xb, y0, y1, ya = 3.0, -15.0, 34.0, 40.0, -3.0, 70.0, 3.0
     # x0: west end wall, walls y=y0 (x0..xb), y=ya (x0..xa), x=xa (ya..y1), x=xb (y0..y1), y=y1.
 
     def vwall(p, q, refl=0.55):
@@ -333,7 +381,7 @@ def _build_corridor(rng):
         side_y = y0 + 0.35 if k % 2 else ya - 0.35
         mb.add(*box((rng.uniform(0.6, 1.6), 0.6, rng.uniform(0.8, 2.0)), [x, side_y, 0], 0.0,
                     z_bottom=0.0), LABEL_STATIC, 0.4)
-    for k, (x, y) in enumerate([(0.0, y0 + 0.01), (8.0, ya - 0.01), (16.0, y0 + 0.01)]):
+    for x, y in [(0.0, y0 + 0.01), (8.0, ya - 0.01), (16.0, y0 + 0.01)]:
         nrm = np.array([0.0, 1.0 if y < 0 else -1.0, 0.0])
         c = np.array([x, y, 1.5]) + 0.01 * nrm
         corners = [c + [-0.3, 0, -0.3], c + [0.3, 0, -0.3], c + [0.3, 0, 0.3], c + [-0.3, 0, 0.3]]
@@ -378,11 +426,9 @@ def add_traffic(world: World, t_s, s_ego, seed: int) -> None:
         truck = box_template(12.0, 2.5, 3.8)
         for k in range(int(duration / 3) + 2):
             big = k % 3 == 0
-            lane = -(0.5 + 1.875 + 3.75 * rng.integers(0, 3))
+            lane = -(0.5 + 1.875 + 3.75 * rng.choice([0, 2]))   # not the ego's lane
             v = rng.uniform(17.0, 26.0) if not big else rng.uniform(15.0, 19.0)
             s0 = world.start_station + rng.uniform(-80, 200)
-            if abs(lane - world.lane_offset) < 1.0 and abs(s0 - world.start_station) < 30:
-                s0 += 60.0
             objs.append(MovingObject(next_id, "truck" if big else "car",
                                      (12.0, 2.5, 3.8) if big else (4.5, 1.8, 1.5), lane, s0, v,
                                      0.4 if big else 0.3, truck if big else car))

@@ -105,8 +105,12 @@ def write_bag_file(drive, path) -> Path:
     from lidar_registration import msgs
     from lidar_registration.io.bags import McapWriter
     from lidar_registration.msgs import pointcloud2 as pc2
-    from lidar_registration.msgs.convert import (make_odometry, make_tf_message,
-                                                 make_transform_stamped, vector3)
+    from lidar_registration.msgs.convert import (
+        make_odometry,
+        make_tf_message,
+        make_transform_stamped,
+        vector3,
+    )
 
     cfg = drive.config
     t_ns = drive.t_to_ns
@@ -159,7 +163,8 @@ def write_bag_file(drive, path) -> Path:
                 T[:2, :2] = [[c, -s], [s, c]]
                 T[:2, 3] = odom.xy[i]
                 dist = 0.01 + 0.02 * float(np.abs(odom.speed[: i + 1]).sum() / cfg.odom_rate_hz)
-                pose_cov = np.diag([dist ** 2, dist ** 2, 1e6, 1e6, 1e6, (0.01 + 0.01 * dist) ** 2])
+                pose_cov = np.diag([dist ** 2, dist ** 2, 1e6, 1e6, 1e6,
+                                    (0.01 + 0.01 * dist) ** 2])
                 twist_cov = np.diag([odom.speed_sigma ** 2, 1e-4, 1e6, 1e6, 1e6,
                                      odom.yaw_rate_sigma ** 2])
                 msg = make_odometry(T, stamp, FRAMES["odom"], FRAMES["base"], pose_cov,
@@ -253,7 +258,8 @@ def write_truth(drive, truth_dir) -> dict:
                         gyro_bias=imu.gyro_bias, accel_bias=imu.accel_bias)
     if drive.gnss is not None:
         np.savez_compressed(truth_dir / "gnss_truth.npz", stamps_ns=drive.t_to_ns(drive.gnss.t_s),
-                            antenna_enu=drive.gnss.antenna_enu_true, error_enu=drive.gnss.error_enu,
+                            antenna_enu=drive.gnss.antenna_enu_true,
+                            error_enu=drive.gnss.error_enu,
                             valid=drive.gnss.valid)
     # Control points.
     targets = []

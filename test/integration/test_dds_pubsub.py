@@ -72,6 +72,7 @@ def test_large_clouds_between_processes_and_wire_conventions():
         parts = BuiltinDataReader(ctx._participant, BuiltinTopicDcpsParticipant)
         proc = spawn(PUBLISHER + ["--count", "10"], domain)
         ok = ctx.spin_until(lambda: len(got.msgs) >= 10, 60)
+        nodes_seen = ctx.discovered_nodes()  # while the publisher holds on (--hold 1 s)
         out = _finish(proc)
         assert ok, f"received {len(got.msgs)} of 10 clouds; publisher said:\n{out}"
         sent = [e for e in json_lines(out) if e["event"] == "tx"]
@@ -96,7 +97,8 @@ def test_large_clouds_between_processes_and_wire_conventions():
             lease_duration=0x7FFFFFFFFFFFFFFF)
         remote = [s for s in parts.read(64) if s.key == ep[0].participant_key]
         assert remote and remote[0].qos[Policy.Userdata].data == b"enclave=/;"
-        assert "/dds_test_talker" in ctx.discovered_nodes()
+        assert "/dds_test_talker" in nodes_seen
+        assert "/dds_test_talker" not in ctx.discovered_nodes()  # it said goodbye
     finally:
         ctx.shutdown()
 

@@ -195,6 +195,14 @@ def test_write_rosbag2_metadata_opens_with_rosbags_anyreader(tmp_path):
     meta = write_rosbag2_metadata(bag)
     doc = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
     assert doc["message_count"] == len(items) + 1
+    assert doc["version"] == 9 and doc["storage_identifier"] == "mcap"
+    meta_topics = {t["topic_metadata"]["name"]: t for t in doc["topics_with_message_count"]}
+    tf_static = meta_topics["/tf_static"]["topic_metadata"]
+    # version 9: offered QoS profiles are a YAML sequence, not a string
+    assert tf_static["offered_qos_profiles"][0]["durability"] == "transient_local"
+    assert meta_topics["/imu/data"]["topic_metadata"]["offered_qos_profiles"] == []
+    assert meta_topics["/imu/data"]["topic_metadata"]["type_description_hash"] == \
+        msgs.type_hash("sensor_msgs/msg/Imu")
     with AnyReader([bag], default_typestore=msgs.TYPESTORE) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
         assert counts == {"/imu/data": 20, "/points": 4, "/chatter": 3, "/tf_static": 1}
@@ -290,6 +298,9 @@ def test_real_rosbag2_counts_match_their_metadata(husky_bag, vlp16_bag):
                 for t in doc["topics_with_message_count"]}
         reader = BagReader(bag)
         assert {k: (v.typename, v.count) for k, v in reader.topics().items()} == want
+        for t in doc["topics_with_message_count"]:  # RIHS01 hashes as recorded
+            meta = t["topic_metadata"]
+            assert msgs.type_hash(meta["type"]) == meta["type_description_hash"]
         start = doc["starting_time"]["nanoseconds_since_epoch"]
         assert reader.time_span_ns() == (start, start + doc["duration"]["nanoseconds"])
 

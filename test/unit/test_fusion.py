@@ -73,7 +73,7 @@ def test_uint_time_field_becomes_signed_in_the_fused_cloud():
 def test_window_is_bounded_and_resets_on_gap_and_time_jump():
     _, _, clouds = _clouds(12)
     tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=4, max_gap_s=0.25))
-    for stamp, arr, T, st in clouds[:7]:
+    for stamp, arr, T, _st in clouds[:7]:
         tf.add(stamp, "lidar", arr, T)
         assert len(tf) <= 4
     assert tf.fuse().n_frames == 4
@@ -125,3 +125,23 @@ def test_bad_config():
         fusion.TemporalFusionConfig(window_size=0)
     with pytest.raises(ValueError):
         fusion.TemporalFusionConfig(window_size=300, age_dtype="uint8")
+
+
+def test_config_yaml_is_the_dataclass_defaults():
+    import pathlib
+
+    from lidar_registration import params
+    path = pathlib.Path(__file__).resolve().parents[2] / "config" / "temporal_fusion.yaml"
+    flat = params.load_params_file(path, "temporal_fusion")
+    assert params.config_from_dict(fusion.TemporalFusionConfig, flat) == \
+        fusion.TemporalFusionConfig()
+
+
+def test_pose_buffer_odom_scale():
+    buf = fusion.PoseBuffer(odom_scale=1.1)
+    T = np.eye(4)
+    buf.add(0, T)
+    T2 = np.eye(4)
+    T2[0, 3] = 10.0
+    buf.add(1_000_000_000, T2)
+    assert buf.pose_at(500_000_000)[0, 3] == pytest.approx(5.5)

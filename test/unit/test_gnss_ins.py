@@ -116,14 +116,14 @@ def test_odometry_bridges_outage_better_than_imu_alone():
               gyro_bias=(1e-3, -1e-3, 2e-3), odom_hz=20.0, outage=(20.0, 30.0))
     sy = gs.make(gs.turning(), duration_s=32.0, gnss_lever=LEVER, seed=5, **kw)
     res = {}
-    for mode in ("off", "outage"):
+    for mode in ("never", "outage"):
         f = GnssInsFusion(FusionConfig(accel_noise=0.03, gyro_noise=1e-3,
                                        odometry_mode=mode), gnss_lever_arm_m=LEVER)
-        assert not gs.feed(f, sy, odom=mode != "off")
+        assert not gs.feed(f, sy, odom=mode != "never")
         ts, ep, _, _ = gs.errors(f.trajectory(), sy)
         rel = (ts - gs.T0_NS) * 1e-9
         res[mode] = ep[(rel > 29.0) & (rel < 30.0)].mean()
-    assert res["outage"] < 0.5 * res["off"]
+    assert res["outage"] < 0.5 * res["never"]
 
 
 def test_imu_mounting_rotation():

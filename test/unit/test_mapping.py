@@ -136,9 +136,14 @@ def test_correction_is_bounded_by_the_gnss_covariance(street):
         rec = mapper.process(i * 100_000_000,
                              cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3],
                              Tn, rtk)
-    # the map follows the (confident) GNSS: correction within 3 sigma = 6 cm
-    assert rec.correction_m <= 3.0 * 0.02 * np.sqrt(3) + 1e-6
-    assert abs(rec.T_map_base[1, 3] - Tn[1, 3]) < 0.07
+    # the map follows the (confident) GNSS: the correction stays within the 3-sigma gate
+    # of the GNSS covariance plus the mapper's drift covariance (a few cm), not the 1 m
+    # the old map would ask for
+    sigma = np.sqrt(0.02**2 + mapper.P[4, 4])
+    assert sigma < 0.08
+    assert any(r.gated for r in mapper.records)
+    assert rec.correction_m <= 3.0 * sigma * np.sqrt(3) + 1e-6
+    assert abs(rec.T_map_base[1, 3] - Tn[1, 3]) < 3.0 * sigma * np.sqrt(3) + 1e-6
 
 
 def test_corridor_degeneracy_keeps_the_prior_along_the_axis():

@@ -252,3 +252,32 @@ def test_real_clouds_per_point_time_span(folder, field, period_s):
     # relative to the header stamp (velodyne driver: stamp at the sweep end, negative
     # offsets; nebula: stamp at the sweep start): every time is within one sweep of it
     assert np.all(np.abs(stamps[valid] - header) < 120_000_000)
+
+
+def test_config_yaml_is_the_dataclass_defaults():
+    from lidar_registration import params
+    path = pathlib.Path(__file__).resolve().parents[2] / "config" / "motion_correction.yaml"
+    flat = params.load_params_file(path, "motion_correction")
+    assert params.config_from_dict(motion.MotionCorrectionConfig, flat) == \
+        motion.MotionCorrectionConfig()
+
+
+def test_odom_scale_corrects_a_scaled_odometer(scene):
+    drive = _drive(*CASES["translation"])
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(11))
+    ok = np.ones(len(st), bool)
+
+    def run(scale):
+        mc = motion.MotionCorrector(motion.MotionCorrectionConfig(odom_scale=scale))
+        for s, w in zip(*drive.imu(start - 200_000_000, start + 300_000_000), strict=True):
+            mc.ego.add_imu(int(s), w)
+        for s, T, v in zip(*drive.odometry(start - 200_000_000, start + 300_000_000),
+                           strict=True):
+            T = T.copy()
+            T[:3, 3] /= 1.05                    # the odometer under-reads by 5 %
+            mc.ego.add_odometry(int(s), T, v / 1.05)
+        res = mc.correct(pts, st, ok, start, "f", drive.T_base_lidar)
+        return _rmse(res.points, drive.truth_at(pts, st, res.target_ns))
+
+    assert run(1.05) < 2e-3 < run(1.0)

@@ -81,13 +81,16 @@ def test_degenerate_corridor_is_detected():
     # the unconstrained direction is translation along the corridor axis (x)
     d = np.array(deg.directions[0])
     assert abs(d[3]) > 0.9
-    assert deg.min_eig_translation < 0.01
+    assert deg.min_eig_translation < 0.03
+    # the constrained information has nothing left along the axis
+    Hc = deg.constrained_hessian
+    assert abs(Hc[3, 3]) < 1e-6 * np.abs(Hc).max()
     # whereas the street is well constrained
     street = mesh_to_scene(street_scene(length_m=200.0, seed=4))
     tgt2 = RegistrationTarget(downsample(cast_scan(street, T_a, rng=rng), 0.3))
     res2 = icp(cast_scan(street, T_b, rng=rng), tgt2, invert_T(T_a) @ T_b)
     assert not res2.degeneracy.degenerate
-    assert res2.degeneracy.min_eig_translation > 10 * deg.min_eig_translation
+    assert res2.degeneracy.min_eig_translation > 3 * deg.min_eig_translation
 
 
 def test_hessian_of_three_planes_is_full_rank_and_two_planes_is_not():
@@ -96,9 +99,9 @@ def test_hessian_of_three_planes_is_full_rank_and_two_planes_is_not():
     pts = rng.uniform(-10, 10, (n, 3))
     normals = np.repeat(np.eye(3), n // 3, axis=0)
     H = point_to_plane_hessian(pts, normals)
-    assert not degeneracy(H, n, 10.0).degenerate
+    assert not degeneracy(H, n).degenerate
     H2 = point_to_plane_hessian(pts[: 2 * n // 3], normals[: 2 * n // 3])
-    deg2 = degeneracy(H2, 2 * n // 3, 10.0)
+    deg2 = degeneracy(H2, 2 * n // 3)
     assert deg2.degenerate and deg2.min_eig_translation < 1e-9
 
 

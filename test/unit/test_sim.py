@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from lidar_registration.sim import SimConfig, simulate_drive
 from lidar_registration.sim.config import GNSS_GRADE_PARAMS, IMU_GRADE_PARAMS
-from lidar_registration.sim.sensors import simulate_gnss
 from lidar_registration.sim.geodesy import LocalEnu
+from lidar_registration.sim.sensors import simulate_gnss
 
 G = np.array([0.0, 0.0, -9.80665])
 
@@ -201,9 +201,7 @@ def test_point_times_span_the_sweep(moving):
 
 def _residual_in_start_frame(drive, scan):
     """Measured points mapped with the single sweep-start pose vs the true hit points."""
-    t0 = (scan.start_true_ns - scan.start_true_ns // 10**18 * 0) * 0  # placeholder
-    del t0
-    t_start = (scan.point_stamps_ns[0] - scan.rel_time_ns[0] - drive.t_to_ns(0)) * 1e-9
+    t_start = (scan.start_true_ns - drive.t_to_ns(0)) * 1e-9
     R_b = drive.trajectory.rotation([t_start])[0]
     T_bl = drive.T_base_lidar
     o = drive.trajectory.position([t_start])[0] + R_b.apply(T_bl[:3, 3])

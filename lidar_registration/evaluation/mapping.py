@@ -1,0 +1,292 @@
+"""Map and mapped-trajectory metrics against the simulator truth.
+
+- ``map.cloud_to_mesh_rmse_m`` / ``map.cloud_to_mesh_p95_m``: distance of every map point
+  (``map.ply`` of the run, else ``map.pcd``) to the true static mesh (``scene.ply``,
+  open3d ``RaycastingScene.compute_distance``): absolute accuracy.
+- ``map.relative_rmse_m`` (+ ``_p95_m``): the same after one best rigid alignment of the
+  whole map to the mesh (robust point-to-plane Gauss-Newton on the closest mesh points):
+  internal consistency, what registration can fix; ``map.alignment_m`` / ``_deg`` is that
+  transform (the absolute georeferencing bias).
+- ``map.raw_*``: the same figures for the raw georeferenced clouds of the run
+  (``/points/georeferenced``, every ``RAW_STRIDE``-th point), the baseline mapping improves.
+- ``map.completeness``: fraction of the observed true surface (noise-free static hits,
+  0.1 m voxels, so "within range and visible") with a map point within 0.1 m.
+- ``mapped.ate_rmse_m``: ``/odometry/mapped`` positions against the true base poses.
+- ``lidar_odometry.drift_percent``: over GNSS-free stretches (the truth's outages, or the
+  whole drive when the mapper ran GNSS-free throughout), the mean relative translation
+  error of sub-segments (KITTI style, lengths in ``DRIFT_LENGTHS_M`` that fit) in percent
+  of their length.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["compute", "cloud_to_mesh", "align_to_mesh", "completeness", "drift_percent",
+           "mesh_scene"]
+
+log = logging.getLogger(__name__)
+
+ODOM_TOPIC = "/odometry/mapped"
+POINTS_TOPIC = "/points/georeferenced"
+MAX_EVAL_POINTS = 400_000
+RAW_STRIDE = 20
+COVER_TOL_M = 0.1
+DRIFT_LENGTHS_M = (50.0, 100.0, 200.0, 400.0, 800.0)
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
+
+
+def mesh_scene(mesh):
+    """A RaycastingScene holding an open3d (legacy) triangle mesh."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return scene
+
+
+def _subsample(points: np.ndarray, n_max: int) -> np.ndarray:
+    if len(points) <= n_max:
+        return points
+    return points[np.linspace(0, len(points) - 1, n_max).astype(np.int64)]
+
+
+def cloud_to_mesh(points: np.ndarray, scene) -> np.ndarray:
+    """Unsigned distances (m) of (N, 3) points to the mesh of a RaycastingScene."""
+    import open3d as o3d
+
+    if len(points) == 0:
+        return np.zeros(0)
+    return scene.compute_distance(o3d.core.Tensor(
+        np.ascontiguousarray(points, np.float32))).numpy().astype(float)
+
+
+def align_to_mesh(points: np.ndarray, scene, iterations: int = 15,
+                  max_dist_m: tuple[float, ...] = (2.0, 1.0, 0.5, 0.3)) -> np.ndarray:
+    """Best rigid ``T`` (4x4) moving ``points`` onto the mesh (robust point-to-plane GN).
+
+    Coordinates are centred on the points' mean so the rotation is well conditioned.
+    """
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    c = points.mean(axis=0)
+    P = points - c
+    T = np.eye(4)
+    for max_d in max_dist_m:
+        for _ in range(iterations):
+            Q = P @ T[:3, :3].T + T[:3, 3]
+            ans = scene.compute_closest_points(o3d.core.Tensor(
+                np.ascontiguousarray(Q + c, np.float32)))
+            cp = ans["points"].numpy().astype(float) - c
+            nrm = ans["primitive_normals"].numpy().astype(float)
+            r = ((Q - cp) * nrm).sum(axis=1)
+            d = np.linalg.norm(Q - cp, axis=1)
+            w = (d < max_d).astype(float)
+            w *= 1.0 / np.maximum(1.0, np.abs(r) / 0.05)  # Huber
+            J = np.hstack([np.cross(Q, nrm), nrm])
+            H = (J * w[:, None]).T @ J
+            g = (J * w[:, None]).T @ r
+            if w.sum() < 10:
+                return T
+            x = -np.linalg.lstsq(H, g, rcond=None)[0]
+            dT = np.eye(4)
+            dT[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+            dT[:3, 3] = x[3:]
+            T = dT @ T
+            if np.linalg.norm(x) < 1e-6:
+                break
+    # back to absolute coordinates: p' = R (p - c) + t + c
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3]
+    out[:3, 3] = T[:3, 3] + c - T[:3, :3] @ c
+    return out
+
+
+def completeness(map_points: np.ndarray, truth_points: np.ndarray,
+                 tol_m: float = COVER_TOL_M) -> float:
+    """Fraction of (voxel-thinned) truth surface points with a map point within ``tol_m``."""
+    from scipy.spatial import cKDTree
+
+    if len(truth_points) == 0:
+        return float("nan")
+    if len(map_points) == 0:
+        return 0.0
+    tree = cKDTree(map_points)
+    d, _ = tree.query(truth_points, k=1, distance_upper_bound=tol_m)
+    return float(np.mean(np.isfinite(d)))
+
+
+def drift_percent(T_est: np.ndarray, T_true: np.ndarray,
+                  lengths_m: tuple[float, ...] = DRIFT_LENGTHS_M,
+                  step: int = 5) -> tuple[float, dict[str, float]]:
+    """KITTI-style translational drift (%) of one contiguous stretch of poses.
+
+    For every start (every ``step`` poses) and every segment length that fits, the
+    relative-pose translation error ``|(T_t0^-1 T_t1)^-1 (T_e0^-1 T_e1)|`` over the
+    true path length. Segments shorter than the stretch's length are used; if even the
+    shortest does not fit, the whole stretch is one segment. Returns (mean %, per length).
+    """
+    from lidar_registration.se3 import invert_T
+
+    if len(T_true) < 2:
+        return float("nan"), {}
+    seg = np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1)
+    dist = np.r_[0.0, np.cumsum(seg)]
+    total = dist[-1]
+    usable = [L for L in lengths_m if L <= total] or [total]
+    errs: dict[float, list[float]] = {L: [] for L in usable}
+    for i in range(0, len(T_true), step):
+        for L in usable:
+            j = int(np.searchsorted(dist, dist[i] + L))
+            if j >= len(T_true) or dist[j] - dist[i] <= 0:
+                continue
+            D_true = invert_T(T_true[i]) @ T_true[j]
+            D_est = invert_T(T_est[i]) @ T_est[j]
+            e = np.linalg.norm((invert_T(D_true) @ D_est)[:3, 3])
+            errs[L].append(100.0 * e / (dist[j] - dist[i]))
+    per = {f"{L:.0f}m": float(np.mean(v)) for L, v in errs.items() if v}
+    allv = [x for v in errs.values() for x in v]
+    return (float(np.mean(allv)) if allv else float("nan")), per
+
+
+def _read_map(run_dir: Path) -> np.ndarray | None:
+    from lidar_registration.map_io import read_cloud
+
+    for name in ("map.ply", "map.pcd"):
+        p = run_dir / name
+        if p.exists():
+            return read_cloud(p)
+    if (run_dir / "map.las").exists():
+        from lidar_registration.map_io import read_las
+
+        return read_las(run_dir / "map.las")[0]
+    return None
+
+
+def _frames(run_dir: Path, truth: Any):
+    try:
+        from lidar_registration.evaluation.georef import _frames as georef_frames
+
+        run_frame, truth_frame = georef_frames(run_dir, truth)
+    except Exception as exc:  # noqa: BLE001 - geodesy products optional
+        log.debug("no frame information: %s", exc)
+        return None
+    if run_frame is not None and run_frame != truth_frame:
+        return lambda p: run_frame.convert_to(truth_frame, p)
+    return None
+
+
+def _map_metrics(prefix: str, pts: np.ndarray, scene, out: dict[str, Any]) -> None:
+    from lidar_registration.se3 import rotation_angle_deg
+
+    pts = _subsample(pts[np.isfinite(pts).all(axis=1)], MAX_EVAL_POINTS)
+    if len(pts) == 0:
+        return
+    d = cloud_to_mesh(pts, scene)
+    out[f"{prefix}.cloud_to_mesh_rmse_m"] = _rms(d)
+    out[f"{prefix}.cloud_to_mesh_p95_m"] = float(np.percentile(d, 95))
+    T = align_to_mesh(_subsample(pts, 100_000), scene)
+    q = pts @ T[:3, :3].T + T[:3, 3]
+    dr = cloud_to_mesh(q, scene)
+    out[f"{prefix}.relative_rmse_m"] = _rms(dr)
+    out[f"{prefix}.relative_p95_m"] = float(np.percentile(dr, 95))
+    out[f"{prefix}.alignment_m"] = float(np.linalg.norm(T[:3, 3]))
+    out[f"{prefix}.alignment_deg"] = rotation_angle_deg(T[:3, :3])
+    out[f"{prefix}.points"] = int(len(pts))
+
+
+def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
+    """Map, mapped-trajectory and LiDAR-odometry drift metrics of one run."""
+    import open3d as o3d
+
+    run_dir = Path(run_dir)
+    out: dict[str, Any] = {}
+    conv = _frames(run_dir, truth)
+    mesh, labels = truth.scene_mesh()
+    scene = mesh_scene(mesh)
+    pts = _read_map(run_dir)
+    if pts is not None and len(pts):
+        if conv is not None:
+            pts = conv(pts)
+        _map_metrics("map", pts, scene, out)
+        hits, _ = truth.all_hits_enu(label_filter=(0, 1))
+        if len(hits):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hits))
+            thin = np.asarray(pc.voxel_down_sample(COVER_TOL_M).points)
+            out["map.completeness"] = completeness(pts, thin)
+
+    mcap = run_dir / "output.mcap"
+    if not mcap.exists():
+        return out
+    from lidar_registration.io.bags import BagReader
+    from lidar_registration.msgs import convert, stamp_to_ns
+    from lidar_registration.msgs import pointcloud2 as pc2
+
+    reader = BagReader(mcap)
+    raw = []
+    for bm in reader.messages(topics=[POINTS_TOPIC]):
+        xyz, _ = pc2.read_xyz(bm.message())
+        raw.append(xyz[::RAW_STRIDE])
+    if raw:
+        r = np.concatenate(raw)
+        if conv is not None:
+            r = conv(r)
+        _map_metrics("map.raw", r, scene, out)
+        if "map.relative_rmse_m" in out and out.get("map.raw.relative_rmse_m"):
+            out["map.relative_improvement"] = (out["map.raw.relative_rmse_m"]
+                                               / max(out["map.relative_rmse_m"], 1e-9))
+
+    stamps, Ts = [], []
+    for bm in reader.messages(topics=[ODOM_TOPIC]):
+        m = bm.message()
+        stamps.append(stamp_to_ns(m.header.stamp))
+        Ts.append(convert.pose_to_matrix(m.pose.pose))
+    if not stamps:
+        return out
+    s = np.asarray(stamps, np.int64) + truth.lidar_clock_offset_ns
+    T_est = np.stack(Ts)
+    ts = truth.poses_stamps_ns
+    keep = (s >= ts[0]) & (s <= ts[-1])
+    s, T_est = s[keep], T_est[keep]
+    if conv is not None and len(s):
+        T_est = T_est.copy()
+        T_est[:, :3, 3] = conv(T_est[:, :3, 3])
+    if not len(s):
+        return out
+    T_true = truth.T_map(s, "base")
+    d = np.linalg.norm(T_est[:, :3, 3] - T_true[:, :3, 3], axis=1)
+    out["mapped.ate_rmse_m"] = _rms(d)
+    out["mapped.samples"] = int(len(s))
+    # GNSS-free stretches: truth outages, or the whole drive if the mapper never had GNSS
+    free = truth.in_outage(s)
+    scans = run_dir / "map_scans.json"
+    if scans.exists():
+        modes = [r["mode"] for r in json.loads(scans.read_text())["scans"]]
+        if modes and all(m in ("init", "lidar_odometry", "prediction", "coarse")
+                         for m in modes):
+            free[:] = True
+    if free.any():
+        edges = np.flatnonzero(np.diff(np.r_[0, free.astype(int), 0]))
+        vals, dist = [], []
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if b - a < 5:
+                continue
+            dp, _ = drift_percent(T_est[a:b], T_true[a:b])
+            L = float(np.linalg.norm(np.diff(T_true[a:b, :3, 3], axis=0), axis=1).sum())
+            if np.isfinite(dp):
+                vals.append(dp)
+                dist.append(L)
+        if vals:
+            out["lidar_odometry.drift_percent"] = float(np.average(vals, weights=dist))
+            out["lidar_odometry.distance_m"] = float(np.sum(dist))
+            out["lidar_odometry.stretches"] = len(vals)
+    return out

@@ -1,0 +1,280 @@
+"""``map_building`` node: GNSS-anchored scan-to-map registration (lidar_registration.mapping).
+
+Subscribes ``points/georeferenced`` (PointCloud2 in the map frame, NaN for invalid points)
+and ``odometry/georeferenced`` (Odometry with covariance: the prior and its confidence),
+``save_map`` (std_msgs/String: a directory, empty for the ``output_dir`` parameter).
+With ``input_mode: sensor`` the clouds are raw sensor-frame scans (remap ``points/
+georeferenced`` to ``points``) and the node is pure LiDAR odometry.
+
+Publishes ``map`` (PointCloud2, transient-local, every ``map_publish_period_s``),
+``map/path`` (keyframe poses), ``odometry/mapped`` (the refined pose with covariance),
+``map/planes`` (MarkerArray, when ``planes.enabled``) and ``/diagnostics`` (ICP fitness,
+inlier RMSE, correction size, degeneracy, mode). ``finalize(output_dir)`` (and the
+``save_map`` trigger) write ``map.las`` (CRS from ``map_projection`` / ``datum_*`` /
+``utm_epsg``), ``map.ply``, ``map.pcd``, ``planes.json``, ``map_scans.json`` and
+``trajectory_mapped.tum``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lidar_registration import msgs
+from lidar_registration.map_io import save_map
+from lidar_registration.mapping import MapBuildingConfig, Mapper, map_crs
+from lidar_registration.msgs import convert
+from lidar_registration.msgs import pointcloud2 as pc2
+from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
+from lidar_registration.se3 import PoseTrajectory
+
+NODE_NAME = "map_building"
+POINTS = "points/georeferenced"
+ODOM = "odometry/georeferenced"
+MAX_PENDING = 8
+
+
+class MapBuildingNode(Node):
+    """Builds the map from georeferenced clouds and publishes it."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self.config: MapBuildingConfig = self.declare_config(MapBuildingConfig)
+        cfg = self.config
+        self.mapper = Mapper(cfg)
+        self.pub_map = self.create_publisher("sensor_msgs/msg/PointCloud2", "map",
+                                             QoS.transient_local())
+        self.pub_path = self.create_publisher("nav_msgs/msg/Path", "map/path", QoS.default())
+        self.pub_odom = self.create_publisher("nav_msgs/msg/Odometry", "odometry/mapped",
+                                              QoS.default())
+        self.pub_planes = (self.create_publisher("visualization_msgs/msg/MarkerArray",
+                                                 "map/planes", QoS.transient_local())
+                           if self.mapper.planar_map is not None else None)
+        self.create_subscription("sensor_msgs/msg/PointCloud2", POINTS, self.on_points,
+                                 QoS.sensor_data())
+        self.create_subscription("nav_msgs/msg/Odometry", ODOM, self.on_odom,
+                                 QoS.sensor_data(depth=100))
+        self.create_subscription("std_msgs/msg/String", "save_map", self.on_save_map,
+                                 QoS.default())
+        if cfg.map_publish_period_s > 0:
+            self.create_timer(cfg.map_publish_period_s, self.publish_map)
+        self.odom: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self.pending: deque[tuple[int, Any]] = deque()
+        self.saved: list[str] = []
+        self.last_stamp_ns = 0
+
+    # ------------------------------------------------------------------ inputs
+    def on_odom(self, msg: Any) -> None:
+        stamp = msgs.stamp_to_ns(msg.header.stamp)
+        T = convert.pose_to_matrix(msg.pose.pose)
+        cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
+        if not np.all(np.isfinite(T)):
+            self.inputs.rejected(ODOM, "non_finite", "pose not finite")
+            return
+        if self.odom and stamp <= self.odom[-1][0]:
+            if stamp < self.odom[-1][0] - 1_000_000_000:
+                self.odom.clear()  # time jumped back (bag loop): start again
+            else:
+                self.inputs.rejected(ODOM, "stamp_not_increasing", f"stamp {stamp}")
+                return
+        self.odom.append((stamp, T, cov))
+        horizon = stamp - int(self.config.odometry_buffer_s * 1e9)
+        while len(self.odom) > 2 and self.odom[0][0] < horizon:
+            self.odom.popleft()
+        self.inputs.used(ODOM)
+        self._process_pending(stamp)
+
+    def on_points(self, msg: Any) -> None:
+        try:
+            pc2.validate_cloud(msg)
+        except pc2.CloudError as exc:
+            self.inputs.rejected(POINTS, exc.reason, exc.detail)
+            return
+        stamp = msgs.stamp_to_ns(msg.header.stamp)
+        if self.config.input_mode == "sensor":
+            self._register(msg, stamp)
+            return
+        self.pending.append((stamp, msg))
+        self.inputs.deferred(POINTS)
+        while len(self.pending) > MAX_PENDING:
+            old, _ = self.pending.popleft()
+            self.inputs.rejected(POINTS, "no_odometry", f"no odometry covering the cloud "
+                                 f"at {old} ns")
+        self._process_pending(self.odom[-1][0] if self.odom else stamp)
+
+    def _process_pending(self, now_ns: int) -> None:
+        while self.pending:
+            stamp, msg = self.pending[0]
+            covered = bool(self.odom) and self.odom[-1][0] >= stamp
+            waited = now_ns - stamp > self.config.max_wait_s * 1e9
+            if not covered and not waited:
+                return
+            self.pending.popleft()
+            self._register(msg, stamp)
+
+    def _prior(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Interpolated T_map_base and the nearest covariance at ``stamp``."""
+        if not self.odom:
+            return None
+        st = np.array([o[0] for o in self.odom], np.int64)
+        if stamp < st[0] or stamp > st[-1] + int(0.2e9):
+            return None
+        k = int(np.argmin(np.abs(st - stamp)))
+        if len(st) == 1 or stamp >= st[-1]:
+            return self.odom[-1][1], self.odom[-1][2]
+        j = max(1, int(np.searchsorted(st, stamp)))
+        traj = PoseTrajectory.from_matrices(st[j - 1:j + 1],
+                                            np.stack([self.odom[j - 1][1], self.odom[j][1]]))
+        return traj.pose_T(stamp), self.odom[k][2]
+
+    def _register(self, msg: Any, stamp: int) -> None:
+        cfg = self.config
+        arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+        xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+        if cfg.input_mode == "sensor":
+            T_bs = self.tf_buffer().lookup(cfg.base_frame, msg.header.frame_id)
+            if T_bs is not None:
+                xyz = xyz @ T_bs[:3, :3].T + T_bs[:3, 3]
+            times = pc2.point_stamps_ns(msg, arr)
+            frac = None
+            if times.stamps_ns is not None and len(times.stamps_ns):
+                t = times.stamps_ns.astype(np.float64)
+                span = float(np.nanmax(t) - np.nanmin(t))
+                frac = (t - np.nanmin(t)) / span if span > 0 else None
+            rec = self.mapper.process(stamp, xyz, None, None, point_fractions=frac)
+        else:
+            prior = self._prior(stamp)
+            if prior is None:
+                self.inputs.rejected(POINTS, "no_odometry",
+                                     f"no odometry/georeferenced pose at {stamp} ns")
+                return
+            if msg.header.frame_id != cfg.map_frame:
+                self.diagnostics.set("frame_warning", f"cloud in {msg.header.frame_id!r}, "
+                                     f"expected {cfg.map_frame!r}")
+            T_prior, cov = prior
+            rec = self.mapper.process(stamp, xyz, T_prior, cov)
+        self.inputs.used(POINTS)
+        self.last_stamp_ns = stamp
+        self.pub_odom.publish(convert.make_odometry(rec.T_map_base, stamp, cfg.map_frame,
+                                                    cfg.base_frame,
+                                                    self.mapper.covariance_ros()))
+        if rec.keyframe and self.pub_planes is not None:
+            from lidar_registration.planes import planes_to_markers
+
+            self.pub_planes.publish(planes_to_markers(self.mapper.planar_map.planes,
+                                                      cfg.map_frame, stamp))
+        self._diagnostics(rec)
+
+    def _diagnostics(self, rec: Any) -> None:
+        d = self.diagnostics
+        d.set("mode", rec.mode)
+        d.set("icp_fitness", round(rec.fitness, 4))
+        d.set("inlier_rmse_m", round(rec.inlier_rmse_m, 4))
+        d.set("correction_m", round(rec.correction_m, 4))
+        d.set("correction_deg", round(rec.correction_deg, 4))
+        d.set("degenerate", rec.degenerate)
+        d.set("min_eig_translation", round(rec.min_eig_translation, 4))
+        d.set("drift_sigma_m", round(rec.drift_sigma_m, 4))
+        d.set("map_points", self.mapper.map.n_points)
+        d.set("update_ms", round(rec.time_ms, 2))
+        if rec.mode == "prediction":
+            d.level(WARN, "ICP rejected: pose predicted")
+        elif rec.degenerate:
+            d.level(WARN, "degenerate geometry: prior kept along unconstrained directions")
+        elif rec.gated:
+            d.level(WARN, "map and GNSS disagree: correction clamped to the covariance gate")
+        elif rec.mode == "lidar_odometry":
+            d.level(WARN, "GNSS lost: LiDAR odometry")
+        else:
+            d.level(OK, f"mapping ({rec.mode})")
+
+    # ------------------------------------------------------------------ outputs
+    def publish_map(self) -> None:
+        """Publish the map (one point per voxel) and the keyframe path."""
+        cfg = self.config
+        if self.mapper.map.n_points == 0:
+            return
+        vm = self.mapper.map
+        pts = vm.local_map(vm.origin, np.inf, max_per_voxel=cfg.map_publish_points_per_voxel)
+        header = msgs.make_header(self.last_stamp_ns, cfg.map_frame)
+        if np.abs(pts).max() < 1e5:
+            cloud = pc2.create_cloud_xyz32(header, pts)
+        else:  # UTM-sized coordinates: float64 fields keep mm precision
+            arr = np.zeros(len(pts), [("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+            arr["x"], arr["y"], arr["z"] = pts.T
+            cloud = pc2.create_cloud_from_array(header, arr)
+        self.pub_map.publish(cloud)
+        poses = [msgs.get_type("geometry_msgs/msg/PoseStamped")(
+            header=msgs.make_header(t, cfg.map_frame), pose=convert.matrix_to_pose(T))
+            for t, T in self.mapper.path]
+        self.pub_path.publish(msgs.Path(header=header, poses=poses))
+
+    def on_save_map(self, msg: Any) -> None:
+        target = msg.data.strip() or self.config.output_dir
+        if not target:
+            self.inputs.rejected("save_map", "no_output_dir",
+                                 "empty save_map request and no output_dir parameter")
+            return
+        try:
+            self.finalize(Path(target))
+        except OSError as exc:
+            self.inputs.rejected("save_map", "write_failed", str(exc))
+            return
+        self.saved.append(target)
+        self.inputs.used("save_map")
+
+    def finalize(self, output_dir: Path) -> dict[str, str]:
+        """Write the map products (LAS with CRS, PLY, PCD), planes, per-scan records."""
+        output_dir = Path(output_dir)
+        output_dir.mkdir(parents=True, exist_ok=True)
+        crs = map_crs(self.config)
+        if crs is None:
+            from lidar_registration.map_io import MapCRS
+
+            self.get_logger().warning("map datum unknown (datum_* parameters NaN): LAS "
+                                      "written as local ENU at (0, 0, 0)")
+            crs = MapCRS()
+        out = save_map(output_dir, self.mapper.points(), crs)
+        if self.mapper.planar_map is not None:
+            (output_dir / "planes.json").write_text(json.dumps(self.mapper.planar_map.to_json()))
+            out["planes"] = "planes.json"
+        (output_dir / "map_scans.json").write_text(json.dumps(
+            {"scans": [r.as_dict() for r in self.mapper.records],
+             "summary": self.mapper.summary()}, default=_json_default))
+        out["map_scans"] = "map_scans.json"
+        rows = []
+        for r in self.mapper.records:
+            q = Rotation.from_matrix(r.T_map_base[:3, :3]).as_quat()
+            rows.append(f"{r.stamp_ns * 1e-9:.9f} " + " ".join(
+                f"{v:.6f}" for v in (*r.T_map_base[:3, 3], *q)))
+        (output_dir / "trajectory_mapped.tum").write_text("\n".join(rows) + "\n")
+        out["trajectory_mapped"] = "trajectory_mapped.tum"
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Mapper summary (scans, modes, fitness, outages with drift, map size)."""
+        return self.mapper.summary()
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point: ``lidar-registration node map_building`` / ``ros2 run``."""
+    run_node(MapBuildingNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,145 @@
+"""map_building node on the replay backend: synthetic georeferenced drive, outputs, products."""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from lidar_registration import msgs
+from lidar_registration.map_io import read_las
+from lidar_registration.mapping_synthetic import cast_scan, mesh_to_scene, street_scene
+from lidar_registration.msgs import convert
+from lidar_registration.msgs import pointcloud2 as pc2
+from lidar_registration.nodes.map_building import MapBuildingNode
+from lidar_registration.runtime import Node, QoS
+from lidar_registration.runtime.replay import ReplayContext
+from lidar_registration.se3 import make_T
+
+T0 = 1_717_408_800_000_000_000
+SCAN_NS = 100_000_000
+GEO = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t_abs", "<f8")])
+COV = np.diag([0.5**2, 0.5**2, 0.5**2, 1e-4, 1e-4, 1e-4])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return mesh_to_scene(street_scene(length_m=80.0, seed=7))
+
+
+def _truth(i):
+    return make_T(Rotation.identity(), [10.0 + i, 0.3 * np.sin(i / 5.0), 1.8])
+
+
+def _geo_cloud(pts_map, stamp):
+    arr = np.zeros(len(pts_map), GEO)
+    arr["x"], arr["y"], arr["z"] = pts_map.T.astype(np.float32)
+    arr["t_abs"] = stamp * 1e-9
+    return pc2.create_cloud_from_array(msgs.make_header(stamp, "map"), arr)
+
+
+def _run(scene, n, params, tmp_path=None, offset=(0.2, -0.1, 0.0)):
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx, parameter_overrides=params)
+    probe = Node("probe", context=ctx)
+    got = {"odom": [], "path": [], "diag": []}
+    probe.create_subscription("nav_msgs/msg/Odometry", "/odometry/mapped", got["odom"].append,
+                              QoS.default())
+    probe.create_subscription("nav_msgs/msg/Path", "/map/path", got["path"].append,
+                              QoS.default())
+    probe.create_subscription("diagnostic_msgs/msg/DiagnosticArray", "/diagnostics",
+                              got["diag"].append, QoS.default())
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        stamp = T0 + i * SCAN_NS
+        T = _truth(i)
+        Tn = T.copy()
+        Tn[:3, 3] += offset  # a constant georeferencing error: the map stays consistent
+        odo = convert.make_odometry(Tn, stamp, "map", "base_link", COV)
+        ctx.inject("/odometry/georeferenced", "nav_msgs/msg/Odometry", odo, stamp)
+        pts = cast_scan(scene, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3]
+        pts[::50] = np.nan  # invalid points are NaN in georeferenced clouds
+        ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2",
+                   _geo_cloud(pts, stamp), stamp + 1_000_000)
+    ctx.spin_until(T0 + n * SCAN_NS + 6_000_000_000)
+    return ctx, node, probe, got
+
+
+def test_node_maps_publishes_and_accounts(scene, tmp_path):
+    n = 15
+    ctx, node, probe, got = _run(scene, n, {"map_publish_period_s": 1.0,
+                                            "datum_lat_deg": 48.1, "datum_lon_deg": 11.5,
+                                            "datum_h_m": 500.0})
+    assert len(got["odom"]) == n
+    last = convert.pose_to_matrix(got["odom"][-1].pose.pose)
+    # the mapped pose follows the georeferenced frame consistently (constant offset kept)
+    expected = _truth(n - 1)[:3, 3] + [0.2, -0.1, 0.0]
+    assert np.linalg.norm(last[:3, 3] - expected) < 0.1
+    assert got["path"] and len(got["path"][-1].poses) >= n // 2  # keyframes every ~1 m
+    acc = node.inputs.as_dict()
+    assert "no_odometry" not in json.dumps(acc)
+    # a late subscriber still gets the map (transient local)
+    late = []
+    probe.create_subscription("sensor_msgs/msg/PointCloud2", "/map", late.append,
+                              QoS.transient_local())
+    ctx.spin_until(T0 + (n + 100) * SCAN_NS)
+    assert late, "transient-local map not delivered to a late subscriber"
+    xyz, _ = pc2.read_xyz(late[-1])
+    assert len(xyz) > 1000
+    keys = set()
+    for arr in got["diag"]:
+        for st in arr.status:
+            keys |= {kv.key for kv in st.values}
+    assert {"icp_fitness", "inlier_rmse_m", "correction_m", "degenerate"} <= keys
+    # save_map trigger writes the products; they read back with the CRS
+    ctx.inject("/save_map", "std_msgs/msg/String", msgs.String(data=str(tmp_path / "saved")),
+               T0 + (n + 101) * SCAN_NS)
+    pts, crs, meta = read_las(tmp_path / "saved" / "map.las")
+    assert len(pts) == node.mapper.map.n_points
+    assert meta["origin"]["lat_deg"] == 48.1 and crs is not None
+    products = node.finalize(tmp_path / "final")
+    assert {"map_las", "map_ply", "map_pcd", "map_scans"} <= set(products)
+    scans = json.loads((tmp_path / "final" / "map_scans.json").read_text())
+    assert len(scans["scans"]) == n
+    assert laspy.read(str(tmp_path / "final" / "map.las")).header.point_count == len(pts)
+
+
+def test_bad_clouds_and_missing_odometry_are_rejected(scene):
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx, parameter_overrides={"max_wait_s": 0.2})
+    bad = _geo_cloud(np.zeros((10, 3)), T0)
+    bad = type(bad)(header=bad.header, height=bad.height, width=bad.width + 5,
+                    fields=bad.fields, is_bigendian=bad.is_bigendian,
+                    point_step=bad.point_step, row_step=bad.row_step, data=bad.data,
+                    is_dense=bad.is_dense)
+    ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2", bad, T0)
+    good = _geo_cloud(np.ones((10, 3)), T0 + SCAN_NS)
+    ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2", good, T0 + SCAN_NS)
+    ctx.inject("/save_map", "std_msgs/msg/String", msgs.String(data=""), T0 + 2 * SCAN_NS)
+    ctx.spin_until(T0 + 10 * SCAN_NS)
+    # a later cloud pushes the waiting one out once it has waited max_wait_s
+    ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2",
+               _geo_cloud(np.ones((10, 3)), T0 + 10 * SCAN_NS), T0 + 10 * SCAN_NS)
+    acc = node.inputs.as_dict()
+    text = json.dumps(acc)
+    assert "truncated_data" in text or "bad_row_step" in text or "size" in text
+    assert "no_odometry" in text and "no_output_dir" in text
+
+
+def test_sensor_mode_is_lidar_odometry(scene):
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx, parameter_overrides={"input_mode": "sensor"})
+    rng = np.random.default_rng(3)
+    for i in range(8):
+        pts = cast_scan(scene, _truth(i), rng=rng)
+        cloud = pc2.create_cloud_xyz32(msgs.make_header(T0 + i * SCAN_NS, "base_link"), pts)
+        ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2", cloud,
+                   T0 + i * SCAN_NS)
+    rec = node.mapper.records[-1]
+    assert rec.mode == "lidar_odometry"
+    moved = rec.T_map_base[:3, 3]
+    true = (np.linalg.inv(_truth(0)) @ _truth(7))[:3, 3]
+    assert np.linalg.norm(moved - true) < 0.1

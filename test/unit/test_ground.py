@@ -1,0 +1,148 @@
+"""Ground removal against ray-cast scenes with per-point truth labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidar_registration.ground import (
+    GroundConfig,
+    classify_ground,
+    estimate_sensor_height,
+    zvar_ground,
+)
+from lidar_registration.obstacle_scenes import PATTERNS, Box, Scene
+
+CAR = Box(14.0, 0.5, 4.5, 1.8, 1.5, yaw=0.2, label=1000)
+
+
+def _accuracy(scan, result) -> float:
+    return float(np.mean(result.is_ground == (scan.labels == 0)))
+
+
+def _cfg(pattern: str, **kw) -> GroundConfig:
+    return GroundConfig(sensor_height_m=PATTERNS[pattern].height_m, **kw)
+
+
+@pytest.mark.parametrize("pattern", ["4layer", "vlp16"])
+def test_flat_road_is_ground(pattern):
+    scan = Scene().scan(pattern, noise_m=0.02)
+    res = classify_ground(scan.points, _cfg(pattern))
+    assert _accuracy(scan, res) >= 0.995
+
+
+@pytest.mark.parametrize("pattern,grade", [("4layer", 0.05), ("vlp16", 0.05), ("vlp16", 0.03)])
+def test_slope_ahead_followed(pattern, grade):
+    scene = Scene(slope_start_m=15.0, slope_grade=grade)
+    scan = scene.scan(pattern, noise_m=0.02)
+    res = classify_ground(scan.points, _cfg(pattern))
+    # a single flat line from the origin would lose the ramp: at 40 m it is 1.25 m up
+    ahead = (scan.labels == 0) & (scan.points[:, 0] > 18.0) & (np.abs(scan.points[:, 1]) < 15)
+    assert ahead.sum() > 20
+    assert np.mean(res.is_ground[ahead]) >= 0.97
+    assert _accuracy(scan, res) >= 0.95
+
+
+def test_flat_single_line_fails_on_slope_reference():
+    """The per-band profile is needed: one band (the plain method) misses the ramp."""
+    scene = Scene(slope_start_m=15.0, slope_grade=0.05)
+    scan = scene.scan("vlp16", noise_m=0.02)
+    chained = classify_ground(scan.points, _cfg("vlp16"))
+    single = classify_ground(scan.points, _cfg("vlp16", band_edges_m=[0.0, 200.0],
+                                               sector_deg=360.0))
+    assert _accuracy(scan, chained) > _accuracy(scan, single) + 0.02
+
+
+@pytest.mark.parametrize("pattern", ["4layer", "vlp16"])
+def test_curb_and_sidewalk_are_ground(pattern):
+    scan = Scene(curb_y_m=4.0, curb_height_m=0.15).scan(pattern, noise_m=0.02)
+    res = classify_ground(scan.points, _cfg(pattern))
+    side = np.abs(scan.points[:, 1]) > 4.2
+    assert side.sum() > 50
+    assert np.mean(res.is_ground[side]) >= 0.97
+    assert _accuracy(scan, res) >= 0.97
+
+
+@pytest.mark.parametrize("pattern", ["vlp16", "hdl64"])
+def test_car_points_not_ground(pattern):
+    scan = Scene(boxes=[CAR]).scan(pattern, noise_m=0.01)
+    res = classify_ground(scan.points, _cfg(pattern))
+    car = scan.labels == 1000
+    high = car & (res.height_m > 0.3)
+    assert car.sum() > 30
+    # the car body above the ground tolerance is obstacle, the road around it ground
+    assert not res.is_ground[high].any()
+    assert np.mean(res.is_ground[scan.labels == 0]) >= 0.995
+    # heights above the road match the truth within noise (road at z = -mount height)
+    true_h = scan.points[car, 2] + PATTERNS[pattern].height_m
+    assert np.median(np.abs(res.height_m[car] - true_h)) < 0.05
+
+
+def test_all_ground_and_empty():
+    scan = Scene().scan("vlp16")
+    res = classify_ground(scan.points, _cfg("vlp16"))
+    assert res.n_ground == len(scan.points)
+    empty = classify_ground(np.zeros((0, 3)), _cfg("vlp16"))
+    assert empty.is_ground.shape == (0,) and empty.height_m.shape == (0,)
+
+
+def test_nans_are_never_ground_and_do_not_change_the_rest():
+    scan = Scene(boxes=[CAR]).scan("vlp16", noise_m=0.01)
+    pts = scan.points.copy()
+    bad = np.zeros(len(pts), bool)
+    bad[::17] = True
+    pts[bad, 1] = np.nan
+    pts[bad[::-1], 2] = np.inf
+    res = classify_ground(pts, _cfg("vlp16"))
+    invalid = ~np.all(np.isfinite(pts), axis=1)
+    assert invalid.sum() > 100
+    assert not res.is_ground[invalid].any()
+    assert np.isnan(res.height_m[invalid]).all()
+    ref = classify_ground(scan.points[~invalid], _cfg("vlp16"))
+    assert np.mean(ref.is_ground == res.is_ground[~invalid]) > 0.995
+
+
+def test_sensor_height_estimated_from_a_wrong_prior():
+    scan = Scene(boxes=[CAR]).scan("vlp16", noise_m=0.02)
+    h = estimate_sensor_height(scan.points, prior_m=1.5, search_m=0.6)
+    assert h == pytest.approx(1.8, abs=0.03)
+    # a pitched forward scanner sees its road as a tilted line: intercept, not mode
+    scan4 = Scene().scan("4layer", noise_m=0.01)
+    assert estimate_sensor_height(scan4.points, 0.8, 0.6) == pytest.approx(0.5, abs=0.05)
+    # no supporting points: the prior comes back
+    assert estimate_sensor_height(np.zeros((0, 3)), 1.7, 0.5) == 1.7
+
+
+def test_wrong_prior_still_classifies():
+    scan = Scene(curb_y_m=4.0).scan("vlp16", noise_m=0.02)
+    res = classify_ground(scan.points, GroundConfig(sensor_height_m=1.4))
+    assert res.sensor_height_m == pytest.approx(1.8, abs=0.05)
+    assert _accuracy(scan, res) >= 0.97
+
+
+def test_zvar_alternative():
+    scan = Scene(boxes=[CAR]).scan("hdl64", noise_m=0.01)
+    cfg = _cfg("hdl64", method="zvar")
+    res = classify_ground(scan.points, cfg)
+    assert res.method == "zvar"
+    car = scan.labels == 1000
+    # the car roof is flat but high: not ground
+    roof = car & (scan.points[:, 2] > -1.9 + 1.3)
+    assert roof.sum() > 10 and not res.is_ground[roof].any()
+    assert _accuracy(scan, res) >= 0.97
+    assert zvar_ground(np.full((4, 3), np.nan), cfg).n_ground == 0
+
+
+def test_reflectance_keeps_bright_points_in_the_histogram():
+    scan = Scene().scan("vlp16", noise_m=0.01)
+    refl = np.full(len(scan.points), 0.1)
+    res = classify_ground(scan.points, _cfg("vlp16", use_reflectance=True), reflectance=refl)
+    assert _accuracy(scan, res) >= 0.995
+
+
+@pytest.mark.parametrize("kw", [{"method": "hough"}, {"pitch_min_deg": 5.0, "pitch_max_deg": 1.0},
+                                {"band_edges_m": [1.0, 5.0]}, {"band_m": 0.0},
+                                {"sector_deg": 0.0}])
+def test_config_rejects_bad_values(kw):
+    with pytest.raises(ValueError):
+        GroundConfig(**kw)

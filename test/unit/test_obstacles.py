@@ -1,0 +1,174 @@
+"""Elevation grid, components, size filter and boxes against ray-cast scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidar_registration.ground import GroundConfig
+from lidar_registration.obstacle_scenes import PATTERNS, Box, Scene
+from lidar_registration.obstacles import (
+    GRID_OBJECT,
+    GRID_REJECTED,
+    GRID_UNKNOWN,
+    ObstacleDetectionConfig,
+    density_threshold_for,
+    detect_obstacles,
+)
+
+
+def _cfg(pattern: str, **kw) -> ObstacleDetectionConfig:
+    mode = kw.pop("mode", "forward" if pattern == "4layer" else "360")
+    return ObstacleDetectionConfig(
+        mode=mode, ground=GroundConfig(sensor_height_m=PATTERNS[pattern].height_m), **kw)
+
+
+def _fused(scene: Scene, pattern: str, n: int) -> np.ndarray:
+    """n noisy sweeps of a static scene stacked (what temporal fusion produces)."""
+    return np.vstack([scene.scan(pattern, noise_m=0.02, seed=i).points for i in range(n)])
+
+
+def _nearest(det, xy) -> tuple[int, float]:
+    d = np.hypot(det.centers[:, 0] - xy[0], det.centers[:, 1] - xy[1])
+    i = int(np.argmin(d))
+    return i, float(d[i])
+
+
+def test_density_threshold_scales_with_fused_frames():
+    cfg = ObstacleDetectionConfig()
+    assert density_threshold_for(cfg, 6) == 4
+    assert density_threshold_for(cfg, 12) == 8
+    assert density_threshold_for(cfg, 3) == 2
+    assert density_threshold_for(cfg, 1) == cfg.min_density
+    assert density_threshold_for(ObstacleDetectionConfig(min_density=1), 1) == 1
+
+
+@pytest.mark.parametrize("pattern", ["vlp16", "hdl64"])
+def test_car_box(pattern):
+    car = Box(15.0, 1.0, 4.5, 1.8, 1.5, yaw=0.0, label=1000)
+    scene = Scene(boxes=[car])
+    scan = scene.scan(pattern, noise_m=0.02)
+    det = detect_obstacles(scan.points, _cfg(pattern))
+    assert det.n_objects == 1
+    # the box centre lies in the true footprint (a partial view shifts it toward the
+    # sensor); with the roof seen (hdl64) it is the true centre
+    dx, dy = det.centers[0, :2] - (car.x, car.y)
+    assert abs(dx) < car.length / 2 and abs(dy) < car.width / 2
+    if pattern == "hdl64":
+        assert np.hypot(dx, dy) < 0.3
+        assert det.sizes[0, 0] == pytest.approx(4.5, abs=0.3)
+    # height above the road: the highest car return (the sensor may not see the roof)
+    top = scan.points[scan.labels == 1000, 2].max() + PATTERNS[pattern].height_m
+    assert det.sizes[0, 2] == pytest.approx(top, abs=0.1)
+    assert det.sizes[0, 1] <= 1.9 and det.sizes[0, 0] <= 4.7
+    # every clustered point is a car point and lies in the box footprint
+    mine = det.point_cluster == 0
+    assert np.mean(scan.labels[mine] == 1000) > 0.98
+    c, s = np.cos(det.yaws[0]), np.sin(det.yaws[0])
+    d = scan.points[mine, :2] - det.centers[0, :2]
+    u, v = d @ [c, s], d @ [-s, c]
+    assert np.all(np.abs(u) <= det.sizes[0, 0] / 2 + 1e-6)
+    assert np.all(np.abs(v) <= det.sizes[0, 1] / 2 + 1e-6)
+
+
+def test_car_from_six_fused_4layer_frames():
+    car = Box(18.0, -1.0, 4.5, 1.8, 1.5, yaw=0.0, label=1000)
+    scene = Scene(boxes=[car])
+    pts = _fused(scene, "4layer", 6)
+    det = detect_obstacles(pts, _cfg("4layer"), n_frames=6)
+    assert det.density_threshold == 4
+    assert det.n_objects == 1
+    assert abs(det.centers[0, 1] - (-1.0)) < 0.5 and det.centers[0, 0] < 18.0
+
+
+def test_oriented_box_yaw():
+    car = Box(14.0, 0.0, 4.5, 1.8, 1.5, yaw=np.radians(35.0), label=1000)
+    scan = Scene(boxes=[car]).scan("hdl64", noise_m=0.01)
+    det = detect_obstacles(scan.points, _cfg("hdl64", box_angle_steps=90))
+    assert det.n_objects == 1
+    err = (det.yaws[0] - car.yaw + np.pi / 2) % np.pi - np.pi / 2
+    assert abs(np.degrees(err)) < 4.0
+
+
+def test_pedestrian_next_to_a_pole_are_two_objects():
+    ped = Box(12.0, 3.0, 0.5, 0.6, 1.75, label=1001)
+    pole = Box(12.0, 4.4, 0.2, 0.2, 3.5, label=1)
+    scan = Scene(boxes=[ped, pole]).scan("hdl64", noise_m=0.01)
+    det = detect_obstacles(scan.points, _cfg("hdl64"))
+    assert det.n_objects == 2
+    i, d = _nearest(det, (12.0, 3.0))
+    assert d < 0.4 and det.sizes[i, 2] == pytest.approx(1.75, abs=0.2)
+    j, d = _nearest(det, (12.0, 4.4))
+    top = scan.points[scan.labels == 1, 2].max() + PATTERNS["hdl64"].height_m
+    assert j != i and d < 0.4 and det.sizes[j, 2] == pytest.approx(top, abs=0.1)
+
+
+@pytest.mark.parametrize("height", [3.5, 12.0])
+def test_building_facade_filtered(height):
+    facade = Box(30.0, 9.0, 40.0, 0.5, height, label=1)
+    car = Box(20.0, 0.0, 4.5, 1.8, 1.5, label=1000)
+    scan = Scene(boxes=[facade, car]).scan("hdl64", noise_m=0.02)
+    det = detect_obstacles(scan.points, _cfg("hdl64", lateral_m=12.0))
+    # the façade is no object; the car in front of it is
+    assert all(abs(c[1] - 9.0) > 1.0 for c in det.centers)
+    assert det.n_objects == 1 and abs(det.centers[0, 1]) < 0.5
+    if height < 4.0:   # low wall: rejected by the size filter, visible in the grid
+        assert det.n_rejected >= 1
+        assert (det.grid == GRID_REJECTED).sum() > 20
+    assert (det.grid == GRID_OBJECT).sum() >= 2
+
+
+def test_overhang_above_max_height_is_not_an_obstacle():
+    bridge = Box(14.0, 0.0, 4.0, 8.0, 1.0, label=1, base_z=4.2)
+    scan = Scene(boxes=[bridge]).scan("vlp16")
+    det = detect_obstacles(scan.points, _cfg("vlp16"))
+    assert (scan.labels == 1).sum() > 50
+    assert det.n_objects == 0
+
+
+def test_forward_mode_ignores_behind_360_sees_it():
+    behind = Box(-12.0, 0.0, 4.5, 1.8, 1.5, label=1000)
+    scan = Scene(boxes=[behind]).scan("vlp16", noise_m=0.01)
+    fwd = detect_obstacles(scan.points, _cfg("vlp16", mode="forward"))
+    full = detect_obstacles(scan.points, _cfg("vlp16"))
+    assert fwd.n_objects == 0
+    assert full.n_objects == 1 and full.centers[0, 0] < -9.0
+
+
+def test_empty_and_all_ground_clouds():
+    cfg = _cfg("vlp16")
+    empty = detect_obstacles(np.zeros((0, 3)), cfg)
+    assert empty.n_objects == 0 and (empty.grid == GRID_UNKNOWN).all()
+    ground = detect_obstacles(Scene().scan("vlp16", noise_m=0.02).points, cfg)
+    assert ground.n_objects == 0 and (ground.point_cluster == -1).all()
+    assert (ground.grid == 0).sum() > 100
+
+
+def test_nans_ignored():
+    car = Box(15.0, 1.0, 4.5, 1.8, 1.5, label=1000)
+    scan = Scene(boxes=[car]).scan("vlp16", noise_m=0.02)
+    pts = scan.points.copy()
+    pts[::5] = np.nan
+    det = detect_obstacles(pts, _cfg("vlp16"))
+    assert det.n_objects == 1
+    assert (det.point_cluster[::5] == -1).all()
+    ref = detect_obstacles(scan.points, _cfg("vlp16"))
+    assert np.hypot(*(det.centers[0, :2] - ref.centers[0, :2])) < 0.3
+
+
+def test_density_threshold_drops_sparse_clutter():
+    rng = np.random.default_rng(3)
+    ground = Scene().scan("vlp16", noise_m=0.02).points
+    # isolated single returns 1 m above the road, 3 m apart: no cell reaches 2 points
+    clutter = np.c_[rng.uniform(5, 40, 40), rng.uniform(-8, 8, 40), np.full(40, -0.8)]
+    clutter[:, 0] = np.round(clutter[:, 0] / 3.0) * 3.0 + np.arange(40) * 0.0
+    clutter = clutter[np.unique(np.round(clutter[:, :2] / 3.0), axis=0, return_index=True)[1]]
+    det = detect_obstacles(np.vstack([ground, clutter]), _cfg("vlp16"), n_frames=6)
+    assert det.n_objects == 0
+
+
+@pytest.mark.parametrize("kw", [{"mode": "sideways"}, {"cell_length_m": 0.0},
+                                {"density_threshold": 0}, {"min_cells": 0}])
+def test_config_rejects_bad_values(kw):
+    with pytest.raises(ValueError):
+        ObstacleDetectionConfig(**kw)
