@@ -241,9 +241,16 @@ def graph_main(args) -> int:
         a, b = rec.get(src, {}), rec.get(dst, {})
         if name not in nodes or not b:
             continue
-        common = sorted(set(a) & set(b))
+        # an output belongs to the newest input stamped at or before it (motion_correction
+        # stamps its output at the sweep's target time, the others keep the stamp)
+        in_stamps = np.asarray(sorted(a), dtype=np.int64)
+        lat = []
+        for s_out, (pub_out, _log) in b.items():
+            k = int(np.searchsorted(in_stamps, s_out, side="right")) - 1
+            if k >= 0 and s_out - in_stamps[k] < 100_000_000:
+                lat.append((pub_out - a[int(in_stamps[k])][0]) * 1e-6)
         result["stages"][name] = dict(
-            _stats([(b[s][0] - a[s][0]) * 1e-6 for s in common]),
+            _stats(lat),
             input=src, output=dst, inputs_recorded=len(a), outputs=len(b))
     result["transport_to_recorder"] = _stats(
         [(lt - pt) * 1e-6 for v in rec.values() for pt, lt in v.values()])

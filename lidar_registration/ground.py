@@ -98,9 +98,15 @@ class GroundConfig:
     """A sector's road pitch deviating more than this from its neighbours' median is
     replaced (an object's lowest ring taken for road)."""
     """A sector with too little support takes the line of its ±N neighbouring sectors."""
+    column_height_m: float = 0.3
+    """A ground candidate with a point more than this above it in its ``step_cell_m``
+    cell is on a vertical surface (wall, pole or car foot): not ground; 0 disables."""
+    column_top_m: float = 2.0
+    """Only points up to this height above the road make a column (not a tunnel ceiling
+    or a tree canopy over the road)."""
     step_height_m: float = 0.0
-    """Ground candidates more than this above the lowest point of their ``step_cell_m``
-    cell are not ground (curb faces, façade and object feet); 0 disables."""
+    """Ground candidates more than this above the lowest point around their cell are not
+    ground (curb faces; also sidewalk edges, so off by default); 0 disables."""
     step_cell_m: float = 0.25
     step_extent_m: float = 60.0
     use_reflectance: bool = False
@@ -238,23 +244,31 @@ def classify_ground(
     else:
         res = line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
                                 sensor_height_m=h)
-    if config.step_height_m > 0.0:
-        step = local_step_points(pts, res.is_ground, config.step_cell_m, config.step_height_m,
-                                 config.step_extent_m)
-        res.is_ground &= ~step
-        res.profile["n_step_points"] = int(np.count_nonzero(step))
+    if config.step_height_m > 0.0 or config.column_height_m > 0.0:
+        # heights above the fitted road (overhead structure above column_top_m ignored)
+        z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
+        z_local = np.where(res.is_ground, res.height_m, z_local)
+        local = local_structure_points(np.c_[pts[:, :2], z_local], res.is_ground,
+                                       config.step_cell_m, config.step_extent_m,
+                                       config.step_height_m, config.column_height_m)
+        res.is_ground &= ~local
+        res.profile["n_local_structure_points"] = int(np.count_nonzero(local))
     return res
 
 
-def local_step_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
-                      step_m: float, extent_m: float, neighbourhood: int = 3) -> np.ndarray:
-    """Candidates more than ``step_m`` above the lowest point around their ``cell_m`` cell
-    (``neighbourhood`` x ``neighbourhood`` cells).
+def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
+                           extent_m: float, step_m: float = 0.0, column_m: float = 0.3,
+                           neighbourhood: int = 3) -> np.ndarray:
+    """Ground candidates that lie on local vertical structure, from a fine 2-D grid.
 
-    A road surface is locally flat: within a 25 cm cell its points lie within the noise
-    of the lowest one. Points on a small vertical step that the road line's tolerance
-    would accept (a curb face, the foot of a façade or of a car, the lowest ring on an
-    object) stand above the cell's lowest point. Cells cover ``|x|, |y| < extent_m``.
+    - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds a point more
+      than ``column_m`` above it: the foot of a wall, a pole, a car side (a vertical
+      surface puts the returns of several rings into the same column), which the
+      road line's tolerance would otherwise accept;
+    - step (``step_m > 0``): the candidate is more than ``step_m`` above the lowest point
+      of the ``neighbourhood`` x ``neighbourhood`` cells around it (off by default: it
+      also takes the first decimetres of a sidewalk behind a curb).
+    Cells cover ``|x|, |y| < extent_m``. Non-finite z (e.g. excluded points) is ignored.
     """
     pts = np.asarray(points, dtype=float)
     out = np.zeros(pts.shape[0], dtype=bool)
@@ -266,13 +280,21 @@ def local_step_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
     if idx.size == 0:
         return out
     flat = ij[idx, 0].astype(np.int64) * n_side + ij[idx, 1].astype(np.int64)
-    cell_min = np.full(n_side * n_side, np.inf)
-    np.minimum.at(cell_min, flat, pts[idx, 2])
-    if neighbourhood > 1:
-        cell_min = ndimage.minimum_filter(cell_min.reshape(n_side, n_side), size=neighbourhood,
-                                          mode="constant", cval=np.inf).reshape(-1)
-    above = pts[idx, 2] - cell_min[flat] > step_m
-    out[idx] = above & candidates[idx]
+    z = pts[idx, 2]
+    flag = np.zeros(idx.size, dtype=bool)
+    if column_m > 0.0:
+        cell_max = np.full(n_side * n_side, -np.inf)
+        np.maximum.at(cell_max, flat, z)
+        flag |= cell_max[flat] - z > column_m
+    if step_m > 0.0:
+        cell_min = np.full(n_side * n_side, np.inf)
+        np.minimum.at(cell_min, flat, z)
+        if neighbourhood > 1:
+            cell_min = ndimage.minimum_filter(cell_min.reshape(n_side, n_side),
+                                              size=neighbourhood, mode="constant",
+                                              cval=np.inf).reshape(-1)
+        flag |= z - cell_min[flat] > step_m
+    out[idx] = flag & candidates[idx]
     return out
 
 

@@ -223,8 +223,11 @@ class ObstacleDetectionNode(Node):
         """Write ``obstacles.json``: per frame detections and tracks."""
         output_dir = Path(output_dir)
         output_dir.mkdir(parents=True, exist_ok=True)
-        doc = {"node": "obstacle_detection", "frames": self.records,
-               "summary": self.summary()}
+        cfg = self.config
+        doc = {"node": "obstacle_detection",
+               "grid": {"x_min_m": cfg.x_min_m, "x_max_m": cfg.range_ahead_m,
+                        "lateral_m": cfg.lateral_m, "mode": cfg.mode},
+               "frames": self.records, "summary": self.summary()}
         (output_dir / "obstacles.json").write_text(json.dumps(doc))
         return {"obstacles": "obstacles.json"}
 

@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     parser.add_argument("--max-messages", action="append", default=[], metavar="TOPIC=N",
                         help="stop once every listed topic has N messages")
+    parser.add_argument("--compression", choices=("none", "lz4", "zstd"), default="none",
+                        help="MCAP chunk compression (none, as ros2 bag record: keeps up "
+                             "with several 130k-point clouds at 10 Hz)")
     parser.add_argument("--use-sim-time", action="store_true",
                         help="log times from /clock instead of the system clock")
 
@@ -115,7 +118,7 @@ def record(args: argparse.Namespace, stop=None) -> dict:
         limits["/" + topic.lstrip("/")] = int(n)
     stop = stop or (lambda: False)
     ctx = DdsContext(use_sim_time=args.use_sim_time)
-    writer = McapWriter(args.output)
+    writer = McapWriter(args.output, compression=getattr(args, "compression", "none"))
     rec = Recorder(ctx, writer, args.topics, args.all, args.qos, types)
     t_end = None if args.duration is None else time.monotonic() + args.duration
     next_discovery = 0.0

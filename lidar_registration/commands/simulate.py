@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds standing still at the start")
     parser.add_argument("--stops", type=int, default=0,
                         help="urban: 1-3 calibration stops with targets at other headings")
-    parser.add_argument("--stop-duration", type=float, default=2.0, help="seconds per stop")
+    parser.add_argument("--stop-duration", type=float, default=3.0, help="seconds per stop")
     parser.add_argument("--speed", type=float, default=None, help="cruise speed m/s")
     parser.add_argument("--lane-offset", type=float, default=0.0,
                         help="lateral shift of the driven line (m, left positive)")

@@ -90,7 +90,7 @@ class SimConfig:
     stationary: bool = False
     stationary_start_s: float = 1.0        # vehicle stands still first (IMU alignment, targets)
     stops: int = 0                         # urban: calibration stops (targets, other headings)
-    stop_duration_s: float = 2.0
+    stop_duration_s: float = 3.0
     speed_mps: float | None = None         # cruise speed; None: scenario default
     lane_offset_m: float = 0.0             # lateral shift of the driven line (left positive)
     initial_speed_mps: float = 0.0         # speed at t = 0 (only with stationary_start_s = 0)

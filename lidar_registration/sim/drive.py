@@ -239,9 +239,11 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
             if np.linalg.norm(np.asarray(o["center_enu"][:2]) - p_mid[:2]) <= lidar.max_range_m:
                 objects.append({**o, "velocity_enu": [0.0, 0.0, 0.0], "moving": False,
                                 "n_returns": int(n_ret.get(oid, 0))})
-        t_sw = np.array([start_ns * 1e-9, (start_ns + period_ns) * 1e-9])
-        stationary = bool(np.max(np.linalg.norm(traj.velocity(t_sw), axis=1)) < 1e-6 and
-                          np.interp(t_sw[1], t_profile, v_profile) == 0.0)
+        # Stationary: the LiDAR moves < 10 um and turns < 1 urad during the sweep.
+        t_sw = np.linspace(start_ns, start_ns + period_ns, 6) * 1e-9
+        stationary = bool(np.max(np.linalg.norm(traj.velocity(t_sw), axis=1)) < 1e-4 and
+                          np.max(np.abs(traj.angular_rate_body(t_sw))) < 1e-5 and
+                          np.all(np.interp(t_sw, t_profile, v_profile) == 0.0))
         scan = Scan(stamp_ns=int(EPOCH_NS + start_ns - offset_ns),
                     start_true_ns=int(EPOCH_NS + start_ns), points_lidar=pts,
                     intensity=inten.astype(np.float32), ring=ring[idx], laser=laser[idx],

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.ndimage import gaussian_filter1d
+from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 GRAVITY = 9.80665
@@ -59,11 +59,13 @@ def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, statio
         a_cmd = np.clip(1.2 * (target - vi), a_min, a_max)
         tau = 0.4
         braking = False
+        if pending and pending[0][0] - si < -2.0:
+            pending.pop(0)                               # overshot: forget that stop
         if pending:
             d = pending[0][0] - si
             if vi ** 2 / (2 * 1.5) >= d - 0.5:          # constant-deceleration stop
                 braking = True
-                a_cmd = -min(vi ** 2 / (2 * max(d, 0.2)), -a_min)
+                a_cmd = -min(vi ** 2 / (2 * max(d, 0.1)) + 0.4, -a_min)
                 tau = 0.15
         ai += (a_cmd - ai) * dt / tau
         vi += ai * dt
@@ -76,6 +78,13 @@ def speed_profile(centerline, duration_s, cruise_mps, stationary_start_s, statio
         si += vi * dt
         s[k], v[k], a[k] = si, vi, ai
     return t, s, v, a
+
+
+def _damped(x, dt, tau):
+    """Two cascaded causal first-order lags (time constant tau) starting at rest."""
+    alpha = dt / (tau + dt)
+    y = lfilter([alpha], [1.0, alpha - 1.0], x)
+    return lfilter([alpha], [1.0, alpha - 1.0], y)
 
 
 class Trajectory:
@@ -99,10 +108,11 @@ class Trajectory:
         gx, gy = terrain.gradient(xy[:, 0], xy[:, 1])
         slope_fwd = gx * np.cos(psi) + gy * np.sin(psi)
         slope_left = -gx * np.sin(psi) + gy * np.cos(psi)
-        # Suspension (smoothed like a damped spring, so the attitude stays C2).
+        # Suspension: a causal, critically damped response (two first-order lags of 0.12 s),
+        # so the attitude stays C2 and nothing moves before the vehicle does.
         dt = float(t[1] - t[0])
-        a_susp = gaussian_filter1d(a, 0.15 / dt, mode="nearest")
-        lat_susp = gaussian_filter1d(v ** 2 * kappa, 0.15 / dt, mode="nearest")
+        a_susp = _damped(a, dt, 0.12)
+        lat_susp = _damped(v ** 2 * kappa, dt, 0.12)
         pitch = -np.arctan(slope_fwd) - 0.003 * a_susp      # nose dips when braking
         roll = np.arctan(slope_left) + 0.004 * lat_susp     # body rolls out of the turn
         euler = np.column_stack([psi, pitch, roll])

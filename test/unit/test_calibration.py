@@ -75,9 +75,11 @@ def test_recovers_lever_arm_and_boresight_from_nominal():
     assert np.all(bore_err < 4 * res.sigma["boresight_rpy_deg"] + 1e-4)
     assert res.s0 == pytest.approx(0.003, rel=0.3)
     assert res.calibration.gnss_lever_arm_m == NOMINAL.gnss_lever_arm_m  # passed through
-    # the nominal calibration is visibly worse: the test can fail
-    nominal_res = np.linalg.norm(res.residuals_m, axis=1).max()
-    assert nominal_res < 0.02
+    # the nominal calibration misplaces the targets by decimetres; the adjusted one by mm
+    rot, tr, _ = traj.interpolate(obs.stamps_ns)
+    p_nom = tr + rot.apply(obs.points_lidar @ NOMINAL.R_base_lidar.T + NOMINAL.lever_arm_m)
+    assert np.linalg.norm(p_nom - obs.points_map, axis=1).mean() > 0.05
+    assert np.linalg.norm(res.residuals_m, axis=1).max() < 0.02
 
 
 def test_single_heading_is_weaker_than_four():

@@ -246,3 +246,32 @@ def test_odometry_scale_error(moving):
     true_dist = np.sum(np.linalg.norm(np.diff(traj.position(t), axis=0), axis=1))
     assert dist_odom * moving.calibration.odom_scale == pytest.approx(true_dist, rel=0.005)
     assert abs(dist_odom - true_dist) > 0.005 * true_dist      # the scale error is really there
+
+
+def test_calibration_stops_hold_still_with_bounded_acceleration():
+    from lidar_registration.sim.trajectory import Trajectory, speed_profile
+    from lidar_registration.sim.world import build_world
+
+    world = build_world("urban", 200.0, 1, n_stops=2)
+    stops = [(s, 3.0) for s, _ in world.stops]
+    t, s, v, a = speed_profile(world.centerline, 55.0, 10.0, 1.0, False, world.slow_zones,
+                               s_start=world.start_station, stops=stops)
+    still = v == 0.0
+    edges = np.diff(np.concatenate([[0], still.astype(int), [0]]))
+    runs = [(t[i], t[j - 1], s[i]) for i, j in zip(np.flatnonzero(edges == 1),
+                                                   np.flatnonzero(edges == -1))]
+    assert len(runs) == 3                                   # start + two stops
+    for (t0, t1, s0), (station, dwell) in zip(runs[1:], stops):
+        assert t1 - t0 == pytest.approx(dwell, abs=0.01)
+        assert abs(s0 - station) < 1.0
+    traj = Trajectory.from_centerline(world.centerline, world.terrain, t, s, v, a, -1.75)
+    tt = np.linspace(0, 55, 55001)
+    assert np.abs(traj.acceleration(tt)).max() < 5.0          # no spikes from the stops
+    yaw = np.degrees(traj.euler([r[0] + 1.0 for r in runs])[:, 0])
+    assert np.ptp(yaw) > 40.0                                 # the stops face other ways
+    # The targets near every stop are in the world.
+    starts = [world.start_station] + [st for st, _ in stops]
+    centers = np.array([tg["center_enu"][:2] for tg in world.targets])
+    for st in starts:
+        p = world.centerline.offset([st], [0.0])[0]
+        assert np.sum(np.linalg.norm(centers - p, axis=1) < 20) >= 5

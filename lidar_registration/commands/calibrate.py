@@ -1,0 +1,129 @@
+"""``lidar-registration calibrate``: lever arm, boresight (and clock offset) from control points.
+
+Inputs: control points (``--control-points FILE`` or the simulator's
+``TRUTH/control_points.json`` via ``--truth``), a trajectory ``T_map_base`` (``--trajectory``
+TUM: a run's ``trajectory.tum`` or the truth's ``poses_base.tum``; default the truth's),
+the starting calibration (``--initial``, e.g. the nominal YAML). With ``--bag`` the LiDAR
+observation of each control point is measured from the bag's clouds (mean of the listed
+``point_indices``) instead of being taken from the file. Writes the calibration YAML
+(DEVELOPING.md keys) with an ``adjustment`` section (formal sigmas, residuals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--control-points", default=None, help="control_points.json")
+    parser.add_argument("--truth", default=None,
+                        help="simulator truth folder (control points, origin, poses)")
+    parser.add_argument("--trajectory", default=None,
+                        help="TUM trajectory T_map_base (default: TRUTH/poses_base.tum)")
+    parser.add_argument("--initial", default=None, help="starting calibration YAML")
+    parser.add_argument("--bag", default=None,
+                        help="measure the observations from this bag's clouds (point_indices)")
+    parser.add_argument("--points-topic", default="/points")
+    parser.add_argument("--clock-offset", action="store_true",
+                        help="also estimate the LiDAR clock offset (needs motion)")
+    parser.add_argument("--robust", action="store_true", help="soft-L1 loss (outliers)")
+    parser.add_argument("--out", required=True, help="output calibration YAML")
+
+
+def _measure_from_bag(bag: str, topic: str, doc: dict) -> dict:
+    import numpy as np
+
+    from lidar_registration.io.bags import BagReader
+    from lidar_registration.msgs import pointcloud2 as pc2
+    from lidar_registration.msgs import stamp_to_ns
+
+    wanted = {int(o["stamp_ns"]) for o in doc.get("observations", []) if "point_indices" in o}
+    clouds = {}
+    for bm in BagReader(bag).messages(topics=[topic]):
+        c = bm.message()
+        st = stamp_to_ns(c.header.stamp)
+        if st in wanted:
+            arr = pc2.read_points(c)
+            clouds[st] = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(float)
+    out = dict(doc)
+    obs = []
+    for o in doc.get("observations", []):
+        pts = clouds.get(int(o["stamp_ns"]))
+        if pts is None or "point_indices" not in o:
+            continue
+        sel = pts[np.asarray(o["point_indices"], int)]
+        sel = sel[np.isfinite(sel).all(axis=1)]
+        if not len(sel):
+            continue
+        o2 = {k: v for k, v in o.items() if k != "centroid_lidar_true"}
+        o2["p_lidar"] = sel.mean(axis=0).tolist()
+        obs.append(o2)
+    out["observations"] = obs
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import yaml
+
+    from lidar_registration.calibration import ControlObservations, calibrate
+    from lidar_registration.georeference import CalibrationConfig, load_calibration_yaml
+    from lidar_registration.georeference_products import read_trajectory_tum
+    from lidar_registration.se3 import PoseTrajectory
+
+    truth = Path(args.truth) if args.truth else None
+    if truth is not None and (truth / "truth").is_dir():
+        truth = truth / "truth"
+    cp = Path(args.control_points) if args.control_points else (
+        truth / "control_points.json" if truth else None)
+    if cp is None or not cp.exists():
+        print("calibrate: no control points (--control-points or --truth)", file=sys.stderr)
+        return 2
+    traj_path = Path(args.trajectory) if args.trajectory else (
+        truth / "poses_base.tum" if truth else None)
+    if traj_path is None or not traj_path.exists():
+        print("calibrate: no trajectory (--trajectory or --truth)", file=sys.stderr)
+        return 2
+    doc = json.loads(cp.read_text())
+    if args.bag:
+        doc = _measure_from_bag(args.bag, args.points_topic, doc)
+    obs = ControlObservations.from_json(doc)
+    frame, stamps, T = read_trajectory_tum(traj_path)
+    if frame is not None and truth is not None:
+        from lidar_registration.geodesy import Datum, LocalFrame
+
+        o = json.loads((truth / "scenario.json").read_text())["origin"]
+        target = LocalFrame(Datum(o["lat_deg"], o["lon_deg"], o["h_m"]))
+        if target != frame:
+            T[:, :3, 3] = frame.convert_to(target, T[:, :3, 3])
+    stamps, idx = np.unique(stamps, return_index=True)
+    traj = PoseTrajectory.from_matrices(stamps, T[idx])
+    initial = load_calibration_yaml(args.initial) if args.initial else CalibrationConfig()
+    try:
+        res = calibrate(obs, traj, initial, estimate_clock_offset=args.clock_offset,
+                        loss="soft_l1" if args.robust else "linear")
+    except ValueError as exc:
+        print(f"calibrate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    d = res.as_yaml_dict()
+    header = (f"# lidar-registration calibrate: {res.n_observations} observations, "
+              f"residual rms {res.rms_m:.4f} m\n")
+    out.write_text(header + yaml.safe_dump(d, sort_keys=False, default_flow_style=None))
+    c, s = res.calibration, res.sigma
+    print(f"calibration from {res.n_observations} control observations "
+          f"(residual rms {res.rms_m * 1000:.1f} mm, s0 {res.s0 * 1000:.1f} mm):")
+    for i, ax in enumerate("xyz"):
+        print(f"  lever_arm {ax}: {c.lever_arm_m[i]:+.4f} m  +- {s['lever_arm_m'][i]:.4f}")
+    for i, ax in enumerate(("roll", "pitch", "yaw")):
+        print(f"  boresight {ax}: {c.boresight_rpy_deg[i]:+.4f} deg  +- "
+              f"{s['boresight_rpy_deg'][i]:.4f}")
+    if "lidar_clock_offset_s" in s:
+        print(f"  clock offset: {c.lidar_clock_offset_s * 1e3:+.3f} ms  +- "
+              f"{s['lidar_clock_offset_s'] * 1e3:.3f}")
+    print(f"wrote {out}")
+    return 0
