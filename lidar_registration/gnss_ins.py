@@ -322,6 +322,7 @@ class GnssInsFusion:
         self.stats: dict[str, int] = {"imu": 0, "fix": 0, "vel": 0, "odom": 0, "imu_gap": 0,
                                       "fix_covariance_defaulted": 0, "fix_2d": 0}
         self.init_info: dict = {}
+        self._gated_in_row = 0
         self.last_fix_residual: np.ndarray | None = None
         #: (stamp_ns, east, north, up) innovation of every applied fix (pre-update residual)
         self.fix_residuals: list[tuple[int, float, float, float]] = []
@@ -528,9 +529,26 @@ class GnssInsFusion:
         # static alignment: mean specific force around the start
         win = (imu_t >= t0 - int(cfg.alignment_s * 1e9 / 2)) & \
               (imu_t <= t0 + int(cfg.alignment_s * 1e9 / 2))
-        acc = np.mean([self._pre_imu[i][1] for i in np.flatnonzero(win)], axis=0)
+        sel = np.flatnonzero(win)
+        acc = np.mean([self._pre_imu[i][1] for i in sel], axis=0)
+        w_mean = np.mean([self._pre_imu[i][2] for i in sel], axis=0)
+        gyr = float(np.linalg.norm(w_mean))
+        speed0 = 0.0
+        if len(fixes) >= 2 and fixes[1].stamp_ns > f0.stamp_ns:
+            d01 = fixes[1].z[:2] - f0.z[:2]
+            speed0 = math.hypot(d01[0], d01[1]) / ((fixes[1].stamp_ns - f0.stamp_ns) * 1e-9)
+        # remove the centripetal part w x v (body forward speed) of a turning start
+        acc = acc - np.cross(w_mean, [speed0, 0.0, 0.0])
         roll = math.atan2(acc[1], acc[2])
         pitch = math.atan2(-acc[0], math.hypot(acc[1], acc[2]))
+        rp_sigma = math.radians(cfg.init_roll_pitch_sigma_deg)
+        if abs(float(np.linalg.norm(acc)) - cfg.gravity_mps2) > 0.2 or gyr > 0.05:
+            # not static, not straight: the mean specific force is not gravity alone; take
+            # the level attitude it gives but trust it much less
+            rp_sigma = max(rp_sigma, math.radians(5.0))
+            log.warning("alignment window is not static (|f| %.2f m/s^2, |w| %.3f rad/s): "
+                        "roll/pitch initial sigma %.1f deg", float(np.linalg.norm(acc)), gyr,
+                        math.degrees(rp_sigma))
         R_lvl = Rotation.from_euler("ZYX", [0.0, pitch, roll]).as_matrix()
         # integrate the gyro from t0 to the heading time, with zero initial yaw
         R = R_lvl.copy()
@@ -568,7 +586,7 @@ class GnssInsFusion:
             P[2, 2] = 100.0
         vs = cfg.init_velocity_sigma
         P[_V, _V] = np.eye(3) * vs * vs
-        rp = math.radians(cfg.init_roll_pitch_sigma_deg)
+        rp = rp_sigma
         ys = yaw_sigma
         P[_TH, _TH] = np.diag([rp * rp, rp * rp, ys * ys])
         P[_BA, _BA] = np.eye(3) * cfg.init_accel_bias_sigma ** 2
@@ -735,8 +753,19 @@ class GnssInsFusion:
             return Rejection("singular_innovation", f"{m.kind} innovation covariance singular")
         gate = self.cfg.fix_gate_chi2
         if m.kind == "fix" and gate > 0 and d2 > gate * len(y) / 3.0:
-            return Rejection("innovation_gate",
-                             f"fix residual {np.linalg.norm(y):.3f} m, chi2 {d2:.1f} > gate")
+            self._gated_in_row += 1
+            if self._gated_in_row < 5:
+                return Rejection("innovation_gate",
+                                 f"fix residual {np.linalg.norm(y):.3f} m, chi2 {d2:.1f} > gate")
+            # five fixes in a row disagree: the filter, not the receiver, is wrong. Accept
+            # this one with its covariance inflated to the residual (logged, counted).
+            self.stats["gate_resets"] = self.stats.get("gate_resets", 0) + 1
+            log.warning("5 fixes in a row failed the innovation gate (residual %.2f m): "
+                        "re-anchoring on GNSS", float(np.linalg.norm(y)))
+            C = C + np.diag(y * y)
+            kf.P[_P, _P] += np.diag(np.r_[y * y, 0.0][:3]) if len(y) == 2 else np.diag(y * y)
+        if m.kind == "fix":
+            self._gated_in_row = 0
         kf.dim_z = len(y)
         kf.update(y.reshape(-1, 1), R=C, H=H)
         dx = kf.x[:, 0].copy()

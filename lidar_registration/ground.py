@@ -93,6 +93,10 @@ class GroundConfig:
     """Largest pitch change of the road line from one distance band to the next."""
     fit_max_points: int = 12000
     """The profile is fitted on a random subsample of about this many points."""
+    ring_spread_m: float = 1.0
+    ring_max_change_deg: float = 1.5
+    """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
+    change the road pitch by at most this (a ring on an object face looks like road)."""
     neighbour_sectors: int = 2
     sector_outlier_deg: float = 1.0
     """A sector's road pitch deviating more than this from its neighbours' median is
@@ -390,9 +394,14 @@ def line_sweep_ground(
             sup = np.maximum(counts[all_rows, best], 0)
             nb_best = _plateau_centre(nb)
             nb_sup = nb[all_rows, nb_best]
-            sec_off, sec_tan, sec_r = _refine(s, dr_true, dz, tan_bins[best], half_w,
-                                              n_sectors)
+            sec_off, sec_tan, sec_r, sec_spread = _refine(s, dr_true, dz, tan_bins[best],
+                                                          half_w, n_sectors)
             trusted = sup >= config.min_support
+            # a line resting on one ring (inliers at one distance) cannot tell a grade
+            # change from the face of an object: it may bend only a little
+            one_ring = sec_spread < config.ring_spread_m
+            bend = np.abs(np.arctan(sec_tan) - np.arctan(tan_prev))
+            trusted &= ~(one_ring & anchored & (bend > math.radians(config.ring_max_change_deg)))
             nb_ok = nb_sup >= config.min_support
             best_tan = np.where(trusted, sec_tan, np.where(nb_ok, tan_bins[nb_best], tan_prev))
             off = np.where(trusted, sec_off, 0.0)
@@ -505,7 +514,8 @@ def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0
     off[two] = (sy[two] - slope[two] * sx[two]) / n[two]
     off = np.clip(off, -half_w, half_w)
     mean_dr = np.divide(sx, n, out=np.zeros(n_sectors), where=n > 0)
-    return off, slope, mean_dr
+    var_dr = np.divide(sxx, n, out=np.zeros(n_sectors), where=n > 0) - mean_dr ** 2
+    return off, slope, mean_dr, np.sqrt(np.maximum(var_dr, 0.0))
 
 
 def zvar_ground(

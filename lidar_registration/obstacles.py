@@ -9,7 +9,11 @@ Steps after motion correction and temporal fusion (done upstream):
    height above the road and the count of non-ground points. A cell is an obstacle
    cell when its count is at least the density threshold, scaled with the number of
    fused frames (``density_threshold`` at ``density_reference_frames``), and its
-   maximum height is below ``max_height_m``;
+   maximum height is below ``max_height_m``: a cell whose points rise continuously
+   past ``max_height_m`` (points in the ``tall_band_m`` below it and above it: walls,
+   poles, trees) is not an obstacle cell, while points above ``max_height_m`` over a
+   gap (a tunnel ceiling or canopy over a car) are overhead structure and ignored, so
+   a car under an underpass stays visible;
 5. 8-connected components of obstacle cells (``scipy.ndimage.label``); cells without
    any point next to obstacle cells bridge them (``gap_fill_cells``: a sparse sensor
    leaves empty cells between its rings on one car roof; observed free cells, with
@@ -78,7 +82,10 @@ class ObstacleDetectionConfig:
     min_density: int = 2
     """Floor of the scaled density threshold (a single sparse frame)."""
     max_height_m: float = 4.0
-    """An obstacle cell's maximum height above the road is below this."""
+    """An obstacle cell's maximum height above the road is below this: a cell whose
+    points rise continuously past it (within ``tall_band_m`` below it and above it) is
+    tall structure; points above it over a gap are overhead structure, ignored."""
+    tall_band_m: float = 1.5
     max_width_m: float = 3.0
     max_length_m: float = 12.0
     min_cells: int = 2
@@ -198,12 +205,20 @@ def detect_obstacles(
     seen = np.bincount(flat[inside], minlength=nx * ny) > 0
     grid.reshape(-1)[seen] = GRID_FREE
 
-    cand = inside & ~ground.is_ground
-    ci = np.flatnonzero(cand)
+    # A cell whose structure rises continuously past max_height_m (a wall, a pole, a
+    # tree) is no obstacle cell. Points at or above max_height_m over a gap (a tunnel
+    # ceiling or a canopy over a car) are overhead structure: they are ignored.
+    ng = inside & ~ground.is_ground
+    hgt = ground.height_m
+    low = ng & (hgt < config.max_height_m)
+    top = np.bincount(flat[ng & (hgt >= config.max_height_m)], minlength=nx * ny) > 0
+    upper = np.bincount(flat[low & (hgt >= config.max_height_m - config.tall_band_m)],
+                        minlength=nx * ny) > 0
+    ci = np.flatnonzero(low)
     count = np.bincount(flat[ci], minlength=nx * ny)
     max_h = np.full(nx * ny, -np.inf)
-    np.maximum.at(max_h, flat[ci], ground.height_m[ci])
-    obstacle = ((count >= thr) & (max_h < config.max_height_m)).reshape(nx, ny)
+    np.maximum.at(max_h, flat[ci], hgt[ci])
+    obstacle = ((count >= thr) & ~(top & upper)).reshape(nx, ny)
     eight = np.ones((3, 3), bool)
     connect = obstacle
     if config.gap_fill_cells > 0:

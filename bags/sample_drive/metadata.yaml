@@ -22,11 +22,22 @@ rosbag2_bagfile_information:
   - message_count: 1
     topic_metadata:
       name: /tf_static
-      offered_qos_profiles: "- history: keep_last\n  depth: 1\n  reliability: reliable\n\
-        \  durability: transient_local\n  deadline:\n    sec: 9223372036\n    nsec:\
-        \ 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness:\
-        \ automatic\n  liveliness_lease_duration:\n    sec: 9223372036\n    nsec:\
-        \ 854775807\n  avoid_ros_namespace_conventions: false\n"
+      offered_qos_profiles:
+      - history: keep_last
+        depth: 1
+        reliability: reliable
+        durability: transient_local
+        deadline:
+          sec: 9223372036
+          nsec: 854775807
+        lifespan:
+          sec: 9223372036
+          nsec: 854775807
+        liveliness: automatic
+        liveliness_lease_duration:
+          sec: 9223372036
+          nsec: 854775807
+        avoid_ros_namespace_conventions: false
       serialization_format: cdr
       type: tf2_msgs/msg/TFMessage
       type_description_hash: RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087

@@ -121,11 +121,47 @@ class BagReader:
         return "rosbag2"
 
     # -- mcap ------------------------------------------------------------------
+    #: above this size, ``topics()`` takes counts from the MCAP summary and per-topic
+    #: spans from the chunk indexes (no decompression) instead of reading every message
+    FAST_SUMMARY_BYTES = 256 * 1024 * 1024
+
+    @staticmethod
+    def _summary_of(f: Path) -> Any:
+        from mcap.reader import make_reader
+
+        try:
+            with open(f, "rb") as stream:
+                return make_reader(stream).get_summary()
+        except Exception:  # noqa: BLE001 - a file cut short has no summary
+            return None
+
     def _mcap_summary(self) -> dict[str, TopicInfo]:
         from mcap.reader import make_reader
 
         topics: dict[str, TopicInfo] = {}
         for f in self._files:
+            summary = self._summary_of(f)
+            if summary is None:
+                log.warning("%s has no summary (a recording cut short?): reading it front to "
+                            "back", f)
+                for bm in read_mcap_stream(f):
+                    info = topics.setdefault(bm.topic, TopicInfo(bm.topic, bm.typename))
+                    self._count(info, bm.log_time_ns)
+                continue
+            if f.stat().st_size > self.FAST_SUMMARY_BYTES and summary.statistics is not None:
+                stats = summary.statistics
+                for cid, channel in summary.channels.items():
+                    schema = summary.schemas.get(channel.schema_id)
+                    info = topics.setdefault(channel.topic, TopicInfo(
+                        channel.topic, schema.name if schema else "",
+                        qos=channel.metadata.get("offered_qos_profiles", "")))
+                    info.count += stats.channel_message_counts.get(cid, 0)
+                    for chunk in summary.chunk_indexes:
+                        if cid in chunk.message_index_offsets:
+                            a, b = chunk.message_start_time, chunk.message_end_time
+                            info.first_ns = a if info.first_ns is None else min(info.first_ns, a)
+                            info.last_ns = b if info.last_ns is None else max(info.last_ns, b)
+                continue
             with open(f, "rb") as stream:
                 reader = make_reader(stream)
                 for schema, channel, message in reader.iter_messages(log_time_order=False):
@@ -150,6 +186,18 @@ class BagReader:
         from mcap.reader import make_reader
 
         def one(f: Path) -> Iterator[tuple[int, int, BagMessage]]:
+            if self._summary_of(f) is None:
+                # cut short (crash): stream order, which is log-time order for our recordings
+                seq = 0
+                for bm in read_mcap_stream(f):
+                    if topics and bm.topic not in topics:
+                        continue
+                    if (start_ns is not None and bm.log_time_ns < start_ns) or \
+                            (end_ns is not None and bm.log_time_ns > end_ns):
+                        continue
+                    seq += 1
+                    yield bm.log_time_ns, seq, bm
+                return
             with open(f, "rb") as stream:
                 reader = make_reader(stream)
                 seq = 0

@@ -367,7 +367,40 @@ class _Publisher:
 
 
 class Node:
-    """rclpy-shaped node on a pluggable backend (see ``runtime.context.Context``)."""
+    """rclpy-shaped node on a pluggable backend (see ``runtime.context.Context``).
+
+    When the outermost ``__init__`` of a subclass returns, any parameter override that
+    the node never declared raises :class:`ParameterError` (a typo in a YAML file must not
+    pass silently), whatever order the node declared its parameters in.
+    """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None or getattr(init, "_checks_overrides", False):
+            return
+
+        def __init__(self: Node, *args: Any, **kw: Any) -> None:
+            depth = getattr(self, "_init_depth", 0)
+            self._init_depth = depth + 1
+            try:
+                init(self, *args, **kw)
+            finally:
+                self._init_depth = depth
+            if depth == 0:
+                self._check_overrides()
+
+        __init__._checks_overrides = True  # type: ignore[attr-defined]
+        __init__.__doc__ = init.__doc__
+        __init__.__wrapped__ = init  # type: ignore[attr-defined]
+        cls.__init__ = __init__  # type: ignore[method-assign]
+
+    def _check_overrides(self) -> None:
+        unknown = sorted(set(self._overrides) - set(self._parameters))
+        if unknown:
+            self.destroy_node()
+            raise ParameterError(unknown[0], f"unknown parameter for node '{self._name}' "
+                                             f"(declared: {', '.join(sorted(self._parameters))})")
 
     def __init__(self, node_name: str, *, context: Context | None = None,
                  namespace: str = "/", parameter_overrides: dict[str, Any] | None = None,
@@ -442,9 +475,6 @@ class Node:
         for name, _tp, default in config_fields(cls):
             values[name] = self.declare_parameter(
                 name, list(default) if isinstance(default, tuple) else default).value
-        unknown = sorted(set(self._overrides) - set(self._parameters))
-        if unknown:
-            raise ParameterError(unknown[0], f"unknown parameter for node '{self._name}'")
         cfg = config_from_dict(cls, values)
         self._config = cfg
         return cfg

@@ -29,7 +29,8 @@ CAL = CalibrationConfig(lever_arm_m=[0.42, -0.18, 1.35], boresight_rpy_deg=[0.35
 VELODYNE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
                      "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
                      "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
-FUSION = {"fusion.accel_noise": 0.005, "fusion.gyro_noise": 1e-4}
+FUSION = {"fusion.accel_noise": 0.005, "fusion.gyro_noise": 1e-4,  # an ideal IMU: tight priors
+          "fusion.init_accel_bias_sigma": 0.005, "fusion.init_gyro_bias_sigma": 5e-5}
 
 
 def _imu(stamp, a, w):

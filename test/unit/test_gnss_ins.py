@@ -244,3 +244,32 @@ def test_config_validation():
         FusionConfig(accel_noise=-1.0)
     with pytest.raises(ValueError):
         FusionConfig(odometry_mode="sometimes")
+
+
+def test_alignment_while_turning_removes_centripetal_force():
+    """Starting in a steady turn: the mean specific force is not gravity alone."""
+    sy = gs.make(gs.turning(speed=8.0, radius=40.0, straight_s=0.0), duration_s=12.0,
+                 gnss_lever=LEVER, seed=6, fix_sigma=0.01)
+    f = GnssInsFusion(FusionConfig(**CFG, initial_yaw_deg=0.0), gnss_lever_arm_m=LEVER)
+    assert not gs.feed(f, sy)
+    assert abs(f.init_info["roll_deg"]) < 1.0  # 9 deg without the w x v correction
+    _, ep, _, _ = gs.errors(f.trajectory(), sy)
+    assert _rms(ep[-500:]) < 0.03
+
+
+def test_gate_lockout_recovers():
+    """After a wrong jump (e.g. a fix-frame change), repeated gated fixes re-anchor."""
+    _, f = _started()
+    t = f.t_ns
+    accel_rest = f.R.T @ np.array([0.0, 0.0, 9.80665])
+    shift = np.array([25.0, 0.0, 0.0])
+    reasons = []
+    for k in range(1, 12):
+        tk = t + k * 200_000_000
+        for j in range(1, 41):
+            f.add_imu(t + (k - 1) * 200_000_000 + j * 5_000_000, accel_rest, np.zeros(3))
+        r = f.add_fix(tk, f.p + f.R @ np.asarray(LEVER) + shift * (k > 0), np.eye(3) * 1e-4)
+        reasons.append(None if r is None else r.reason)
+    assert reasons[:4] == ["innovation_gate"] * 4
+    assert f.stats.get("gate_resets", 0) >= 1
+    assert None in reasons[4:]

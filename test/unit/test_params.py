@@ -157,13 +157,20 @@ def test_node_declare_config_with_overrides():
     assert node.get_parameter("max_points").value == 1000  # default from the dataclass
     assert node.get_parameter("use_sim_time").value is True
     assert node.effective_parameters()["calibration.lever_arm_m"] == [1.0, 2.0, 3.0]
+
+    class DemoNode(Node):
+        def __init__(self, **kw):
+            super().__init__("demo_node", **kw)
+            self.config = self.declare_config(DemoConfig)
+            self.declare_parameter("declared_later", 1)  # order must not matter
+
+    assert DemoNode(context=ctx, parameter_overrides={"declared_later": 2}).get_parameter(
+        "declared_later").value == 2
     with pytest.raises(ParameterError) as err:
-        Node("demo2", context=ctx, parameter_overrides={"voxle_m": 0.4}).declare_config(
-            DemoConfig)
+        DemoNode(context=ctx, parameter_overrides={"voxle_m": 0.4})
     assert err.value.key == "voxle_m"
     with pytest.raises(ParameterError) as err:
-        Node("demo3", context=ctx, parameter_overrides={"max_points": "many"}).declare_config(
-            DemoConfig)
+        DemoNode(context=ctx, parameter_overrides={"max_points": "many"})
     assert err.value.key == "max_points"
 
 

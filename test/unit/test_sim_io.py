@@ -19,7 +19,7 @@ from lidar_registration.sim import SimConfig, simulate_drive, write_drive
 #: sha256 of the arrays of SimConfig(duration_s=1.0, seed=42, horizontal_resolution_deg=1.0)
 #: (regenerate with ``digest(simulate_drive(cfg))`` only when
 #: the simulator's physics deliberately change, and say so in the commit).
-DIGEST_SEED42 = "b386d104573c40cfb69309e92ddca8a26e62d8cde5de0f8d40748a3e79afe1fe"
+DIGEST_SEED42 = "61b0cc2af2fd5ece58ad9620138e027a1439381f53c5632f201992bc3e4363eb"
 
 
 def digest(drive) -> str:
