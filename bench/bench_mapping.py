@@ -143,6 +143,7 @@ def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
         cloud_to_mesh,
         completeness,
         mesh_scene,
+        object_mask,
     )
     from lidar_registration.mapping import MapBuildingConfig, Mapper
     from lidar_registration.se3 import rotation_angle_deg
@@ -187,6 +188,8 @@ def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
     out = {"scans": n, "ms_per_scan_mean": float(np.mean(t_ms[5:]))}
     for name, pts in (("mapped", mapper.points()), ("raw", np.concatenate(raw))):
         pts = pts[np.linspace(0, len(pts) - 1, min(len(pts), 300_000)).astype(int)]
+        obj = object_mask(pts, truth)  # the truth mesh is the static scene only
+        pts = pts[~obj]
         d = cloud_to_mesh(pts, scene)
         T = align_to_mesh(pts[::3], scene)
         dr = cloud_to_mesh(pts @ T[:3, :3].T + T[:3, 3], scene)
@@ -195,7 +198,8 @@ def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
                      "relative_rmse_m": float(np.sqrt(np.mean(dr**2))),
                      "relative_p95_m": float(np.percentile(dr, 95)),
                      "alignment_m": float(np.linalg.norm(T[:3, 3])),
-                     "alignment_deg": rotation_angle_deg(T[:3, :3])}
+                     "alignment_deg": rotation_angle_deg(T[:3, :3]),
+                     "object_fraction": float(obj.mean())}
         if name == "mapped":
             hits, _ = truth.all_hits_enu(label_filter=(0, 1))
             import open3d as o3d

@@ -20,12 +20,14 @@ import numpy as np
 
 
 def _best(fn, repeat: int) -> tuple[float, float]:
-    times = []
+    """(min wall ms, min process-CPU ms): the machine is shared, the CPU figure is steadier."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.min(times)), float(np.median(times))
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return float(np.min(wall)), float(np.min(cpu))
 
 
 def main(argv=None) -> int:
@@ -114,16 +116,17 @@ def main(argv=None) -> int:
     i_min, i_med = _best(lambda: traj2.interpolate(q), args.repeat)
     iq_min, iq_med = _best(lambda: traj2.interpolate_quat(q), args.repeat)
     result = {
-        "deskew_points": n, "deskew_ms_min": round(d_min, 2), "deskew_ms_median": round(d_med, 2),
+        "deskew_points": n, "deskew_ms_min": round(d_min, 2), "deskew_cpu_ms_min": round(d_med, 2),
         "deskew_target_ms": 10.0,
-        "deskew_core_ms_min": round(core_min, 2), "deskew_core_ms_median": round(core_med, 2),
+        "deskew_core_ms_min": round(core_min, 2), "deskew_core_cpu_ms_min": round(core_med, 2),
         "deskew_node_path_ms_min": round(n_min, 2),
-        "deskew_node_path_ms_median": round(n_med, 2),
+        "deskew_node_path_cpu_ms_min": round(n_med, 2),
         "deskew_rmse_m": round(err, 6), "raw_rmse_m": round(raw, 4),
         "fusion_points": fused_n, "fusion_ms_min": round(f_min, 2),
-        "fusion_ms_median": round(f_med, 2), "fusion_target_ms": 5.0,
-        "interpolate_130k_ms_min": round(i_min, 2), "interpolate_130k_ms_median": round(i_med, 2),
+        "fusion_cpu_ms_min": round(f_med, 2), "fusion_target_ms": 5.0,
+        "interpolate_130k_ms_min": round(i_min, 2), "interpolate_130k_cpu_ms_min": round(i_med, 2),
         "interpolate_quat_130k_ms_min": round(iq_min, 2),
+        "interpolate_quat_130k_cpu_ms_min": round(iq_med, 2),
     }
     out = pathlib.Path(__file__).resolve().parent / "results" / "bench_motion.json"
     out.parent.mkdir(parents=True, exist_ok=True)

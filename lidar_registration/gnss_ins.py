@@ -276,6 +276,7 @@ class _Meas:
     cov: np.ndarray
     lever: np.ndarray
     extra: dict = field(default_factory=dict)
+    deferred: bool = False  # waiting for IMU: its outcome goes to GnssInsFusion.resolved
 
 
 class GnssInsFusion:
@@ -323,6 +324,11 @@ class GnssInsFusion:
                                       "fix_covariance_defaulted": 0, "fix_2d": 0}
         self.init_info: dict = {}
         self._gated_in_row = 0
+        self.gate_resets_ns: list[int] = []
+        #: True when the last add_fix/add_velocity/add_odometry was queued for a later IMU
+        #: sample; its outcome then appears in ``resolved`` as (kind, Rejection | None)
+        self.last_submit_pending = False
+        self.resolved: list[tuple[str, Rejection | None]] = []
         self.last_fix_residual: np.ndarray | None = None
         #: (stamp_ns, east, north, up) innovation of every applied fix (pre-update residual)
         self.fix_residuals: list[tuple[int, float, float, float]] = []
@@ -449,6 +455,7 @@ class GnssInsFusion:
         return C
 
     def _submit(self, m: _Meas) -> Rejection | None:
+        self.last_submit_pending = False
         if not self.initialised:
             self._pre_meas.append(m)
             horizon = m.stamp_ns - int(max(self.cfg.history_s, 10.0) * 1e9)
@@ -468,6 +475,8 @@ class GnssInsFusion:
             if (m.stamp_ns - now) * 1e-9 > self.cfg.max_pending_s:
                 return Rejection("no_imu", f"IMU silent for {(m.stamp_ns - now) * 1e-9:.1f} s "
                                  f"(> {self.cfg.max_pending_s} s): {m.kind} dropped")
+            m.deferred = True
+            self.last_submit_pending = True
             self._pending.append(m)
             self._pending.sort(key=lambda x: x.stamp_ns)
             return None
@@ -602,7 +611,7 @@ class GnssInsFusion:
                  t0, math.degrees(yaw0), yaw_src, math.degrees(roll), math.degrees(pitch))
         if cfg.store_for_smoothing:
             self._store = {k: [] for k in ("t", "p", "v", "R", "ba", "bg", "P", "Fb", "dt",
-                                           "delta")}
+                                           "delta", "Qx")}
         self._last_imu = (t0, self._pre_imu[k0][1], self._pre_imu[k0][2])
         self._record(first=True)
         pre_imu = self._pre_imu[k0 + 1:]
@@ -630,7 +639,9 @@ class GnssInsFusion:
         while self._pending and self._pending[0].stamp_ns <= t:
             m = self._pending.pop(0)
             self._propagate(m.stamp_ns, a_m, w_m)
-            self._apply(m, late=False)
+            r = self._apply(m, late=False)
+            if m.deferred:
+                self.resolved.append((m.kind, r))
         self._propagate(t, a_m, w_m)
         self._last_imu = (t, a, w)
         self._check_outage()
@@ -697,6 +708,7 @@ class GnssInsFusion:
             else:
                 s["Fb"].append(Fb)
             s["delta"].append(np.zeros(NX))
+            s["Qx"].append(np.zeros((NX, NX)))
 
     def _check_outage(self) -> None:
         age = self.outage_age_s()
@@ -763,7 +775,11 @@ class GnssInsFusion:
             log.warning("5 fixes in a row failed the innovation gate (residual %.2f m): "
                         "re-anchoring on GNSS", float(np.linalg.norm(y)))
             C = C + np.diag(y * y)
-            kf.P[_P, _P] += np.diag(np.r_[y * y, 0.0][:3]) if len(y) == 2 else np.diag(y * y)
+            extra = np.diag(np.r_[y * y, 0.0][:3]) if len(y) == 2 else np.diag(y * y)
+            kf.P[_P, _P] += extra
+            if self._store is not None:  # the smoother must know about the inflation
+                self._store["Qx"][-1][_P, _P] += extra
+            self.gate_resets_ns.append(int(m.stamp_ns))
         if m.kind == "fix":
             self._gated_in_row = 0
         kf.dim_z = len(y)
@@ -837,7 +853,7 @@ class GnssInsFusion:
             Qs[k] = self._Q(dt) if dt > 0 else 0.0
         # batched: P-_{k+1} and the gains
         Fn = Fs[1:]
-        Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:]
+        Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:] + np.asarray(s["Qx"])[1:]
         C = P[:-1] @ np.swapaxes(Fn, 1, 2) @ np.linalg.inv(Pprior)
         e = np.zeros((n, NX))
         Ps = P.copy()

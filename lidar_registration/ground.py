@@ -71,7 +71,7 @@ class GroundConfig:
     """Search window around the prior for the height estimate."""
     prefilter_height_m: float = 0.5
     """Points higher than this above the expected road stay out of the histogram."""
-    prefilter_slope_deg: float = 1.0
+    prefilter_slope_deg: float = 0.0
     """The pre-filter height grows by tan(this) per metre from the anchor (the road line
     is extrapolated from the last supported band, so far bands allow more)."""
     band_m: float = 0.2
@@ -92,7 +92,9 @@ class GroundConfig:
     max_pitch_change_deg: float = 5.0
     """Largest pitch change of the road line from one distance band to the next."""
     fit_max_points: int = 12000
-    """The profile is fitted on a random subsample of about this many points."""
+    """The profile is fitted on a random subsample of about this many points (thinning
+    only points nearer than ``fit_dense_range_m``)."""
+    fit_dense_range_m: float = 20.0
     ring_spread_m: float = 1.0
     ring_max_change_deg: float = 1.5
     """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
@@ -345,9 +347,15 @@ def line_sweep_ground(
 
     # fit on a random subsample (fixed seed: deterministic); a stride would alias with
     # the ring order of organised clouds and drop whole rings
+    # (only the dense near range is thinned: far bands keep every point)
     fit = np.arange(vidx.size)
-    if vidx.size > config.fit_max_points:
-        keep_fit = np.random.default_rng(0).random(vidx.size) < config.fit_max_points / vidx.size
+    near = r < config.fit_dense_range_m
+    n_near = int(np.count_nonzero(near))
+    n_far = vidx.size - n_near
+    budget = config.fit_max_points - n_far
+    if n_near > max(budget, config.fit_max_points // 4):
+        frac = max(budget, config.fit_max_points // 4) / n_near
+        keep_fit = ~near | (np.random.default_rng(0).random(vidx.size) < frac)
         fit = fit[keep_fit]
     fband = band[fit]
     order = fit[np.argsort(fband, kind="stable")]
@@ -401,9 +409,16 @@ def line_sweep_ground(
             # change from the face of an object: it may bend only a little
             one_ring = sec_spread < config.ring_spread_m
             bend = np.abs(np.arctan(sec_tan) - np.arctan(tan_prev))
-            trusted &= ~(one_ring & anchored & (bend > math.radians(config.ring_max_change_deg)))
+            ring_bad = trusted & one_ring & anchored & (
+                bend > math.radians(config.ring_max_change_deg))
+            sec_tan = np.where(ring_bad, tan_prev, sec_tan)
+            sec_off = np.where(ring_bad, 0.0, sec_off)
+            trusted &= ~ring_bad
             nb_ok = nb_sup >= config.min_support
-            best_tan = np.where(trusted, sec_tan, np.where(nb_ok, tan_bins[nb_best], tan_prev))
+            # unsupported: continue the sector's own road line; a sector without any road
+            # yet borrows its neighbours' line
+            nb_use = nb_ok & ~anchored
+            best_tan = np.where(trusted, sec_tan, np.where(nb_use, tan_bins[nb_best], tan_prev))
             off = np.where(trusted, sec_off, 0.0)
             # a sector whose road ends far from its neighbours' (an object's lowest ring
             # taken for road) takes the neighbours' median height instead

@@ -426,12 +426,13 @@ class EgoMotion:
         return len(stamps) > 0 and stamps[0] <= start_ns + ext and stamps[-1] >= end_ns - ext
 
     def _imu_rotation(self, start_ns: int, end_ns: int
-                      ) -> tuple[np.ndarray, Rotation] | None:
+                      ) -> tuple[np.ndarray, Rotation] | str:
+        """``(stamps, rotations relative to the first)``, or why not (a short code)."""
         st, w = self.imu.window(start_ns, end_ns)
         if not self._covers(st, start_ns, end_ns) or len(st) < 1:
-            return None
+            return "imu_not_covering"
         if len(st) > 1 and np.max(np.diff(st)) > self.config.max_imu_gap_s * 1e9:
-            return None
+            return "imu_gap"
         # extend with the end rates to the sweep bounds (bounded by max_extrapolation_s)
         if st[0] > start_ns:
             st = np.concatenate([[start_ns], st])
@@ -466,8 +467,9 @@ class EgoMotion:
         cfg = self.config
         imu_rot = self._imu_rotation(start_ns, end_ns) if self.has_imu else None
         imu_note = ""
-        if self.has_imu and imu_rot is None:
-            imu_note = "(imu_gap->odom)"
+        if isinstance(imu_rot, str):
+            imu_note = f"({imu_rot}->odom)"
+            imu_rot = None
         odom_traj = (self._odom_trajectory(start_ns, end_ns)
                      if self.has_odom else None)
         if imu_rot is None and odom_traj is None:
@@ -710,6 +712,8 @@ class MotionCorrector:
             return DeskewResult(out, stamps_ns, use, target, time_source, source, span_s, warnings)
         if "imu_gap" in source:
             warnings.append("IMU gap inside the sweep: rotation from the odometry")
+        elif "imu_not_covering" in source:
+            warnings.append("IMU does not cover the sweep: rotation from the odometry")
         if use.all():
             out = deskew_points(points_lidar, stamps_true, target_true, traj, T_bl, T_out,
                                 cfg.time_quantum_ns)

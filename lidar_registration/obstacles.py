@@ -94,6 +94,11 @@ class ObstacleDetectionConfig:
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
+    box_max_age: int = -1
+    """>= 0: report each object's box from its points of fused frames up to this age (the
+    newest positions of a moving object), when it has ``box_min_points`` of them; -1:
+    from all fused points (the method)."""
+    box_min_points: int = 3
     age_field: str = "age"
     """Point field telling the source frame of each fused point (number of frames)."""
     reflectance_field: str = "intensity"
@@ -177,12 +182,14 @@ class Detection:
 def detect_obstacles(
     points: np.ndarray, config: ObstacleDetectionConfig, n_frames: int = 1,
     reflectance: np.ndarray | None = None, sensor_height_m: float | None = None,
+    point_age: np.ndarray | None = None,
 ) -> Detection:
     """Run steps 3-6 on ``points`` (N, 3) in a vehicle frame (x forward, z up).
 
     ``n_frames``: how many frames were fused into the cloud (scales the density
     threshold). ``sensor_height_m``: prior height of the frame origin above the road
-    (default ``config.ground.sensor_height_m``). Non-finite points are ignored.
+    (default ``config.ground.sensor_height_m``). ``point_age`` (N,): source frame of
+    each fused point (0 newest), used by ``box_max_age``. Non-finite points are ignored.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
@@ -244,6 +251,20 @@ def detect_obstacles(
     centers, sizes, yaws = _oriented_boxes(pts[pidx], ground.height_m[pidx], comp, n_comp,
                                            config.box_angle_steps)
     n_pts = np.bincount(comp, minlength=n_comp)
+    out_c, out_s, out_y = centers, sizes, yaws
+    if config.box_max_age >= 0 and point_age is not None:
+        # report the box of the newest frames (a moving object smears over the fused
+        # frames); the size filter still judges the whole object
+        age = np.asarray(point_age).reshape(-1)[pidx]
+        new = age <= config.box_max_age
+        n_new = np.bincount(comp[new], minlength=n_comp)
+        if new.any():
+            c2, s2, y2 = _oriented_boxes(pts[pidx[new]], ground.height_m[pidx[new]],
+                                         comp[new], n_comp, config.box_angle_steps)
+            use = (n_new >= config.box_min_points)[:, None]
+            out_c = np.where(use, c2, centers)
+            out_s = np.where(use, s2, sizes)
+            out_y = np.where(use[:, 0], y2, yaws)
     keep = ((sizes[:, 1] <= config.max_width_m) & (sizes[:, 0] <= config.max_length_m)
             & (n_cells >= config.min_cells))
     new_id = np.full(n_comp, -1, dtype=np.int32)
@@ -254,7 +275,7 @@ def detect_obstacles(
     gflat = grid.reshape(-1)
     gflat[is_obj] = np.where(keep[cell_comp[is_obj]], GRID_OBJECT, GRID_REJECTED)
     return Detection(
-        centers=centers[keep], sizes=sizes[keep], yaws=yaws[keep], n_points=n_pts[keep],
+        centers=out_c[keep], sizes=out_s[keep], yaws=out_y[keep], n_points=n_pts[keep],
         n_cells=n_cells[keep], point_cluster=point_cluster, grid=grid, ground=ground,
         density_threshold=thr, n_rejected=int(n_comp - np.count_nonzero(keep)),
     )

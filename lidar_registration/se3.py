@@ -257,6 +257,9 @@ class PoseTrajectory:
         else:
             self._seg_rotvec = np.zeros((0, 3))
             self._seg_dt_ns = np.zeros(0)
+        self._seg_angle = np.linalg.norm(self._seg_rotvec, axis=1)
+        self._seg_axis = self._seg_rotvec / np.where(self._seg_angle > 0, self._seg_angle,
+                                                     1.0)[:, None]
 
     @classmethod
     def from_matrices(cls, stamps_ns: np.ndarray, T_ref_body: np.ndarray) -> PoseTrajectory:
@@ -295,10 +298,24 @@ class PoseTrajectory:
             return (np.tile(self._quats[0], (m, 1)), np.tile(self.translations[0], (m, 1)),
                     valid)
         qc = np.clip(q, self.stamps_ns[0], self.stamps_ns[-1])
-        idx = np.clip(np.searchsorted(self.stamps_ns, qc, side="right") - 1, 0, n - 2)
-        w = (qc - self.stamps_ns[idx]).astype(float) / self._seg_dt_ns[idx]
-        dq = _rotvec_to_quat(self._seg_rotvec[idx] * w[:, None])
-        quat = quat_multiply(self._quats[idx], dq)
+        idx = np.searchsorted(self.stamps_ns, qc, side="right") - 1
+        np.clip(idx, 0, n - 2, out=idx)
+        w = (qc - self.stamps_ns[idx]).astype(float)
+        w /= self._seg_dt_ns[idx]
+        # q = q_k * exp(w * phi_k): exact slerp, on columns (no (N, 4) temporaries)
+        ang = self._seg_angle[idx] * w
+        half = 0.5 * ang
+        s = np.sin(half)
+        axis = self._seg_axis[idx]
+        dx, dy, dz = axis[:, 0] * s, axis[:, 1] * s, axis[:, 2] * s
+        dw = np.cos(half)
+        q0 = self._quats[idx]
+        x1, y1, z1, w1 = q0[:, 0], q0[:, 1], q0[:, 2], q0[:, 3]
+        quat = np.empty((len(q), 4))
+        quat[:, 0] = w1 * dx + x1 * dw + y1 * dz - z1 * dy
+        quat[:, 1] = w1 * dy - x1 * dz + y1 * dw + z1 * dx
+        quat[:, 2] = w1 * dz + x1 * dy - y1 * dx + z1 * dw
+        quat[:, 3] = w1 * dw - x1 * dx - y1 * dy - z1 * dz
         t0 = self.translations[idx]
         trans = t0 + (self.translations[idx + 1] - t0) * w[:, None]
         return quat, trans, valid

@@ -138,9 +138,30 @@ class GeoreferenceNode(Node):
             self.inputs.rejected("imu/data", rej.reason, rej.detail)
             return
         self.inputs.used("imu/data")
+        self._settle_measurements()
         if self.fusion.initialised:
             self._publish_odometry()
             self._drain_waiting()
+
+    _TOPIC_OF = {"fix": "gnss/fix", "vel": "gnss/vel", "odom": "odom"}
+
+    def _account(self, topic: str, rej: Any) -> None:
+        """used / rejected / deferred (queued in the fusion until the IMU reaches it)."""
+        if rej is not None:
+            self.inputs.rejected(topic, rej.reason, rej.detail)
+        elif self.fusion.last_submit_pending:
+            self.inputs.deferred(topic)
+        else:
+            self.inputs.used(topic)
+
+    def _settle_measurements(self) -> None:
+        resolved, self.fusion.resolved = self.fusion.resolved, []
+        for kind, rej in resolved:
+            topic = self._TOPIC_OF[kind]
+            if rej is None:
+                self.inputs.used(topic)
+            else:
+                self.inputs.rejected(topic, rej.reason, rej.detail)
 
     def on_fix(self, msg: Any) -> None:
         status = int(msg.status.status)
@@ -164,10 +185,7 @@ class GeoreferenceNode(Node):
         rej = self.fusion.add_fix(msgs.stamp_to_ns(msg.header.stamp), enu, cov, status,
                                   int(msg.position_covariance_type),
                                   self._gnss_lever(msg.header.frame_id))
-        if rej is not None:
-            self.inputs.rejected("gnss/fix", rej.reason, rej.detail)
-        else:
-            self.inputs.used("gnss/fix")
+        self._account("gnss/fix", rej)
 
     def on_vel(self, msg: Any) -> None:
         if not self.cfg.fusion.use_gnss_velocity:
@@ -177,19 +195,13 @@ class GeoreferenceNode(Node):
         cov = np.asarray(msg.twist.covariance, float).reshape(6, 6)[:3, :3]
         rej = self.fusion.add_velocity(msgs.stamp_to_ns(msg.header.stamp), [v.x, v.y, v.z],
                                        cov)
-        if rej is not None:
-            self.inputs.rejected("gnss/vel", rej.reason, rej.detail)
-        else:
-            self.inputs.used("gnss/vel")
+        self._account("gnss/vel", rej)
 
     def on_odom(self, msg: Any) -> None:
         var = float(np.asarray(msg.twist.covariance, float)[0])
         rej = self.fusion.add_odometry(msgs.stamp_to_ns(msg.header.stamp),
                                        float(msg.twist.twist.linear.x), var)
-        if rej is not None:
-            self.inputs.rejected("odom", rej.reason, rej.detail)
-        else:
-            self.inputs.used("odom")
+        self._account("odom", rej)
 
     def on_points(self, msg: Any) -> None:
         try:
@@ -371,6 +383,11 @@ class GeoreferenceNode(Node):
         from lidar_registration.georeference_products import write_trajectory_products
 
         output_dir = Path(output_dir)
+        self._settle_measurements()
+        for kind, m in [(m.kind, m) for m in self.fusion._pending if m.deferred]:
+            self.inputs.rejected(self._TOPIC_OF[kind], "no_imu",
+                                 f"{kind} at {m.stamp_ns} still waiting for IMU at the end")
+        self.fusion._pending = [m for m in self.fusion._pending if not m.deferred]
         for item in list(self.waiting):
             self.inputs.rejected("points", "no_trajectory",
                                  f"cloud at {msgs.stamp_to_ns(item[0].header.stamp)} still "

@@ -104,6 +104,7 @@ class ObstacleDetectionNode(Node):
         cfg = self.config
         xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
         n_frames = 1
+        age = None
         if cfg.age_field in dtype.names and arr.size:
             age = np.asarray(arr[cfg.age_field])
             ok = np.isfinite(age) if age.dtype.kind == "f" else np.ones(age.size, bool)
@@ -113,7 +114,7 @@ class ObstacleDetectionNode(Node):
         if cfg.ground.use_reflectance and cfg.reflectance_field in dtype.names:
             refl = np.asarray(arr[cfg.reflectance_field], dtype=float) / cfg.reflectance_scale
         det = detect_obstacles(xyz, cfg, n_frames=n_frames, reflectance=refl,
-                               sensor_height_m=self.height_prior)
+                               sensor_height_m=self.height_prior, point_age=age)
         # a running estimate of the sensor height: slow exponential smoothing
         if det.ground.valid.any():
             self.height_prior = 0.8 * self.height_prior + 0.2 * det.ground.sensor_height_m

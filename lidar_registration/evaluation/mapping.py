@@ -6,7 +6,9 @@
 - ``map.relative_rmse_m`` (+ ``_p95_m``): the same after one best rigid alignment of the
   whole map to the mesh (robust point-to-plane Gauss-Newton on the closest mesh points):
   internal consistency, what registration can fix; ``map.alignment_m`` / ``_deg`` is that
-  transform (the absolute georeferencing bias).
+  transform (the absolute georeferencing bias). All map figures use the points outside
+  the truth object boxes (the mesh is the static scene); ``map.object_fraction`` is the
+  share left out.
 - ``map.raw_*``: the same figures for the raw georeferenced clouds of the run
   (``/points/georeferenced``, every ``RAW_STRIDE``-th point), the baseline mapping improves.
 - ``map.completeness``: fraction of the observed true surface (noise-free static hits,
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["compute", "cloud_to_mesh", "align_to_mesh", "completeness", "drift_percent",
-           "mesh_scene"]
+           "mesh_scene", "object_mask"]
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +160,40 @@ def drift_percent(T_est: np.ndarray, T_true: np.ndarray,
     return (float(np.mean(allv)) if allv else float("nan")), per
 
 
+def object_mask(points: np.ndarray, truth: Any, margin_m: float = 0.3) -> np.ndarray:
+    """True for points inside any truth object box (any scan time) grown by ``margin_m``.
+
+    The truth mesh is the static scene only; parked and moving objects (cars,
+    pedestrians) are in the objects' boxes. Map metrics are computed on the points
+    outside them (and the excluded fraction is reported), so they measure the map of
+    the static scene rather than whether objects were scanned.
+    """
+    from scipy.spatial import cKDTree
+
+    mask = np.zeros(len(points), bool)
+    boxes = {}
+    for k in range(truth.n_scans):
+        for o in truth.objects(k):
+            c = np.asarray(o["center_enu"], float)
+            key = (o["id"], *np.round(c / 0.25).astype(int))
+            boxes[key] = (c, np.asarray(o["size_lwh"], float), float(o["yaw_rad"]))
+    if not boxes or len(points) == 0:
+        return mask
+    tree = cKDTree(points)
+    for c, size, yaw in boxes.values():
+        half = size / 2 + margin_m
+        idx = np.asarray(tree.query_ball_point(c, float(np.linalg.norm(half))), np.int64)
+        if len(idx) == 0:
+            continue
+        d = points[idx] - c
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        u = cy * d[:, 0] + sy * d[:, 1]
+        v = -sy * d[:, 0] + cy * d[:, 1]
+        inside = (np.abs(u) <= half[0]) & (np.abs(v) <= half[1]) & (np.abs(d[:, 2]) <= half[2])
+        mask[idx[inside]] = True
+    return mask
+
+
 def _read_map(run_dir: Path) -> np.ndarray | None:
     from lidar_registration.map_io import read_cloud
 
@@ -185,10 +221,15 @@ def _frames(run_dir: Path, truth: Any):
     return None
 
 
-def _map_metrics(prefix: str, pts: np.ndarray, scene, out: dict[str, Any]) -> None:
+def _map_metrics(prefix: str, pts: np.ndarray, scene, out: dict[str, Any],
+                 truth: Any = None) -> None:
     from lidar_registration.se3 import rotation_angle_deg
 
     pts = _subsample(pts[np.isfinite(pts).all(axis=1)], MAX_EVAL_POINTS)
+    if truth is not None and len(pts):
+        obj = object_mask(pts, truth)
+        out[f"{prefix}.object_fraction"] = float(obj.mean())
+        pts = pts[~obj]
     if len(pts) == 0:
         return
     d = cloud_to_mesh(pts, scene)
@@ -217,7 +258,7 @@ def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
     if pts is not None and len(pts):
         if conv is not None:
             pts = conv(pts)
-        _map_metrics("map", pts, scene, out)
+        _map_metrics("map", pts, scene, out, truth)
         hits, _ = truth.all_hits_enu(label_filter=(0, 1))
         if len(hits):
             pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hits))
@@ -240,7 +281,7 @@ def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
         r = np.concatenate(raw)
         if conv is not None:
             r = conv(r)
-        _map_metrics("map.raw", r, scene, out)
+        _map_metrics("map.raw", r, scene, out, truth)
         if "map.relative_rmse_m" in out and out.get("map.raw.relative_rmse_m"):
             out["map.relative_improvement"] = (out["map.raw.relative_rmse_m"]
                                                / max(out["map.relative_rmse_m"], 1e-9))
