@@ -158,7 +158,6 @@ def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
     att = _gauss_markov(n, np.deg2rad([0.01, 0.01, 0.03]), 30.0, 0.1, rng)
     cov_good = np.diag([c**2 for c in cov_d] + [np.deg2rad(0.05) ** 2] * 3)
     cov_lost = np.diag([20.0**2] * 3 + [np.deg2rad(0.5) ** 2] * 3)
-    T_base_lidar = truth.T_base_lidar
     mapper = Mapper(MapBuildingConfig())
     raw, T_est, T_tru, t_ms = [], [], [], []
     drift = np.zeros(3)
@@ -223,8 +222,6 @@ def bench_gnss_free(scans, truth) -> dict:
     from lidar_registration.evaluation.mapping import drift_percent
     from lidar_registration.mapping import MapBuildingConfig, Mapper
 
-    T_bl = truth.T_base_lidar
-    stamps = np.array([s[0] + truth.lidar_clock_offset_ns for s in scans])
     # pose at the END of each sweep: what both pipelines estimate after deskewing to it
     ends = np.array([s[2].max() for s in scans])
     T_true = truth.T_map(ends, "lidar")
@@ -256,7 +253,6 @@ def bench_gnss_free(scans, truth) -> dict:
     else:
         out["kiss_icp"] = "not installed (pip install kiss-icp in this environment)"
     out["distance_m"] = float(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1).sum())
-    _ = T_bl
     return out
 
 

@@ -11,7 +11,9 @@ rotation rate ``w`` and node spacing ``d``, the blended rotation deviates from t
 by at most ``(w d)^2 / 8`` rad (chord vs arc), and the translation (linear within a
 trajectory interval) by at most ``a_max d^2 / 4`` when a trajectory epoch falls between
 two nodes. Default ``d = 0.2 ms``: with ``w = 2 rad/s`` and a 120 m return, <= 2.4e-6 m;
-with ``a = 10 m/s^2``, <= 1e-7 m. ``slice_s = 0`` uses the exact per-point Slerp.
+with ``a = 10 m/s^2``, <= 1e-7 m. The blended rotation (boresight folded in per node) is
+applied in float32: <= 1e-7 rad, i.e. <= 1.2e-5 m at 120 m; translations stay float64.
+``slice_s = 0`` uses the exact per-point Slerp in float64.
 
 Configuration: :class:`GeoreferenceConfig` (ROS parameters of the ``georeference`` node)
 with the nested :class:`CalibrationConfig` (the calibration YAML of DEVELOPING.md) and
@@ -184,48 +186,66 @@ def georeference_points(trajectory: PoseTrajectory, points_lidar: np.ndarray,
     float64, valid (N,))``; invalid points (non-finite input, or a time outside the
     trajectory) are NaN. Vectorised; see the module docstring for the node-blend bound.
     """
-    pts = np.asarray(points_lidar, dtype=np.float64).reshape(-1, 3)
+    pts = np.asarray(points_lidar).reshape(-1, 3)
     t_true = np.asarray(stamps_ns, dtype=np.int64).reshape(-1) + int(round(clock_offset_s * 1e9))
     n = len(pts)
     out = np.full((n, 3), np.nan)
     if n == 0:
         return out, np.zeros(0, bool)
-    valid = np.isfinite(pts).all(axis=1) & trajectory.covers(t_true)
+    valid = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2]) & trajectory.covers(t_true)
     if not valid.any():
         return out, valid
     T = np.asarray(T_base_lidar, float)
-    q = pts @ T[:3, :3].T + T[:3, 3]  # R_bore p_L + a_lever
+    R_bore, lever = T[:3, :3], T[:3, 3]
     if slice_s <= 0:
+        q = pts[valid]
+        q = np.column_stack([q @ R_bore[0], q @ R_bore[1], q @ R_bore[2]]) + lever
         rot, trans, _ = trajectory.interpolate(t_true[valid])
-        out[valid] = rot.apply(q[valid]) + trans
+        out[valid] = rot.apply(q) + trans
         return out, valid
-    tv = t_true[valid]
+    all_valid = bool(valid.all())
+    tv = t_true if all_valid else t_true[valid]
     t_lo = int(tv.min())
     t_hi = int(tv.max())
+    span = t_hi - t_lo
     step = max(int(round(slice_s * 1e9)), 1)
-    k_nodes = (t_hi - t_lo) // step + 2
-    if k_nodes > MAX_NODES:
-        step = (t_hi - t_lo) // (MAX_NODES - 2) + 1
-        k_nodes = (t_hi - t_lo) // step + 2
-        log.debug("cloud spans %.3f s: node spacing widened to %d ns", (t_hi - t_lo) * 1e-9,
-                  step)
-    node_t = np.minimum(t_lo + step * np.arange(k_nodes, dtype=np.int64), t_hi)
-    if k_nodes >= 2 and node_t[-1] == node_t[-2] and t_hi > t_lo:
-        node_t[-1] = t_hi  # already t_hi; keep two distinct ends when possible
+    k_nodes = min(max(2, -(-span // step) + 1), MAX_NODES)
+    # nodes exactly spanning [t_lo, t_hi] (spacing <= slice_s unless capped by MAX_NODES)
+    node_t = t_lo + np.round(np.arange(k_nodes) * (span / (k_nodes - 1))).astype(np.int64)
     rot, trans, _ = trajectory.interpolate(node_t)
-    Rn = rot.as_matrix()
-    u = (tv - t_lo).astype(np.float64) / step
-    k = np.minimum(u.astype(np.int64), k_nodes - 2) if k_nodes >= 2 else np.zeros(len(u), int)
-    # blend weight against the actual node times (the last node may be clamped)
-    t0 = node_t[k]
-    t1 = node_t[np.minimum(k + 1, k_nodes - 1)]
-    span = (t1 - t0).astype(np.float64)
-    w = np.where(span > 0, (tv - t0) / np.where(span > 0, span, 1.0), 0.0)
-    qv = q[valid]
-    k1 = np.minimum(k + 1, k_nodes - 1)
-    p0 = np.einsum("nij,nj->ni", Rn[k], qv) + trans[k]
-    p1 = np.einsum("nij,nj->ni", Rn[k1], qv) + trans[k1]
-    out[valid] = p0 + w[:, None] * (p1 - p0)
+    # per node: R' = R_nav R_bore, t' = t_nav + R_nav a_lever; per point a linear blend
+    R_nav = rot.as_matrix()
+    Rp = (R_nav @ R_bore).reshape(k_nodes, 9)
+    tp = trans + R_nav @ lever
+    # node tables laid out (rows, nodes) so that per-point gathers give contiguous rows
+    rot_tab = np.zeros((18, k_nodes), np.float32)  # rotation part in float32 (<= 1e-5 m)
+    rot_tab[:9] = Rp.T
+    rot_tab[9:, :-1] = (Rp[1:] - Rp[:-1]).T
+    tr_tab = np.zeros((6, k_nodes))
+    tr_tab[:3] = tp.T
+    tr_tab[3:, :-1] = (tp[1:] - tp[:-1]).T
+    if span > 0:
+        u = (tv - t_lo).astype(np.float64) * ((k_nodes - 1) / span)
+        k = np.minimum(u.astype(np.intp), k_nodes - 2)
+        w = u - k
+    else:
+        k = np.zeros(len(tv), np.intp)
+        w = np.zeros(len(tv))
+    pv = np.asarray(points_lidar, np.float32).reshape(-1, 3)
+    if not all_valid:
+        pv = pv[valid]
+    x, y, z = (np.ascontiguousarray(pv[:, i]) for i in range(3))
+    G = np.take(rot_tab, k, axis=1)  # (18, N)
+    a = G[0:9:3] * x + G[1:9:3] * y + G[2:9:3] * z      # R'_k p_L        (3, N)
+    b = G[9:18:3] * x + G[10:18:3] * y + G[11:18:3] * z  # (R'_k+1 - R'_k) p_L
+    a += w.astype(np.float32) * b
+    H = np.take(tr_tab, k, axis=1)  # (6, N)
+    res3 = H[:3] + w * H[3:]
+    res3 += a
+    res = res3.T
+    if all_valid:
+        return res, valid
+    out[valid] = res
     return out, valid
 
 

@@ -96,7 +96,7 @@ class GroundConfig:
     only points nearer than ``fit_dense_range_m``)."""
     fit_dense_range_m: float = 20.0
     ring_spread_m: float = 1.0
-    ring_max_change_deg: float = 1.5
+    ring_max_change_deg: float = 1.0
     """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
     change the road pitch by at most this (a ring on an object face looks like road)."""
     neighbour_sectors: int = 2
@@ -267,8 +267,9 @@ def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: f
                            neighbourhood: int = 3) -> np.ndarray:
     """Ground candidates that lie on local vertical structure, from a fine 2-D grid.
 
-    - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds a point more
-      than ``column_m`` above it: the foot of a wall, a pole, a car side (a vertical
+    - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds points more
+      than ``column_m`` above it (z being heights above the road: at least two points
+      above ``column_m``): the foot of a wall, a pole, a car side (a vertical
       surface puts the returns of several rings into the same column), which the
       road line's tolerance would otherwise accept;
     - step (``step_m > 0``): the candidate is more than ``step_m`` above the lowest point
@@ -291,7 +292,9 @@ def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: f
     if column_m > 0.0:
         cell_max = np.full(n_side * n_side, -np.inf)
         np.maximum.at(cell_max, flat, z)
-        flag |= cell_max[flat] - z > column_m
+        # a column is at least two raised points (not one stray return above the road)
+        raised = np.bincount(flat[z > column_m], minlength=n_side * n_side)
+        flag |= (cell_max[flat] - z > column_m) & (raised[flat] >= 2)
     if step_m > 0.0:
         cell_min = np.full(n_side * n_side, np.inf)
         np.minimum.at(cell_min, flat, z)

@@ -66,12 +66,14 @@ class Scan:
 
 @dataclass
 class Scene:
-    """Road surface + boxes. ``slope_start_m``/``slope_grade``: a ramp ahead in x;
+    """Road surface + boxes. ``slope_start_m``/``slope_grade``: a ramp ahead in x, its
+    grade reached over ``slope_transition_m`` (a vertical curve);
     ``curb_y_m``: sidewalks at ``|y| > curb_y_m`` raised by ``curb_height_m``."""
 
     boxes: list[Box] = field(default_factory=list)
     slope_start_m: float | None = None
     slope_grade: float = 0.0
+    slope_transition_m: float = 60.0
     curb_y_m: float | None = None
     curb_height_m: float = 0.15
     extent_m: float = 90.0
@@ -82,7 +84,10 @@ class Scene:
         y = np.asarray(y, dtype=float)
         z = np.zeros(np.broadcast(x, y).shape)
         if self.slope_start_m is not None:
-            z = z + np.maximum(x - self.slope_start_m, 0.0) * self.slope_grade
+            # a vertical curve: the grade grows linearly over slope_transition_m
+            t = np.maximum(x - self.slope_start_m, 0.0)
+            L = max(self.slope_transition_m, 1e-6)
+            z = z + self.slope_grade * np.where(t < L, t * t / (2 * L), t - L / 2)
         if self.curb_y_m is not None:
             z = z + np.where(np.abs(y) > self.curb_y_m, self.curb_height_m, 0.0)
         return z

@@ -89,7 +89,7 @@ class ObstacleDetectionConfig:
     max_width_m: float = 3.0
     max_length_m: float = 12.0
     min_cells: int = 2
-    gap_fill_cells: int = 2
+    gap_fill_cells: int = 1
     """Unobserved cells (no point) within this many cells of an obstacle cell connect
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
     box_angle_steps: int = 18

@@ -68,7 +68,7 @@ class PlanarMapConfig:
     seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component ...
     seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
     seed_max_rms_factor: float = 0.5  # a seed's rms distance to its plane <= this * sigma
-    seed_ransac_iterations: int = 150
+    seed_ransac_iterations: int = 100
     seed_max_per_step: int = 8
     max_rms_factor: float = 1.0      # surfaces thicker than this * sigma are removed
     min_support_points: int = 40     # surfaces below this support are removed ...
@@ -147,8 +147,8 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     span = keys.max(axis=0) + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts))
+                     for k in range(3)], axis=1)
     return sums / counts[:, None]
 
 
@@ -482,7 +482,7 @@ class OnlinePlanarMap:
         c = self.config
         if len(P) < 3:
             return None
-        hyp = P if len(P) <= 4000 else P[self._rng.choice(len(P), 4000, replace=False)]
+        hyp = P if len(P) <= 1500 else P[self._rng.choice(len(P), 1500, replace=False)]
         idx = self._rng.integers(0, len(P), (c.seed_ransac_iterations, 3))
         a, b, cc = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
         nrm = np.cross(b - a, cc - a)
@@ -537,8 +537,9 @@ class OnlinePlanarMap:
         pool = np.flatnonzero(ml_idx < 0)
         added = False
         thresh = 2.5 * c.sigma_m
+        failures = 0
         for _ in range(c.seed_max_per_step):
-            if len(pool) < c.seed_min_points:
+            if len(pool) < c.seed_min_points or failures >= 2:
                 break
             found = self._ransac(self._P[pool], thresh)
             if found is None:
@@ -550,15 +551,17 @@ class OnlinePlanarMap:
             if len(members) < c.seed_min_points:
                 # not enough connected support: drop these hypothesis inliers from the pool
                 pool = pool[~inl]
+                failures += 1
                 continue
             Q = self._P[members]
             W = np.full(1, float(len(Q)))
             mu, vals, vecs = _fit_scatter(W, Q.sum(axis=0)[None], (Q.T @ Q)[None])
             pool = np.setdiff1d(pool, members, assume_unique=True)
-            if np.sqrt(vals[0, 1]) < c.seed_min_width_m:
-                continue  # a line-like group (pole, edge): not a surface
-            if np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m:
-                continue  # a thick slab of clutter, not a flat surface
+            if np.sqrt(vals[0, 1]) < c.seed_min_width_m \
+                    or np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m:
+                failures += 1  # a line-like group (pole, edge) or a thick slab of clutter
+                continue
+            failures = 0
             k = self._append_planes(1)
             nrm = vecs[0, :, 0]
             if nrm @ (viewpoint - mu[0]) < 0:

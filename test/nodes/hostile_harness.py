@@ -84,6 +84,13 @@ class Outcome:
     good_used: int = 0                # ... of which used (bad one excluded)
     other_rejections: dict[str, dict[str, int]] = field(default_factory=dict)
     diag_keys: set[str] = field(default_factory=set)
+    settle_s: float = 0.0             # data time the bad message was held before its fate
+    detail: str = ""                  # the rejection detail
+
+    @property
+    def clean(self) -> bool:
+        """The good messages around the bad one were all processed, none rejected."""
+        return not self.other_rejections and self.good_used >= max(1, self.good_before - 1)
 
     @property
     def reason(self) -> str | None:
@@ -102,6 +109,8 @@ class Harness:
         params = {"use_sim_time": True}
         if name == "georeference":
             params.update({"fusion.accel_noise": 0.005, "fusion.gyro_noise": 1e-4})
+        if name == "map_building":  # the planar map is not under test here (and slow)
+            params["planes.enabled"] = False
         params.update(overrides or {})
         self.node = node_class(name)(context=self.ctx, parameter_overrides=params)
         self.probe = Node("probe", context=self.ctx)
@@ -190,6 +199,13 @@ class Harness:
     def play_for(self, dt_s: float) -> None:
         self.play_until(self.now_ns + int(dt_s * 1e9))
 
+    def align(self, kind: str) -> None:
+        """Play until the last good message delivered is of ``kind`` (a bad message of that
+        kind stamped a few ms later then lies between two good ones)."""
+        while self._k < len(self._events) and (self._k == 0
+                                                or self._events[self._k - 1][2] != kind):
+            self.play_until(self._events[self._k][0])
+
     def warm_up(self, max_s: float = 15.0) -> None:
         """Play until a good cloud has been used (georeference: fusion initialised)."""
         key = self.subs["cloud"].lstrip("/")
@@ -207,8 +223,9 @@ class Harness:
                 for t, v in self.node.inputs.as_dict().items()}
 
     def deliver(self, topic: str, typename: str, msg: Any, window_s: float = 0.5,
-                t_log: int | None = None) -> Outcome:
-        """Inject ``msg`` now, play ``window_s`` of good data, report the outcome."""
+                t_log: int | None = None, settle_s: float = 3.0) -> Outcome:
+        """Inject ``msg``, play ``window_s`` of good data and, while the bad message is still
+        held (deferred), up to ``settle_s`` more; report its fate and the good traffic."""
         key = topic.lstrip("/")
         before = self.counts()
         t_log = self.now_ns + 500_000 if t_log is None else t_log
@@ -216,33 +233,87 @@ class Harness:
         mid = self.counts()
         good0 = self.good_sent.get(topic, 0)
         self.play_for(window_s)
+        b = before.get(key, {"used": 0, "pending": 0})
+        deferred = mid[key]["pending"] > b.get("pending", 0)
+        waited = 0.0
+        while deferred and self.node.inputs.pending.get(key, 0) > b.get("pending", 0) \
+                and waited < settle_s:
+            self.play_for(0.1)
+            waited += 0.1
         after = self.counts()
 
-        def delta(a: dict, b: dict, t: str) -> dict[str, int]:
+        def delta(a: dict, c: dict, t: str) -> dict[str, int]:
             ra = a.get(t, {}).get("rejected_by_reason", {})
-            rb = b.get(t, {}).get("rejected_by_reason", {})
+            rb = c.get(t, {}).get("rejected_by_reason", {})
             return {r: n - rb.get(r, 0) for r, n in ra.items() if n != rb.get(r, 0)}
 
-        b = before.get(key, {"used": 0, "pending": 0})
-        m = mid[key]
         reasons = delta(mid, before, key)
+        late = delta(after, mid, key)
+        bad_used = 0
         if reasons:
             result = "rejected"
-        elif m["pending"] > b.get("pending", 0):
-            result = "pending"
-            # settled during the window: the first rejection on the topic is its fate
-            late = delta(after, mid, key)
-            if late and after[key]["pending"] <= b.get("pending", 0):
-                result, reasons = "rejected", late
+        elif deferred:
+            if after[key]["pending"] > b.get("pending", 0):
+                result = "pending"
+            elif late:  # settled later: the (first) rejection on the topic is its fate
+                first = next(iter(late))
+                reasons = {first: 1}
+                late = {r: n - (r == first) for r, n in late.items() if n - (r == first)}
+                result = "rejected"
+            else:
+                result, bad_used = "used", 1
         else:
-            result = "used"
+            result, bad_used = "used", 1
         used_delta = after[key]["used"] - b.get("used", 0)
-        bad_used = 1 if result == "used" else 0
         others = {t: delta(after, mid, t) for t in after if t != key and delta(after, mid, t)}
-        if result != "rejected" and delta(after, mid, key):
-            others[key] = delta(after, mid, key)
+        if late:
+            others[key] = late
         self.node.publish_diagnostics()
         mine = [st for arr in self.diag for st in arr.status if st.name == self.node.get_name()]
         keys = {kv.key for kv in mine[-1].values} if mine else set()
-        return Outcome(key, result, reasons, self.good_sent.get(topic, 0) - good0,
-                       used_delta - bad_used, others, keys)
+        out = Outcome(key, result, reasons, self.good_sent.get(topic, 0) - good0,
+                      used_delta - bad_used, others, keys)
+        out.settle_s = round(waited, 1) if deferred else 0.0
+        out.detail = self.node.inputs.last_rejection.get(key, "") if reasons else ""
+        return out
+
+    # -- the corpus, aligned with the stream ------------------------------------------
+    def corpus_names(self) -> list[str]:
+        from lidar_registration.faults import hostile_corpus
+
+        return [it.name for it in hostile_corpus(T0_NS)
+                if KIND_OF_TYPE[it.typename] in self.subs]
+
+    def hostile(self, name: str) -> tuple[str, str, Any, int]:
+        """Corpus item ``name`` stamped just after the stream's current time (an odd
+        4.5 ms offset: never a duplicate of a good stamp), with the pose/position of the
+        vehicle at that time where the item's fault is elsewhere (so that a wrongly
+        accepted item is harmful only through its fault). Returns topic, type, msg, t_log."""
+        from lidar_registration.faults import hostile_corpus
+
+        kind = KIND_OF_TYPE[next(it.typename for it in hostile_corpus(T0_NS)
+                                 if it.name == name)]
+        self.align(kind)
+        stamp = self.now_ns + 4_500_000
+        item = next(it for it in hostile_corpus(stamp) if it.name == name)
+        msg = item.msg
+        kind = KIND_OF_TYPE[item.typename]
+        if kind == "fix" and name in ("fix_cov_unknown", "fix_negative_cov",
+                                      "fix_time_backwards"):
+            t = msgs.stamp_to_ns(msg.header.stamp)
+            i = int(np.clip(np.searchsorted(self.sy.fix_t_ns, t), 0, len(self.lat) - 1))
+            msg.latitude, msg.longitude, msg.altitude = (float(self.lat[i]),
+                                                         float(self.lon[i]),
+                                                         float(self.h[i]))
+        if kind == "odom":
+            from lidar_registration.msgs.convert import matrix_to_pose
+
+            pose = matrix_to_pose(self._pose(stamp))
+            msg.pose.pose.position = pose.position
+            if name != "odom_zero_quaternion":
+                msg.pose.pose.orientation = pose.orientation
+            if self.name == "map_building" and name != "odom_wrong_frame":
+                msg.header.frame_id = "map"
+            if name != "odom_nan_twist":
+                msg.twist.twist.linear = msgs.Vector3(x=10.0, y=0.0, z=0.0)
+        return self.subs[kind], item.typename, msg, stamp

@@ -1,5 +1,7 @@
 """motion_correction and temporal_fusion nodes on the replay backend, synthetic drives."""
 
+import pathlib
+
 import numpy as np
 import pytest
 
@@ -213,3 +215,38 @@ def test_fusion_node_gap_resets_window(scene, drive):
     ages = [int(pc2.read_points(c)["age"].max()) + 1 for c in run.fused]
     assert ages == [1, 2, 3, 4, 4, 1]
     assert run.fusion.summary()["resets"] == {"gap": 1}
+
+
+DATA = pathlib.Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+@pytest.mark.parametrize("folder,topic,field,period_s", [
+    ("vlp16_velodyne_driver_layout", "/velodyne_points", "time", 0.1),
+    ("vlp32_autoware_layout", "/sensing/lidar/front/pointcloud_raw_ex", "time_stamp", 0.05),
+])
+def test_deskew_node_on_real_driver_layouts(folder, topic, field, period_s):
+    from lidar_registration.io.bags import BagReader
+
+    if not (DATA / folder).exists():
+        pytest.skip("real recordings not present")
+    run = _Run(with_fusion=False)
+    reader = BagReader(DATA / folder)
+    run.ctx.play(reader.messages(topics=[topic]), remap={topic: "/points"})
+    n = reader.topics()[topic].count
+    summary = run.motion.summary()
+    assert summary["time_sources"] == {f"field:{field}": n}
+    # the node derives one revolution per cloud from the driver's time field
+    assert summary["sweep_span_s_median"] == pytest.approx(period_s, rel=0.05)
+    assert len(run.deskewed) == n and run.motion.inputs.balanced()
+    out = run.deskewed[-1]
+    arr = pc2.read_points(out)
+    assert arr.dtype.names == tuple(f.name for f in reader_first_fields(reader, topic))
+    times = pc2.point_stamps_ns(out, arr)
+    span = (times.stamps_ns.max() - times.stamps_ns.min()) * 1e-9
+    assert span == pytest.approx(period_s, rel=0.05)         # times survive the rewrite
+
+
+def reader_first_fields(reader, topic):
+    for bm in reader.messages(topics=[topic]):
+        return bm.message().fields
+    return []

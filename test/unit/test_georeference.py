@@ -67,7 +67,7 @@ def test_per_point_time_moving_vehicle_matches_closed_form():
     n = 20000
     ts = np.sort(rng.uniform(0.2, 0.3, n))  # a 0.1 s scan
     stamps = T0 + np.round(ts * 1e9).astype(np.int64)
-    p_L = rng.uniform(-100, 100, (n, 3))
+    p_L = rng.uniform(-100, 100, (n, 3)).astype(np.float32).astype(np.float64)  # a LiDAR's f32
     calib = CalibrationConfig(lever_arm_m=[0.4, -0.2, 1.3], boresight_rpy_deg=[0.3, -0.2, 0.4])
     q = p_L @ calib.R_base_lidar.T + np.asarray(calib.lever_arm_m)
     tq = (stamps - T0) * 1e-9
@@ -77,8 +77,9 @@ def test_per_point_time_moving_vehicle_matches_closed_form():
     fast, valid = georeference_points(traj, p_L, stamps, calib.T_base_lidar, slice_s=0.0002)
     assert valid.all()
     assert np.abs(exact - expected).max() < 1e-8
-    # node-blend bound: (w d)^2 / 8 * r = (1 * 2e-4)^2 / 8 * 175 m ~ 1e-6 m
-    assert np.abs(fast - expected).max() < 2e-6
+    # node-blend bound: (w d)^2 / 8 * r = (1 * 2e-4)^2 / 8 * 175 m ~ 1e-6 m, plus the float32
+    # rotation arithmetic: 1e-7 rad * 175 m ~ 2e-5 m
+    assert np.abs(fast - expected).max() < 3e-5
     # and using one pose for the whole scan would be wrong by metres: the test can fail
     one, _ = georeference_points(traj, p_L, np.full(n, stamps[0]), calib.T_base_lidar)
     assert np.abs(one - expected).max() > 1.0

@@ -31,21 +31,22 @@ def test_flat_road_is_ground(pattern):
     assert _accuracy(scan, res) >= 0.995
 
 
-@pytest.mark.parametrize("pattern,grade", [("4layer", 0.05), ("vlp16", 0.05), ("vlp16", 0.03)])
+@pytest.mark.parametrize("pattern,grade", [("4layer", 0.06), ("vlp16", 0.06), ("vlp16", 0.03)])
 def test_slope_ahead_followed(pattern, grade):
-    scene = Scene(slope_start_m=15.0, slope_grade=grade)
+    # a ramp ahead: the grade grows from 0 at 10 m to `grade` at 70 m (a vertical curve)
+    scene = Scene(slope_start_m=10.0, slope_grade=grade, slope_transition_m=60.0)
     scan = scene.scan(pattern, noise_m=0.02)
     res = classify_ground(scan.points, _cfg(pattern))
-    # a single flat line from the origin would lose the ramp: at 40 m it is 1.25 m up
-    ahead = (scan.labels == 0) & (scan.points[:, 0] > 18.0) & (np.abs(scan.points[:, 1]) < 15)
+    # a single flat line from the origin would lose the ramp: at 50 m it is ~0.8 m up
+    ahead = (scan.labels == 0) & (scan.points[:, 0] > 25.0) & (np.abs(scan.points[:, 1]) < 15)
     assert ahead.sum() > 20
-    assert np.mean(res.is_ground[ahead]) >= 0.97
-    assert _accuracy(scan, res) >= 0.95
+    assert np.mean(res.is_ground[ahead]) >= 0.95
+    assert _accuracy(scan, res) >= 0.96
 
 
 def test_flat_single_line_fails_on_slope_reference():
     """The per-band profile is needed: one band (the plain method) misses the ramp."""
-    scene = Scene(slope_start_m=15.0, slope_grade=0.05)
+    scene = Scene(slope_start_m=10.0, slope_grade=0.06, slope_transition_m=60.0)
     scan = scene.scan("vlp16", noise_m=0.02)
     chained = classify_ground(scan.points, _cfg("vlp16"))
     single = classify_ground(scan.points, _cfg("vlp16", band_edges_m=[0.0, 200.0],

@@ -1,0 +1,182 @@
+"""obstacle_detection node on the replay backend: topics, markers, tracking frame, products."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lidar_registration import msgs
+from lidar_registration.msgs.convert import make_tf_message, make_transform_stamped
+from lidar_registration.msgs.pointcloud2 import create_cloud_from_array, read_points
+from lidar_registration.nodes.obstacle_detection import ObstacleDetectionNode
+from lidar_registration.obstacle_scenes import Box, Scene
+from lidar_registration.runtime import Node, QoS
+from lidar_registration.runtime.replay import ReplayContext
+
+T0 = 1_700_000_000_000_000_000
+DT = 100_000_000
+OUTPUTS = {"points/ground": "sensor_msgs/msg/PointCloud2",
+           "points/obstacles": "sensor_msgs/msg/PointCloud2",
+           "obstacles/markers": "visualization_msgs/msg/MarkerArray",
+           "obstacles/grid": "nav_msgs/msg/OccupancyGrid"}
+PARAMS = {"mode": "360", "ground.sensor_height_m": 1.8}
+
+
+def _graph(params=None):
+    ctx = ReplayContext()
+    node = ObstacleDetectionNode(context=ctx, parameter_overrides={**PARAMS, **(params or {})})
+    got: dict[str, list] = {k: [] for k in OUTPUTS}
+    listener = Node("listener", context=ctx)
+    for topic, typename in OUTPUTS.items():
+        listener.create_subscription(typename, topic, got[topic].append, QoS.default())
+    return ctx, node, got
+
+
+def _cloud(points, stamp_ns, age=None, frame="lidar"):
+    dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")]
+    if age is not None:
+        dt.append(("age", "u1"))
+    arr = np.zeros(len(points), dtype=dt)
+    arr["x"], arr["y"], arr["z"] = points.T
+    if age is not None:
+        arr["age"] = age
+    return create_cloud_from_array(msgs.make_header(stamp_ns, frame), arr)
+
+
+def _scan(i, car_x0=10.0, car_v=1.0, ego_step=0.0):
+    """Frame i as seen from a vehicle that advanced ego_step*i: a car moving car_v m/frame
+    in the world and a static pedestrian at x=20 (world)."""
+    ego = ego_step * i
+    scene = Scene(boxes=[Box(car_x0 + car_v * i - ego, 0.0, 4.5, 1.8, 1.5, label=1000),
+                         Box(20.0 - ego, -5.0, 0.6, 0.6, 1.8, label=1001)])
+    return scene.scan("vlp16", noise_m=0.01, seed=i).points
+
+
+def _feed(ctx, n, tf=False, **kw):
+    for i in range(n):
+        stamp = T0 + i * DT
+        if tf:  # vehicle moving along x at ego_step per frame, lidar frame = map axes
+            for t in (stamp, stamp + DT // 2):
+                T = np.eye(4)
+                T[0, 3] = kw.get("ego_step", 0.0) * (t - T0) / DT
+                ctx.inject("/tf", "tf2_msgs/msg/TFMessage",
+                           make_tf_message([make_transform_stamped(T, "map", "lidar", t)]), t)
+        ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2", _cloud(_scan(i, **kw), stamp),
+                   stamp + DT // 2)
+
+
+def test_outputs_and_markers():
+    ctx, node, got = _graph()
+    _feed(ctx, 6)
+    assert all(len(v) == 6 for v in got.values())
+    # obstacles cloud: a cluster and a track id per point, both objects present
+    obs = read_points(got["points/obstacles"][-1])
+    assert {"cluster", "track_id"} <= set(obs.dtype.names)
+    assert len(np.unique(obs["cluster"])) == 2 and (obs["track_id"] > 0).all()
+    ground = read_points(got["points/ground"][-1])
+    assert len(ground) > 1000 and np.all(ground["z"] < -1.5)
+    # grid: square cells at the gcd of 0.6 x 0.4 m, labels from the documented set
+    grid = got["obstacles/grid"][-1]
+    assert grid.info.resolution == pytest.approx(0.2)
+    assert set(np.unique(grid.data)) <= {-1, 0, 50, 100} and (grid.data == 100).sum() >= 6
+    assert grid.info.width * grid.info.height == len(grid.data)
+    # markers: a box, an id text and (confirmed tracks) a velocity arrow per object
+    mk = got["obstacles/markers"][-1].markers
+    M = msgs.get_type("visualization_msgs/msg/Marker")
+    boxes = [m for m in mk if m.ns == "boxes" and m.action == M.ADD]
+    texts = [m for m in mk if m.ns == "ids" and m.action == M.ADD]
+    arrows = [m for m in mk if m.ns == "velocity" and m.action == M.ADD]
+    assert len(boxes) == 2 and len(texts) == 2 and len(arrows) == 2
+    assert {m.text for m in texts} == {str(m.id) for m in boxes}
+    for m in mk:
+        msgs.serialize(m, "visualization_msgs/msg/Marker")
+    # the moving car's arrow points forward, about 10 m/s (1 m per 0.1 s frame)
+    car = min(arrows, key=lambda m: abs(m.points[0].y))
+    assert car.points[1].x - car.points[0].x == pytest.approx(10.0, abs=1.5)
+    assert node.inputs.balanced()
+
+
+def test_stale_ids_get_delete_markers():
+    ctx, node, got = _graph()
+    _feed(ctx, 4)
+    ids_before = {m.id for m in got["obstacles/markers"][-1].markers if m.ns == "boxes"}
+    # the objects vanish: an all-ground cloud
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+               _cloud(Scene().scan("vlp16"), T0 + 4 * DT), T0 + 4 * DT + 1)
+    last = got["obstacles/markers"][-1].markers
+    M = msgs.get_type("visualization_msgs/msg/Marker")
+    deleted = {m.id for m in last if m.action == M.DELETE and m.ns == "boxes"}
+    assert deleted == ids_before
+    assert not [m for m in last if m.action == M.ADD]
+
+
+def test_age_field_scales_density_threshold(tmp_path):
+    ctx, node, _ = _graph()
+    pts = np.vstack([_scan(0, car_v=0.0) for _ in range(2)])
+    age = np.repeat([0, 5], len(pts) // 2)
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2", _cloud(pts, T0, age=age), T0)
+    node.finalize(tmp_path)
+    rec = json.loads((tmp_path / "obstacles.json").read_text())["frames"][0]
+    assert rec["n_fused_frames"] == 6 and rec["density_threshold"] == 4
+
+
+def test_tracking_in_map_with_tf_and_in_vehicle_frame_without():
+    # the vehicle drives at 10 m/s, the car ahead at 10 m/s too, the pedestrian stands
+    kw = {"car_x0": 12.0, "car_v": 1.0, "ego_step": 1.0}
+    ctx, node, _ = _graph()
+    _feed(ctx, 8, tf=True, **kw)
+    rec = node.records[-1]
+    assert rec["tracking_frame"] == "map" and rec["tracking_fixed"]
+    tracks = [t for t in rec["tracks"] if t["confirmed"]]
+    ped = min(tracks, key=lambda t: abs(t["position"][1] + 5.0))
+    car = min(tracks, key=lambda t: abs(t["position"][1]))
+    assert np.hypot(*ped["velocity"]) < 1.0
+    assert car["velocity"][0] == pytest.approx(10.0, abs=1.5)
+    # no ego pose: vehicle frame, relative velocities (the standing pedestrian comes closer)
+    ctx2, node2, _ = _graph()
+    _feed(ctx2, 8, tf=False, **kw)
+    rec2 = node2.records[-1]
+    assert rec2["tracking_frame"] == "lidar" and not rec2["tracking_fixed"]
+    ped2 = min((t for t in rec2["tracks"] if t["confirmed"]),
+               key=lambda t: abs(t["position"][1] + 5.0))
+    assert ped2["velocity"][0] == pytest.approx(-10.0, abs=1.5)
+
+
+def test_bad_clouds_rejected_with_reason():
+    ctx, node, got = _graph()
+    good = _cloud(_scan(0), T0)
+    bad = msgs.PointCloud2(header=good.header, height=1, width=good.width + 10,
+                           fields=good.fields, is_bigendian=False, point_step=good.point_step,
+                           row_step=good.point_step * (good.width + 10), data=good.data,
+                           is_dense=True)
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2", bad, T0)
+    arr = np.zeros(10, dtype=[("a", "<f4"), ("b", "<f4")])
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+               create_cloud_from_array(msgs.make_header(T0 + DT, "lidar"), arr), T0 + DT)
+    nan = _scan(0)
+    nan[::3] = np.nan
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2", _cloud(nan, T0 + 2 * DT),
+               T0 + 2 * DT)
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+               _cloud(np.zeros((0, 3)), T0 + 3 * DT), T0 + 3 * DT)
+    acc = node.inputs.as_dict()["points/fused"]
+    assert acc["received"] == 4 and acc["used"] == 2 and acc["rejected"] == 2
+    assert set(acc["rejected_by_reason"]) <= {"truncated_data", "bad_row_step", "no_xyz",
+                                              "size_overflow"}
+    assert "no_xyz" in acc["rejected_by_reason"]
+    assert len(got["points/obstacles"]) == 2
+    assert len(node.records[0]["detections"]) == 2        # the NaN cloud still has both
+    assert node.records[1]["detections"] == []            # the empty cloud has none
+
+
+def test_finalize_writes_obstacles_json(tmp_path):
+    ctx, node, _ = _graph()
+    _feed(ctx, 3)
+    products = node.finalize(tmp_path)
+    assert products == {"obstacles": "obstacles.json"}
+    doc = json.loads((tmp_path / "obstacles.json").read_text())
+    assert len(doc["frames"]) == 3 and doc["grid"]["mode"] == "360"
+    d = doc["frames"][-1]["detections"]
+    assert len(d) == 2 and {"center", "size_lwh", "yaw_rad", "track_id"} <= set(d[0])
