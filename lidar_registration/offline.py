@@ -38,6 +38,9 @@ INPUT_TYPES: dict[str, tuple[str, bool]] = {
 
 #: topics our own nodes publish: a bag that already holds them (e.g. a bag recorded from a
 #: previous run) is not fed back into the graph under these names
+#: recorded 1 in n by default: the fused cloud is K times the input (``record_all`` keeps all)
+RECORD_EVERY_DEFAULT = {"/points/fused": 10}
+
 OUTPUT_TOPICS = {
     "/points/georeferenced", "/points/deskewed", "/points/fused", "/points/ground",
     "/points/obstacles", "/odometry/georeferenced", "/odometry/mapped", "/map", "/map/path",
@@ -80,7 +83,8 @@ def discover_topics(reader: Any, explicit: dict[str, str] | None = None) -> Topi
             elif candidates:
                 bag_topic = candidates[0]
         if bag_topic is None:
-            plan.missing.append(graph)
+            if graph != "/tf":  # /tf is only an input when a robot publishes it
+                plan.missing.append(graph)
             continue
         plan.remap[bag_topic] = graph
         taken.add(bag_topic)
@@ -137,11 +141,39 @@ def _node_overrides(params_file: str | Path | None, name: str) -> dict[str, Any]
     return load_params_file(params_file, name)
 
 
+def _calibration_params(cls: type, calibration: dict[str, Any] | None) -> dict[str, Any]:
+    """The calibration keys node class ``cls`` declares (``calibration.k`` or ``k``)."""
+    if not calibration:
+        return {}
+    from lidar_registration.params import config_fields
+    from lidar_registration.runtime.replay import ReplayContext
+
+    probe = cls(context=ReplayContext())
+    cfg = getattr(probe, "_config", None)
+    probe.destroy_node()
+    if cfg is None:
+        return {}
+    names = {n for n, _, _ in config_fields(type(cfg))}
+    out = {}
+    for key, value in calibration.items():
+        for name in (f"calibration.{key}", key):
+            if name in names:
+                out[name] = value
+                break
+    return out
+
+
 def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
                 topics: dict[str, str] | None = None, nodes: list[str] | None = None,
                 overrides: dict[str, dict[str, Any]] | None = None,
-                progress: bool = True, report: bool = True) -> dict[str, Any]:
-    """Run the graph over ``bag`` into ``out_dir``; returns the summary dict."""
+                progress: bool = True, report: bool = True,
+                calibration: dict[str, Any] | None = None,
+                record_all: bool = False) -> dict[str, Any]:
+    """Run the graph over ``bag`` into ``out_dir``; returns the summary dict.
+
+    ``calibration`` (the calibration YAML as a dict) goes to every node whose schema has
+    the key, as ``calibration.<key>`` or ``<key>``; explicit ``overrides`` win.
+    """
     from lidar_registration.io.bags import BagReader
     from lidar_registration.nodes import NODE_MODULES, node_class
     from lidar_registration.params import dump_yaml
@@ -159,7 +191,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     if unknown:
         raise ValueError(f"unknown node(s) {unknown}; known: {list(NODE_MODULES)}")
 
-    ctx = ReplayContext(record_path=out_dir / "output.mcap")
+    record_every = {} if record_all else dict(RECORD_EVERY_DEFAULT)
+    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every)
     built: dict[str, Any] = {}
     skipped_nodes: dict[str, str] = {}
     for name in wanted:
@@ -170,6 +203,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             log.warning("node %s not available: %s", name, exc)
             continue
         params = _node_overrides(params_file, name)
+        params.update(_calibration_params(cls, calibration))
         params.update((overrides or {}).get(name, {}))
         params["use_sim_time"] = True
         params.pop("output_dir", None)  # products go to out_dir, through finalize()
@@ -227,7 +261,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         "topics": plan.as_dict(),
         "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
                     "ignored_topics": plan.ignored},
-        "replay": {"bag_messages": stats.bag_messages, "delivered": stats.delivered,
+        "replay": {"recorded_one_in": record_every, "not_recorded": dict(ctx.record_skipped),
+                   "bag_messages": stats.bag_messages, "delivered": stats.delivered,
                    "published": stats.published, "timers_fired": stats.timers_fired,
                    "by_topic": stats.by_topic, "bag_duration_s": bag_duration_s,
                    "replay_wall_s": replay_s, "total_wall_s": wall_s,

@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated subset of nodes to run (default: all)")
     parser.add_argument("-p", "--param", action="append", default=[],
                         metavar="NODE.NAME=VALUE", help="override one parameter")
+    parser.add_argument("--record-all", action="store_true",
+                        help="record every message of every topic (default: the bulky "
+                             "points/fused is recorded 1 in 10)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-report", action="store_true")
 
@@ -57,16 +60,18 @@ def run(args: argparse.Namespace) -> int:
             print(f"--param: expected NODE.NAME=VALUE, got {item!r}", file=sys.stderr)
             return 2
         overrides.setdefault(node, {})[name] = yaml.safe_load(value)
+    calibration = None
     if args.calibration:
-        cal = yaml.safe_load(Path(args.calibration).read_text()) or {}
-        overrides.setdefault("georeference", {}).update(
-            {f"calibration.{k}": v for k, v in cal.items()})
+        calibration = yaml.safe_load(Path(args.calibration).read_text()) or {}
+        if "calibration" in calibration and isinstance(calibration["calibration"], dict):
+            calibration = calibration["calibration"]
     params_file = args.params_file or default_params_file()
     try:
         summary = process_bag(bag, out, params_file=params_file, topics=topics,
                               nodes=args.nodes.split(",") if args.nodes else None,
                               overrides=overrides, progress=not args.no_progress,
-                              report=not args.no_report)
+                              report=not args.no_report, calibration=calibration,
+                              record_all=args.record_all)
     except (ValueError, FileNotFoundError, ParameterError) as exc:
         print(f"lidar-registration process: {exc}", file=sys.stderr)
         return 2

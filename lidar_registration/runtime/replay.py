@@ -124,7 +124,8 @@ class ReplayContext(Context):
     name = "replay"
 
     def __init__(self, record_path: str | Path | None = None,
-                 record_topics: Iterable[str] | None = None, start_ns: int = 0) -> None:
+                 record_topics: Iterable[str] | None = None, start_ns: int = 0,
+                 record_every: dict[str, int] | None = None) -> None:
         super().__init__()
         self.use_sim_time = True
         self._now_ns = int(start_ns)
@@ -138,6 +139,10 @@ class ReplayContext(Context):
         self.stats = ReplayStats()
         self._recorder = None
         self._record_topics = set(record_topics) if record_topics is not None else None
+        #: topic -> n: record only every n-th message of that topic (bulky derived clouds)
+        self._record_every = {t: max(int(n), 1) for t, n in (record_every or {}).items()}
+        self._record_seen: dict[str, int] = {}
+        self.record_skipped: dict[str, int] = {}
         if record_path is not None:
             from lidar_registration.io.bags import McapWriter
 
@@ -223,6 +228,13 @@ class ReplayContext(Context):
             return
         if self._record_topics is not None and topic not in self._record_topics:
             return
+        every = self._record_every.get(topic)
+        if every is not None:
+            seen = self._record_seen.get(topic, 0)
+            self._record_seen[topic] = seen + 1
+            if seen % every:
+                self.record_skipped[topic] = self.record_skipped.get(topic, 0) + 1
+                return
         try:
             if data is not None:
                 self._recorder.write_raw(topic, typename, data, self._now_ns)

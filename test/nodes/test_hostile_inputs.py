@@ -41,7 +41,8 @@ DEFAULT.update({
     "imu_time_backwards": "reject", "imu_absurd_accel": "reject",
     "imu_gyro_cov_unknown": "either",
     "fix_no_fix": "reject", "fix_nan": "reject", "fix_cov_unknown": "either",
-    "fix_out_of_range": "reject", "fix_time_backwards": "reject", "fix_negative_cov": "reject",
+    "fix_out_of_range": "reject", "fix_time_backwards": "reject",
+    "fix_negative_cov": "either",  # georeference: status-default covariance, counted
     "odom_wrong_frame": "either", "odom_wrong_child": "either",
     "odom_zero_quaternion": "reject", "odom_nan_twist": "either",
 })
@@ -261,8 +262,9 @@ def test_georeference_queue_memory_bounded():
     for k in range(200):
         t += 100_000_000
         h.ctx.inject("/points", hh.CLOUD, velodyne_cloud(t, n=20_000, seed=k % 7), t)
-        sizes.append(sum(item[1].nbytes + item[2].nbytes for item in h.node.waiting))
+        sizes.append(sum(len(item[0].data) + item[1].nbytes + item[2].nbytes
+                         for item in h.node.waiting))
     assert len(h.node.waiting) <= 5
-    per_cloud = 20_000 * (22 + 8)
+    per_cloud = 20_000 * (22 + 22 + 8)  # message bytes, decoded copy, stamps
     assert max(sizes) <= 5 * per_cloud * 1.01
     assert h.node.inputs.as_dict()["points"]["rejected_by_reason"].get("queue_full", 0) >= 190

@@ -104,7 +104,7 @@ def test_stale_ids_get_delete_markers():
     ids_before = {m.id for m in got["obstacles/markers"][-1].markers if m.ns == "boxes"}
     # the objects vanish: an all-ground cloud
     ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
-               _cloud(Scene().scan("vlp16"), T0 + 4 * DT), T0 + 4 * DT + 1)
+               _cloud(Scene().scan("vlp16").points, T0 + 4 * DT), T0 + 4 * DT + 1)
     last = got["obstacles/markers"][-1].markers
     M = msgs.get_type("visualization_msgs/msg/Marker")
     deleted = {m.id for m in last if m.action == M.DELETE and m.ns == "boxes"}
