@@ -136,18 +136,10 @@ def _gauss_markov(n: int, sigma: np.ndarray, tau_s: float, dt_s: float, rng) -> 
     return b
 
 
-def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
+def bench_anchored(scans, truth, grade: str, surface: np.ndarray, seed: int = 0) -> dict:
     """Mapper on truth-georeferenced clouds + synthetic GNSS/INS pose error."""
-    from lidar_registration.evaluation.mapping import (
-        align_to_mesh,
-        cloud_to_mesh,
-        completeness,
-        mesh_scene,
-        object_mask,
-    )
+    from lidar_registration.evaluation.mapping import map_figures, mesh_scene
     from lidar_registration.mapping import MapBuildingConfig, Mapper
-    from lidar_registration.se3 import rotation_angle_deg
-
     rng = np.random.default_rng(seed)
     n = len(scans)
     if grade == "sps":
@@ -185,27 +177,8 @@ def bench_anchored(scans, truth, grade: str, seed: int = 0) -> dict:
     mesh, _ = truth.scene_mesh()
     scene = mesh_scene(mesh)
     out = {"scans": n, "ms_per_scan_mean": float(np.mean(t_ms[5:]))}
-    for name, pts in (("mapped", mapper.points()), ("raw", np.concatenate(raw))):
-        pts = pts[np.linspace(0, len(pts) - 1, min(len(pts), 300_000)).astype(int)]
-        obj = object_mask(pts, truth)  # the truth mesh is the static scene only
-        pts = pts[~obj]
-        d = cloud_to_mesh(pts, scene)
-        T = align_to_mesh(pts[::3], scene)
-        dr = cloud_to_mesh(pts @ T[:3, :3].T + T[:3, 3], scene)
-        out[name] = {"cloud_to_mesh_rmse_m": float(np.sqrt(np.mean(d**2))),
-                     "cloud_to_mesh_p95_m": float(np.percentile(d, 95)),
-                     "relative_rmse_m": float(np.sqrt(np.mean(dr**2))),
-                     "relative_p95_m": float(np.percentile(dr, 95)),
-                     "alignment_m": float(np.linalg.norm(T[:3, 3])),
-                     "alignment_deg": rotation_angle_deg(T[:3, :3]),
-                     "object_fraction": float(obj.mean())}
-        if name == "mapped":
-            hits, _ = truth.all_hits_enu(label_filter=(0, 1))
-            import open3d as o3d
-
-            thin = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hits))
-                              .voxel_down_sample(0.1).points)
-            out[name]["completeness"] = completeness(mapper.points(), thin)
+    out["mapped"] = map_figures(mapper.points(), scene, truth, surface)
+    out["raw"] = map_figures(np.concatenate(raw), scene, truth)
     out["relative_improvement"] = (out["raw"]["relative_rmse_m"]
                                    / max(out["mapped"]["relative_rmse_m"], 1e-9))
     e = np.linalg.norm(np.stack(T_est)[:, :3, 3] - np.stack(T_tru)[:, :3, 3], axis=1)
@@ -276,8 +249,11 @@ def main(argv: list[str] | None = None) -> int:
         truth = load_truth(drive / "truth")
         scans = _load_scans(drive, truth, args.max_scans)
         res["drive"] = str(drive)
-        res["sps"] = bench_anchored(scans, truth, "sps")
-        res["rtk"] = bench_anchored(scans, truth, "rtk")
+        from lidar_registration.evaluation.mapping import truth_surface
+
+        surface = truth_surface(truth)
+        res["sps"] = bench_anchored(scans, truth, "sps", surface)
+        res["rtk"] = bench_anchored(scans, truth, "rtk", surface)
         res["gnss_free"] = bench_gnss_free(scans, truth)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "bench_mapping.json").write_text(json.dumps(res, indent=2, default=float))

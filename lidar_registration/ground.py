@@ -256,7 +256,8 @@ def classify_ground(
         z_local = np.where(res.is_ground, res.height_m, z_local)
         local = local_structure_points(np.c_[pts[:, :2], z_local], res.is_ground,
                                        config.step_cell_m, config.step_extent_m,
-                                       config.step_height_m, config.column_height_m)
+                                       config.step_height_m, config.column_height_m,
+                                       cand_top=config.ground_tolerance_m)
         res.is_ground &= ~local
         res.profile["n_local_structure_points"] = int(np.count_nonzero(local))
     return res
@@ -264,12 +265,12 @@ def classify_ground(
 
 def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
                            extent_m: float, step_m: float = 0.0, column_m: float = 0.3,
-                           neighbourhood: int = 3) -> np.ndarray:
+                           neighbourhood: int = 3, cand_top: float = 0.2) -> np.ndarray:
     """Ground candidates that lie on local vertical structure, from a fine 2-D grid.
 
-    - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds points more
-      than ``column_m`` above it (z being heights above the road: at least two points
-      above ``column_m``): the foot of a wall, a pole, a car side (a vertical
+    - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds at least two
+      points more than ``column_m`` above the candidates' highest level ``cand_top``
+      (z being heights above the road): the foot of a wall, a pole, a car side (a vertical
       surface puts the returns of several rings into the same column), which the
       road line's tolerance would otherwise accept;
     - step (``step_m > 0``): the candidate is more than ``step_m`` above the lowest point
@@ -290,11 +291,10 @@ def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: f
     z = pts[idx, 2]
     flag = np.zeros(idx.size, dtype=bool)
     if column_m > 0.0:
-        cell_max = np.full(n_side * n_side, -np.inf)
-        np.maximum.at(cell_max, flat, z)
-        # a column is at least two raised points (not one stray return above the road)
-        raised = np.bincount(flat[z > column_m], minlength=n_side * n_side)
-        flag |= (cell_max[flat] - z > column_m) & (raised[flat] >= 2)
+        # a column: at least two points more than column_m above the candidates' band
+        # (candidates are at most ground_tol above the road; z are heights)
+        raised = np.bincount(flat[z > cand_top + column_m], minlength=n_side * n_side)
+        flag |= raised[flat] >= 2
     if step_m > 0.0:
         cell_min = np.full(n_side * n_side, np.inf)
         np.minimum.at(cell_min, flat, z)
@@ -348,17 +348,15 @@ def line_sweep_ground(
         refl = np.asarray(reflectance, dtype=float).reshape(-1)[vidx]
         bright = np.nan_to_num(refl, nan=0.0) > config.reflectance_threshold
 
-    # fit on a random subsample (fixed seed: deterministic); a stride would alias with
-    # the ring order of organised clouds and drop whole rings
-    # (only the dense near range is thinned: far bands keep every point)
+    # fit on a random subsample (fixed seed: deterministic) of the dense near range;
+    # far bands keep every point (a stride would alias with the ring order of an
+    # organised cloud and drop whole rings)
     fit = np.arange(vidx.size)
     near = r < config.fit_dense_range_m
     n_near = int(np.count_nonzero(near))
-    n_far = vidx.size - n_near
-    budget = config.fit_max_points - n_far
-    if n_near > max(budget, config.fit_max_points // 4):
-        frac = max(budget, config.fit_max_points // 4) / n_near
-        keep_fit = ~near | (np.random.default_rng(0).random(vidx.size) < frac)
+    budget = max(config.fit_max_points - (vidx.size - n_near), config.fit_max_points // 4)
+    if n_near > budget:
+        keep_fit = ~near | (np.random.default_rng(0).random(vidx.size) < budget / n_near)
         fit = fit[keep_fit]
     fband = band[fit]
     order = fit[np.argsort(fband, kind="stable")]
@@ -478,8 +476,12 @@ def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_d
         return tan, off, trusted
     win = np.stack([np.roll(np.where(trusted, tan, np.nan), j) for j in range(-nb, nb + 1)])
     n_ok = np.sum(np.isfinite(win), axis=0)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(n_ok[None, :] >= 3, win, 0.0), axis=0)
+    # median of the finite entries per sector (NaN sorts last)
+    srt = np.sort(win, axis=0)
+    lo = np.clip((n_ok - 1) // 2, 0, win.shape[0] - 1)
+    hi = np.clip(n_ok // 2, 0, win.shape[0] - 1)
+    cols = np.arange(win.shape[1])
+    med = 0.5 * (srt[lo, cols] + srt[hi, cols])
     bad = trusted & (n_ok >= 3) & (np.abs(np.arctan(tan) - np.arctan(med))
                                    > np.radians(max_dev_deg))
     if not bad.any():

@@ -94,6 +94,12 @@ class ObstacleDetectionConfig:
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
+    recent_frames: int = 0
+    """> 0: a cell is also dense when the points of the newest ``recent_frames`` fused
+    frames reach the threshold for that many frames (moving objects smear over the
+    fused window), and an object needs ``box_min_points`` points of those frames (no
+    ghosts at the old positions of a moving object); 0: the method (all fused points,
+    one threshold)."""
     box_max_age: int = -1
     """>= 0: report each object's box from its points of fused frames up to this age (the
     newest positions of a moving object), when it has ``box_min_points`` of them; -1:
@@ -104,6 +110,9 @@ class ObstacleDetectionConfig:
     reflectance_field: str = "intensity"
     reflectance_scale: float = 1.0
     """Divide the reflectance field by this to get [0, 1] (e.g. 255 for uint8)."""
+    base_height_m: float = -1.0
+    """Height of ``base_link`` above the road; >= 0: the node takes the ground prior as this
+    plus the z of the cloud frame in ``base_link`` (TF); < 0: ``ground.sensor_height_m``."""
     fixed_frames: list[str] = field(default_factory=lambda: ["map", "odom"])
     """Frames tried (in order) via TF for tracking in a fixed frame."""
     ground: GroundConfig = field(default_factory=GroundConfig)
@@ -225,7 +234,14 @@ def detect_obstacles(
     count = np.bincount(flat[ci], minlength=nx * ny)
     max_h = np.full(nx * ny, -np.inf)
     np.maximum.at(max_h, flat[ci], hgt[ci])
-    obstacle = ((count >= thr) & ~(top & upper)).reshape(nx, ny)
+    dense = count >= thr
+    if config.recent_frames > 0 and point_age is not None and n_frames > config.recent_frames:
+        # a moving object smears over the fused frames: its cells of the newest frames
+        # alone, at the threshold of that many frames, count as well
+        recent = np.asarray(point_age).reshape(-1)[ci] < config.recent_frames
+        count_recent = np.bincount(flat[ci[recent]], minlength=nx * ny)
+        dense |= count_recent >= density_threshold_for(config, config.recent_frames)
+    obstacle = (dense & ~(top & upper)).reshape(nx, ny)
     eight = np.ones((3, 3), bool)
     connect = obstacle
     if config.gap_fill_cells > 0:
@@ -248,9 +264,21 @@ def detect_obstacles(
     comp = comp_of_pt[in_comp]
     n_cells = np.bincount(labels_flat, minlength=n_comp + 1)[1:]
 
+    # components that no box within the size limits can hold (axis-aligned extent beyond
+    # the limits' diagonal: façades, walls) are dropped before fitting boxes
+    diag = math.hypot(config.max_length_m, config.max_width_m)
+    slices = ndimage.find_objects(labels, max_label=n_comp)
+    ext = np.array([[(sl[0].stop - sl[0].start) * config.cell_length_m,
+                     (sl[1].stop - sl[1].start) * config.cell_width_m] if sl is not None
+                    else [0.0, 0.0] for sl in slices]).reshape(-1, 2)
+    possible = np.all(ext <= diag + max(config.cell_length_m, config.cell_width_m), axis=1)
+    fit = possible[comp]
+    pidx_all, comp_all = pidx, comp
+    pidx, comp = pidx[fit], comp[fit]
     centers, sizes, yaws = _oriented_boxes(pts[pidx], ground.height_m[pidx], comp, n_comp,
                                            config.box_angle_steps)
-    n_pts = np.bincount(comp, minlength=n_comp)
+    sizes[~possible] = np.inf
+    n_pts = np.bincount(comp_all, minlength=n_comp)
     out_c, out_s, out_y = centers, sizes, yaws
     if config.box_max_age >= 0 and point_age is not None:
         # report the box of the newest frames (a moving object smears over the fused
@@ -267,9 +295,14 @@ def detect_obstacles(
             out_y = np.where(use[:, 0], y2, yaws)
     keep = ((sizes[:, 1] <= config.max_width_m) & (sizes[:, 0] <= config.max_length_m)
             & (n_cells >= config.min_cells))
+    if config.recent_frames > 0 and point_age is not None and n_frames > config.recent_frames:
+        # an object with no point in the newest frames is a ghost: where a moving object
+        # was (its old positions in the fused window), or no longer seen
+        recent_pts = np.asarray(point_age).reshape(-1)[pidx_all] < config.recent_frames
+        keep &= np.bincount(comp_all[recent_pts], minlength=n_comp) >= config.box_min_points
     new_id = np.full(n_comp, -1, dtype=np.int32)
     new_id[keep] = np.arange(np.count_nonzero(keep), dtype=np.int32)
-    point_cluster[pidx] = new_id[comp]
+    point_cluster[pidx_all] = new_id[comp_all]
     cell_comp = labels_flat - 1
     is_obj = cell_comp >= 0
     gflat = grid.reshape(-1)
@@ -295,6 +328,11 @@ def _oriented_boxes(pts, height, comp, n_comp, n_angles):
     ``centers`` (K, 3), ``sizes`` (K, 3) = (length, width, height), ``yaws`` (K,)
     with the length along ``yaw`` in (-90°, 90°].
     """
+    centers = np.zeros((n_comp, 3))
+    sizes = np.zeros((n_comp, 3))
+    yaws = np.zeros(n_comp)
+    if comp.size == 0:
+        return centers, sizes, yaws
     order = np.argsort(comp, kind="stable")
     c = comp[order]
     p = pts[order]
@@ -330,9 +368,6 @@ def _oriented_boxes(pts, height, comp, n_comp, n_angles):
     base = np.minimum.reduceat(p[:, 2] - h, starts)   # road height under the object
     zmax = np.maximum.reduceat(p[:, 2], starts)
     base = np.minimum(base, zmax - hmax)
-    centers = np.zeros((n_comp, 3))
-    sizes = np.zeros((n_comp, 3))
-    yaws = np.zeros(n_comp)
     centers[ids] = np.stack([cx, cy, base + 0.5 * hmax], axis=1)
     sizes[ids] = np.stack([length, width, hmax], axis=1)
     yaws[ids] = yaw

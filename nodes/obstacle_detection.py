@@ -56,6 +56,7 @@ class ObstacleDetectionNode(Node):
         self.tracking_frame: str | None = None
         self.prev_marker_ids: set[int] = set()
         self.height_prior = self.config.ground.sensor_height_m
+        self.height_from_tf = False
         self.records: list[dict] = []
         self.n_frames_seen = 0
         self.last_ms = 0.0
@@ -113,6 +114,13 @@ class ObstacleDetectionNode(Node):
         refl = None
         if cfg.ground.use_reflectance and cfg.reflectance_field in dtype.names:
             refl = np.asarray(arr[cfg.reflectance_field], dtype=float) / cfg.reflectance_scale
+        if not self.height_from_tf and cfg.base_height_m >= 0.0:
+            T_base_cloud = self.tf.lookup("base_link", frame, None)
+            if T_base_cloud is not None:
+                self.height_prior = cfg.base_height_m + float(T_base_cloud[2, 3])
+                self.height_from_tf = True
+                self.get_logger().info(f"ground prior from TF: frame origin "
+                                       f"{self.height_prior:.2f} m above the road")
         det = detect_obstacles(xyz, cfg, n_frames=n_frames, reflectance=refl,
                                sensor_height_m=self.height_prior, point_age=age)
         # a running estimate of the sensor height: slow exponential smoothing

@@ -155,4 +155,12 @@ def _trajectory_metrics(truth: Any, s: np.ndarray, p: np.ndarray, q: np.ndarray,
         e = np.linalg.norm(d[o], axis=1)
         out["trajectory.ate_rmse_m_in_outage"] = _rms(e)
         out["trajectory.max_error_m_in_outage"] = float(e.max())
+        # error-vs-outage-time curve of the longest outage: position error k s into it
+        err = np.linalg.norm(d, axis=1)
+        a, b = max(truth.gnss_outages_ns, key=lambda ab: ab[1] - ab[0])
+        out["trajectory.longest_outage_s"] = (b - a) * 1e-9
+        for k in range(0, int((b - a) * 1e-9) + 1):
+            j = int(np.searchsorted(s, a + k * 1_000_000_000))
+            if 0 <= j < len(s) and abs(int(s[j]) - (a + k * 1_000_000_000)) < 100_000_000:
+                out[f"trajectory.outage_error_m.at_{k:02d}s"] = float(err[j])
     return out

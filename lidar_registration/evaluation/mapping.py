@@ -7,12 +7,13 @@
   whole map to the mesh (robust point-to-plane Gauss-Newton on the closest mesh points):
   internal consistency, what registration can fix; ``map.alignment_m`` / ``_deg`` is that
   transform (the absolute georeferencing bias). All map figures use the points outside
-  the truth object boxes (the mesh is the static scene); ``map.object_fraction`` is the
-  share left out.
+  the truth object boxes (the mesh is the static scene; boxes applied after the
+  alignment); ``map.object_fraction`` is the share left out.
 - ``map.raw_*``: the same figures for the raw georeferenced clouds of the run
   (``/points/georeferenced``, every ``RAW_STRIDE``-th point), the baseline mapping improves.
 - ``map.completeness``: fraction of the observed true surface (noise-free static hits,
-  0.1 m voxels, so "within range and visible") with a map point within 0.1 m.
+  0.1 m voxels, so "within range and visible") with a map point within 0.1 m;
+  ``map.relative_completeness`` the same after the rigid alignment.
 - ``mapped.ate_rmse_m``: ``/odometry/mapped`` positions against the true base poses.
 - ``lidar_odometry.drift_percent``: over GNSS-free stretches (the truth's outages, or the
   whole drive when the mapper ran GNSS-free throughout), the mean relative translation
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["compute", "cloud_to_mesh", "align_to_mesh", "completeness", "drift_percent",
-           "mesh_scene", "object_mask"]
+           "mesh_scene", "object_mask", "map_figures", "truth_surface"]
 
 log = logging.getLogger(__name__)
 
@@ -71,8 +72,9 @@ def cloud_to_mesh(points: np.ndarray, scene) -> np.ndarray:
         np.ascontiguousarray(points, np.float32))).numpy().astype(float)
 
 
-def align_to_mesh(points: np.ndarray, scene, iterations: int = 15,
-                  max_dist_m: tuple[float, ...] = (2.0, 1.0, 0.5, 0.3)) -> np.ndarray:
+def align_to_mesh(points: np.ndarray, scene, iterations: int = 20,
+                  max_dist_m: tuple[float, ...] = (5.0, 3.0, 2.0, 1.0, 0.5, 0.3)
+                  ) -> np.ndarray:
     """Best rigid ``T`` (4x4) moving ``points`` onto the mesh (robust point-to-plane GN).
 
     Coordinates are centred on the points' mean so the rotation is well conditioned.
@@ -221,34 +223,56 @@ def _frames(run_dir: Path, truth: Any):
     return None
 
 
-def _map_metrics(prefix: str, pts: np.ndarray, scene, out: dict[str, Any],
-                 truth: Any = None) -> None:
+def map_figures(pts: np.ndarray, scene, truth: Any = None,
+                truth_surface: np.ndarray | None = None) -> dict[str, float]:
+    """Absolute and relative map figures of (N, 3) points (see the module docstring).
+
+    The whole map is first aligned rigidly to the mesh; the truth object boxes are then
+    applied in the aligned frame (so a biased map does not hide its cars from the mask)
+    and the same static points are scored before (absolute) and after (relative) the
+    alignment. ``truth_surface`` (thinned noise-free hits) adds the completeness, both
+    absolute and after the alignment.
+    """
     from lidar_registration.se3 import rotation_angle_deg
 
+    out: dict[str, float] = {}
     pts = _subsample(pts[np.isfinite(pts).all(axis=1)], MAX_EVAL_POINTS)
-    if truth is not None and len(pts):
-        obj = object_mask(pts, truth)
-        out[f"{prefix}.object_fraction"] = float(obj.mean())
-        pts = pts[~obj]
     if len(pts) == 0:
-        return
-    d = cloud_to_mesh(pts, scene)
-    out[f"{prefix}.cloud_to_mesh_rmse_m"] = _rms(d)
-    out[f"{prefix}.cloud_to_mesh_p95_m"] = float(np.percentile(d, 95))
+        return out
     T = align_to_mesh(_subsample(pts, 100_000), scene)
     q = pts @ T[:3, :3].T + T[:3, 3]
-    dr = cloud_to_mesh(q, scene)
-    out[f"{prefix}.relative_rmse_m"] = _rms(dr)
-    out[f"{prefix}.relative_p95_m"] = float(np.percentile(dr, 95))
-    out[f"{prefix}.alignment_m"] = float(np.linalg.norm(T[:3, 3]))
-    out[f"{prefix}.alignment_deg"] = rotation_angle_deg(T[:3, :3])
-    out[f"{prefix}.points"] = int(len(pts))
+    keep = np.ones(len(pts), bool)
+    if truth is not None:
+        keep = ~object_mask(q, truth)
+        out["object_fraction"] = float(1.0 - keep.mean())
+    d = cloud_to_mesh(pts[keep], scene)
+    dr = cloud_to_mesh(q[keep], scene)
+    out["cloud_to_mesh_rmse_m"] = _rms(d)
+    out["cloud_to_mesh_p95_m"] = float(np.percentile(d, 95))
+    out["relative_rmse_m"] = _rms(dr)
+    out["relative_p95_m"] = float(np.percentile(dr, 95))
+    out["alignment_m"] = float(np.linalg.norm(T[:3, 3]))
+    out["alignment_deg"] = rotation_angle_deg(T[:3, :3])
+    out["points"] = int(keep.sum())
+    if truth_surface is not None and len(truth_surface):
+        out["completeness"] = completeness(pts, truth_surface)
+        out["relative_completeness"] = completeness(q, truth_surface)
+    return out
+
+
+def truth_surface(truth: Any) -> np.ndarray:
+    """The observed static surface: noise-free static hits thinned to 0.1 m voxels."""
+    import open3d as o3d
+
+    hits, _ = truth.all_hits_enu(label_filter=(0, 1))
+    if len(hits) == 0:
+        return hits
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hits))
+    return np.asarray(pc.voxel_down_sample(COVER_TOL_M).points)
 
 
 def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
     """Map, mapped-trajectory and LiDAR-odometry drift metrics of one run."""
-    import open3d as o3d
-
     run_dir = Path(run_dir)
     out: dict[str, Any] = {}
     conv = _frames(run_dir, truth)
@@ -258,12 +282,8 @@ def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
     if pts is not None and len(pts):
         if conv is not None:
             pts = conv(pts)
-        _map_metrics("map", pts, scene, out, truth)
-        hits, _ = truth.all_hits_enu(label_filter=(0, 1))
-        if len(hits):
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(hits))
-            thin = np.asarray(pc.voxel_down_sample(COVER_TOL_M).points)
-            out["map.completeness"] = completeness(pts, thin)
+        fig = map_figures(pts, scene, truth, truth_surface(truth))
+        out.update({f"map.{k}": v for k, v in fig.items()})
 
     mcap = run_dir / "output.mcap"
     if not mcap.exists():
@@ -281,7 +301,8 @@ def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
         r = np.concatenate(raw)
         if conv is not None:
             r = conv(r)
-        _map_metrics("map.raw", r, scene, out, truth)
+        fig = map_figures(r, scene, truth)
+        out.update({f"map.raw.{k}": v for k, v in fig.items()})
         if "map.relative_rmse_m" in out and out.get("map.raw.relative_rmse_m"):
             out["map.relative_improvement"] = (out["map.raw.relative_rmse_m"]
                                                / max(out["map.relative_rmse_m"], 1e-9))

@@ -6,7 +6,8 @@ scans), and the simulator truth. Figures (all dotted names ``obstacles.*``):
 
 - ``recall``: true objects (``objects.json``) inside the detection grid (and within
   50 m) with at least ``MIN_RETURNS`` LiDAR returns in the fused window (the sum of
-  their ``n_returns`` over the fused scans), matched one-to-one to a detection;
+  their ``n_returns`` over the fused scans), matched one-to-one to a detection; also
+  per class and motion (``recall.car.static``, ``recall.pedestrian.moving``, ...);
 - ``precision``: detections that match any true object, over detections that match an
   object or hit nothing real. A detection is *matched* when its centre is within
   ``1 m`` of the true centre, or the ground-plane IoU of the two oriented boxes is
@@ -244,6 +245,8 @@ def compute(run_dir, truth) -> dict[str, Any]:
     period_ns = int(np.median(np.diff(scan_stamps))) if scan_stamps.size > 1 else 100_000_000
     n_truth = n_hit = n_hit_strict = 0
     tp = fp = tp_strict = fp_strict = n_static = 0
+    by_class_n: dict[str, int] = {}
+    by_class_hit: dict[str, int] = {}
     vel_err: list[float] = []
     vel_err_car: list[float] = []
     speed_err: list[float] = []
@@ -284,12 +287,21 @@ def compute(run_dir, truth) -> dict[str, Any]:
             hits = 0
             if sub.size:
                 rows, cols = linear_sum_assignment(~sub)
-                hits = int(np.count_nonzero(sub[rows, cols]))
+                ok = sub[rows, cols]
+                hits = int(np.count_nonzero(ok))
+                if not strict:
+                    for c in cols[ok]:
+                        o = objs[eligible[c]]
+                        key = f"{o['class']}.{'moving' if o['moving'] else 'static'}"
+                        by_class_hit[key] = by_class_hit.get(key, 0) + 1
             if strict:
                 n_hit_strict += hits
             else:
                 n_hit += hits
         n_truth += len(eligible)
+        for j in eligible:
+            key = f"{objs[j]['class']}.{'moving' if objs[j]['moving'] else 'static'}"
+            by_class_n[key] = by_class_n.get(key, 0) + 1
         # precision: matched to any true object; else static structure or false
         for i, d in enumerate(dets):
             if m[i].any():
@@ -329,6 +341,9 @@ def compute(run_dir, truth) -> dict[str, Any]:
     out["obstacles.n_truth"] = n_truth
     out["obstacles.recall"] = n_hit / n_truth if n_truth else None
     out["obstacles.recall_strict"] = n_hit_strict / n_truth if n_truth else None
+    for key in sorted(by_class_n):
+        out[f"obstacles.recall.{key}"] = by_class_hit.get(key, 0) / by_class_n[key]
+        out[f"obstacles.n_truth.{key}"] = by_class_n[key]
     out["obstacles.precision"] = tp / (tp + fp) if tp + fp else None
     out["obstacles.precision_strict"] = (tp_strict / (tp_strict + fp_strict)
                                          if tp_strict + fp_strict else None)

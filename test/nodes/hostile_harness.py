@@ -305,6 +305,8 @@ class Harness:
             msg.latitude, msg.longitude, msg.altitude = (float(self.lat[i]),
                                                          float(self.lon[i]),
                                                          float(self.h[i]))
+        if kind == "cloud" and self.name == "map_building":
+            msg = self._to_vehicle(msg)
         if kind == "odom":
             from lidar_registration.msgs.convert import matrix_to_pose
 
@@ -317,3 +319,20 @@ class Harness:
             if name != "odom_nan_twist":
                 msg.twist.twist.linear = msgs.Vector3(x=10.0, y=0.0, z=0.0)
         return self.subs[kind], item.typename, msg, stamp
+
+    def _to_vehicle(self, cloud: Any) -> Any:
+        """A georeferenced (map frame) version of a sensor-frame corpus cloud: the points
+        moved to the vehicle's position, the fault kept. Undecodable clouds unchanged."""
+        from lidar_registration.msgs import pointcloud2 as pc2
+
+        try:
+            pc2.validate_cloud(cloud)
+            arr = np.array(pc2.read_points(cloud), copy=True).reshape(-1)
+        except pc2.CloudError:
+            return cloud
+        if len(arr) == 0:
+            return cloud
+        p = self._pose(msgs.stamp_to_ns(cloud.header.stamp) or self.now_ns)[:3, 3]
+        for c, v in zip("xyz", p):
+            arr[c] = arr[c] + v
+        return pc2.create_cloud_from_array(cloud.header, arr)

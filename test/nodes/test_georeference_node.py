@@ -284,3 +284,36 @@ def test_utm_output_frame(tmp_path):
     got = np.stack([arr["x"], arr["y"], arr["z"]], axis=1)
     err = utm.convert_to(LocalFrame(DATUM), got) - expected[msgs.stamp_to_ns(out[-1].header.stamp)]
     assert np.all(np.sqrt(np.mean(err ** 2, axis=0)) < 0.05)
+
+
+HUSKY = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "husky_gnss_imu_odom"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HUSKY.exists(), reason="real recording not available")
+def test_real_husky_recording_runs_through_the_fusion(tmp_path):
+    """Real NavSatFix 2.5 Hz / Imu 30 Hz (rotated mounting) / Odometry 10 Hz, 395 s."""
+    from lidar_registration.io.bags import BagReader
+
+    ctx = ReplayContext()
+    node = GeoreferenceNode(context=ctx, parameter_overrides={
+        # the IMU was mounted rotated +90 deg about x, then -90 deg about z (robot_localization)
+        "fusion.imu_rotation_rpy_deg": [90.0, 0.0, -90.0],
+        "fusion.accel_noise": 0.02, "fusion.gyro_noise": 0.004,
+        "fusion.init_gyro_bias_sigma": 0.01, "fusion.init_accel_bias_sigma": 0.1,
+        "fusion.accel_bias_rw": 1e-3, "fusion.gyro_bias_rw": 1e-4,
+        "fusion.odometry_mode": "always"})
+    ctx.play(BagReader(HUSKY).messages())
+    products = node.finalize(tmp_path)
+    acc = node.inputs.as_dict()
+    assert node.inputs.balanced()
+    assert acc["imu/data"]["used"] == 11865
+    for topic in ("gnss/fix", "imu/data", "odom"):
+        assert "exception" not in acc[topic]["rejected_by_reason"]
+    s = node.summary()
+    assert s["initialised"] and s["init"]["yaw_source"] == "gnss_track"
+    # innovations consistent with the receiver's own sigma (0.9 m horizontal, 1.8 m up)
+    rms = s["fix_innovation_rms_m"]
+    assert rms["east"] < 2.0 and rms["north"] < 2.0 and rms["up"] < 4.0
+    assert acc["gnss/fix"]["used"] >= 0.95 * acc["gnss/fix"]["received"]
+    assert products["trajectory_csv"] == "trajectory.csv"

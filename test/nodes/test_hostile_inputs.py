@@ -74,8 +74,6 @@ FINDINGS = {
     ("map_building", "odom_wrong_frame"):
         "F4: odometry/georeferenced in a frame other than map_frame is used as the prior",
 }
-#: nodes whose accounting does not settle after the corpus (same findings)
-UNSETTLED = {"motion_correction": "F2: the empty cloud stays pending for ever"}
 
 
 def expectation(node: str, item: str) -> str:
@@ -162,12 +160,12 @@ def test_layout_faults_get_the_decoder_reason_on_every_node():
         assert got == expected, node
 
 
-@pytest.mark.parametrize("node", [pytest.param(
-    n, marks=[pytest.mark.xfail(strict=True, reason=UNSETTLED[n])] if n in UNSETTLED else [])
-    for n in hh.NODES])
+@pytest.mark.parametrize("node", hh.NODES)
 def test_every_message_accounted_after_the_corpus(node, tmp_path):
     """After the corpus and the end of the run, received == used + rejected on every
-    topic (nothing pending, nothing lost), and /diagnostics shows the totals."""
+    topic (nothing pending, nothing lost), and /diagnostics shows the totals. (The node
+    instance is the last one of the corpus run: one rebuilt after an item that disturbed
+    it, see _run_corpus; a lost message is caught per item as 'still held'.)"""
     h, _outcomes, _ = corpus_run(node)
     h.play_for(3.0)
     h.node.finalize(tmp_path)
@@ -233,7 +231,7 @@ def _flood(h: hh.Harness, n: int = FLOOD, points: int = 2000) -> dict:
 
 @pytest.mark.parametrize(("node", "queue_attr", "bound", "reasons"), [
     ("georeference", "waiting", 10, {"queue_full", "no_trajectory"}),
-    ("motion_correction", "pending", 8, {"ego_motion_timeout"}),
+    ("motion_correction", "pending", 8, {"ego_motion_timeout", "ego_motion_not_covering"}),
     ("temporal_fusion", "pending", 8, {"no_odometry"}),
     ("map_building", "pending", 8, {"no_odometry"}),
 ])
@@ -243,13 +241,14 @@ def test_flood_while_not_ready_is_bounded_and_rejected(node, queue_attr, bound, 
     h = hh.Harness(node)
     if node == "motion_correction":  # IMU and odometry arrive once, then stall
         h.play_for(0.3)
+    before = h.node.inputs.as_dict().get(h.subs["cloud"].lstrip("/"), {}).get("received", 0)
     c = _flood(h)
     queue = getattr(h.node, queue_attr)
     assert len(queue) <= bound, f"{node}.{queue_attr} holds {len(queue)} clouds"
-    assert c["received"] == FLOOD
+    assert c["received"] == FLOOD + before
     assert c["pending"] <= bound
     assert c["used"] + c["rejected"] + c["pending"] == c["received"]
-    assert c["rejected"] >= FLOOD - bound - c["used"]
+    assert c["rejected"] >= c["received"] - bound - c["used"]
     assert set(c["rejected_by_reason"]) <= reasons and c["rejected"] > 0, c
 
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 
+import gnss_synth as gs
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import gnss_synth as gs
 from lidar_registration.gnss_ins import FusionConfig, GnssInsFusion
 
 LEVER = (-0.3, 0.1, 1.2)

@@ -179,3 +179,36 @@ def test_density_threshold_drops_sparse_clutter():
 def test_config_rejects_bad_values(kw):
     with pytest.raises(ValueError):
         ObstacleDetectionConfig(**kw)
+
+
+def _face_frames(step_m: float, n: int = 6):
+    """A flat road and a 1.8 m wide rear face (2 points per 0.4 m cell per frame) that
+    moves ``step_m`` along x per frame; frames stacked as fusion does, newest first."""
+    gx, gy = np.meshgrid(np.arange(2.0, 50.0, 0.3), np.arange(-9.0, 9.0, 0.3))
+    road = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)]
+    pts, age = [road], [np.zeros(len(road), int)]
+    for a in range(n):
+        x = 30.0 - step_m * a                       # age 0 is the newest position
+        fy, fz = np.meshgrid(np.arange(-0.8, 0.9, 0.45), [-1.2, -0.6])
+        face = np.c_[np.full(fy.size, x), fy.ravel(), fz.ravel()]
+        pts.append(face)
+        age.append(np.full(len(face), a))
+    return np.vstack(pts), np.concatenate(age)
+
+
+def test_recent_frames_recover_a_moving_object():
+    cfg = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8))
+    static, age_s = _face_frames(0.0)
+    assert detect_obstacles(static, cfg, n_frames=6, point_age=age_s).n_objects == 1
+    moving, age_m = _face_frames(1.3)
+    # smeared over 6.5 m, no cell reaches the six-frame threshold
+    assert detect_obstacles(moving, cfg, n_frames=6, point_age=age_m).n_objects == 0
+    cfg3 = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3)
+    det = detect_obstacles(moving, cfg3, n_frames=6, point_age=age_m)
+    assert det.n_objects >= 1
+    # with boxes from the newest frames the box sits at the newest positions
+    cfg3b = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3,
+                                    box_max_age=0)
+    det = detect_obstacles(moving, cfg3b, n_frames=6, point_age=age_m)
+    i = int(np.argmax(det.centers[:, 0]))
+    assert det.centers[i, 0] == pytest.approx(30.0, abs=0.3)

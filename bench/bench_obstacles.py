@@ -1,0 +1,143 @@
+"""Obstacle detection speed: ground + grid + objects + tracking, on ray-cast scenes.
+
+- 6 fused ``4layer`` frames (the paper's setting; target <= 10 ms);
+- one ``vlp16`` sweep (target <= 10 ms);
+- one 130,000-point cloud (an ``hdl64``-pattern sweep padded to 130,000; target <= 20 ms).
+
+Each case: ``detect_obstacles`` (ground removal, elevation grid, components, boxes) then
+``Tracker.update``; also the ground step alone and the full node path (PointCloud2 in,
+markers/clouds/grid out), for information. Scenes: urban-like (road with curbs, parked
+and moving cars, pedestrians, poles, façades). Times are the best of ``--repeat`` runs
+(wall and process CPU: the machine is shared).
+
+Writes bench/results/bench_obstacles.json. Run: ``python -m bench.bench_obstacles``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+import numpy as np
+
+TARGETS_MS = {"4layer_x6": 10.0, "vlp16": 10.0, "cloud_130k": 20.0}
+
+
+def _best(fn, repeat: int) -> tuple[float, float]:
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return float(np.min(wall)), float(np.min(cpu))
+
+
+def _scene(seed: int):
+    from lidar_registration.obstacle_scenes import Box, Scene
+
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for x in np.arange(8.0, 48.0, 7.0):            # parked cars both sides
+        boxes.append(Box(x + rng.uniform(-1, 1), -4.5, 4.5, 1.8, 1.5, label=1000 + len(boxes)))
+        boxes.append(Box(x + rng.uniform(-1, 1), 4.5, 4.5, 1.8, 1.5, label=1000 + len(boxes)))
+    boxes += [Box(18.0, 0.0, 4.5, 1.8, 1.5, label=1100), Box(30.0, -1.8, 4.5, 1.8, 1.6,
+                                                                   yaw=0.1, label=1101)]
+    for x in (12.0, 25.0, 37.0):                    # pedestrians, poles
+        boxes.append(Box(x, 7.2, 0.5, 0.6, 1.75, label=1200 + int(x)))
+        boxes.append(Box(x + 2.0, -6.2, 0.2, 0.2, 6.0, label=1))
+    boxes += [Box(25.0, 10.5, 60.0, 1.0, 12.0, label=1), Box(25.0, -10.5, 60.0, 1.0, 12.0,
+                                                               label=1)]
+    return Scene(boxes=boxes, curb_y_m=5.5)
+
+
+def main(argv=None) -> int:
+    """Time the cases; print a table, write JSON."""
+    from lidar_registration import msgs
+    from lidar_registration.ground import GroundConfig, classify_ground
+    from lidar_registration.msgs.pointcloud2 import create_cloud_from_array
+    from lidar_registration.obstacle_scenes import PATTERNS
+    from lidar_registration.obstacles import ObstacleDetectionConfig, detect_obstacles
+    from lidar_registration.runtime.replay import ReplayContext
+    from lidar_registration.tracking import Tracker
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=15)
+    args = ap.parse_args(argv)
+    scene = _scene(0)
+    cases = {}
+    frames = [scene.scan("4layer", noise_m=0.03, seed=i).points for i in range(6)]
+    pts4 = np.vstack(frames)
+    cases["4layer_x6"] = (pts4, "4layer", 6, np.repeat(np.arange(6), [len(f) for f in frames]))
+    cases["vlp16"] = (scene.scan("vlp16", noise_m=0.02).points, "vlp16", 1, None)
+    big = scene.scan("hdl64", noise_m=0.02).points
+    reps = int(np.ceil(130_000 / len(big)))
+    big = np.vstack([big] * reps)[:130_000] + np.random.default_rng(1).normal(0, 0.005,
+                                                                             (130_000, 3))
+    cases["cloud_130k"] = (big, "hdl64", 1, None)
+
+    rows = []
+    for name, (pts, pattern, n_frames, age) in cases.items():
+        pts = pts.astype(np.float32)
+        mode = "forward" if pattern == "4layer" else "360"
+        cfg = ObstacleDetectionConfig(mode=mode, ground=GroundConfig(
+            sensor_height_m=PATTERNS[pattern].height_m))
+        tracker = Tracker(cfg.tracking)
+        stamp = [1_700_000_000_000_000_000]
+
+        def detect_and_track(pts=pts, cfg=cfg, tracker=tracker, n_frames=n_frames, age=age,
+                             stamp=stamp):
+            det = detect_obstacles(pts, cfg, n_frames=n_frames, point_age=age)
+            stamp[0] += 100_000_000
+            tracker.update(stamp[0], det.centers, det.sizes, det.yaws)
+            return det
+
+        det = detect_and_track()
+        wall, cpu = _best(detect_and_track, args.repeat)
+        g_wall, _ = _best(lambda pts=pts, cfg=cfg: classify_ground(pts, cfg.ground),
+                          args.repeat)
+        # full node path on the replay backend (PointCloud2 in, four outputs)
+        from lidar_registration.nodes.obstacle_detection import ObstacleDetectionNode
+
+        ctx = ReplayContext()
+        node = ObstacleDetectionNode(context=ctx, parameter_overrides={  # noqa: F841 (kept)
+            "mode": mode, "ground.sensor_height_m": PATTERNS[pattern].height_m})
+        dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")]
+        if age is not None:
+            dt.append(("age", "u1"))
+        arr = np.zeros(len(pts), dtype=dt)
+        arr["x"], arr["y"], arr["z"] = pts.T
+        if age is not None:
+            arr["age"] = age
+        t_ns = [2_000_000_000_000_000_000]
+
+        def node_path(arr=arr, ctx=ctx, t_ns=t_ns):
+            t_ns[0] += 100_000_000
+            ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+                       create_cloud_from_array(msgs.make_header(t_ns[0], "lidar"), arr), t_ns[0])
+
+        node_path()
+        n_wall, _ = _best(node_path, max(3, args.repeat // 3))
+        rows.append({"case": name, "points": int(len(pts)), "fused_frames": n_frames,
+                     "objects": det.n_objects, "detect_track_ms": round(wall, 2),
+                     "detect_track_cpu_ms": round(cpu, 2), "ground_ms": round(g_wall, 2),
+                     "node_path_ms": round(n_wall, 2), "target_ms": TARGETS_MS[name],
+                     "met": bool(wall <= TARGETS_MS[name])})
+    out = pathlib.Path(__file__).resolve().parent / "results" / "bench_obstacles.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"bench": "obstacles", "repeat": args.repeat, "cases": rows},
+                              indent=2))
+    print(f"{'case':<12}{'points':>8}{'objs':>6}{'det+trk ms':>12}{'cpu ms':>8}"
+          f"{'ground ms':>11}{'node ms':>9}{'target':>8}  met")
+    for r in rows:
+        print(f"{r['case']:<12}{r['points']:>8}{r['objects']:>6}{r['detect_track_ms']:>12.2f}"
+              f"{r['detect_track_cpu_ms']:>8.2f}{r['ground_ms']:>11.2f}{r['node_path_ms']:>9.2f}"
+              f"{r['target_ms']:>8.1f}  {'yes' if r['met'] else 'no'}")
+    print(f"-> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
