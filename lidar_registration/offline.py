@@ -185,7 +185,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     reader = BagReader(bag)
     plan = discover_topics(reader, topics)
     if "/points" in plan.missing:
-        raise ValueError(f"{bag}: no sensor_msgs/msg/PointCloud2 topic to process")
+        log.warning("%s: no sensor_msgs/msg/PointCloud2 topic: only the trajectory is "
+                    "computed", bag)
     wanted = list(nodes or NODE_MODULES)
     unknown = [n for n in wanted if n not in NODE_MODULES]
     if unknown:
@@ -209,8 +210,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         params.pop("output_dir", None)  # products go to out_dir, through finalize()
         built[name] = cls(context=ctx, parameter_overrides=params)
 
-    points_topic = next(b for b, g in plan.remap.items() if g == "/points")
-    n_scans = reader.topics()[points_topic].count
+    points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
+    n_scans = reader.topics()[points_topic].count if points_topic else 0
     bar = ProgressBar(n_scans, enabled=progress)
 
     def on_message(bm: Any) -> None:

@@ -20,7 +20,7 @@ from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -28,8 +28,10 @@ import hostile_harness as hh  # noqa: E402
 
 from lidar_registration import msgs  # noqa: E402
 
+# no shrinking: the nodes under test keep state across examples (a warmed-up harness), so a
+# replayed example does not meet the same state; the failing example is printed instead
 FUZZ = settings(max_examples=25, deadline=timedelta(seconds=8), derandomize=True,
-                database=None,
+                database=None, phases=[Phase.explicit, Phase.generate],
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
 
@@ -195,12 +197,21 @@ def _check(name: str, kind: str, msg) -> None:
     assert "exception" not in out.reasons, f"{name} lacks a check: {out.detail}"
     for topic_rej in out.other_rejections.values():
         assert "exception" not in topic_rej, out.other_rejections
-    assert out.result != "pending", f"held for {out.settle_s} s without a decision"
+    assert out.result != "pending", (f"held for {out.settle_s} s without a decision: "
+                                     f"{_describe(msg)}")
     for reason in out.reasons:
         assert reason == reason.lower() and " " not in reason and reason
         assert f"input {out.topic} rejected {reason}" in out.diag_keys
     if good_cloud_used is not None:
         assert good_cloud_used >= 1, f"no good cloud used after a bad one on {cloud_key}"
+
+
+def _describe(msg) -> str:
+    if hasattr(msg, "fields"):
+        return (f"{msg.width}x{msg.height} step {msg.point_step}/{msg.row_step} "
+                f"{len(msg.data)} B fields {[(f.name, f.offset, f.datatype, f.count) for f in msg.fields]}"
+                f" stamp {msg.header.stamp} frame {msg.header.frame_id!r}")
+    return repr(msg)[:400]
 
 
 def _cloud_msg(h, draw_tuple):

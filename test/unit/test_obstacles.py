@@ -206,6 +206,8 @@ def test_recent_frames_recover_a_moving_object():
     cfg3 = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3)
     det = detect_obstacles(moving, cfg3, n_frames=6, point_age=age_m)
     assert det.n_objects >= 1
+    # no ghosts: nothing reported where the object only was in older frames (ages 3-5)
+    assert det.centers[:, 0].min() > 30.0 - 1.3 * 3 + 0.2
     # with boxes from the newest frames the box sits at the newest positions
     cfg3b = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3,
                                     box_max_age=0)
