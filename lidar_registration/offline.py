@@ -38,6 +38,10 @@ INPUT_TYPES: dict[str, tuple[str, bool]] = {
 
 #: topics our own nodes publish: a bag that already holds them (e.g. a bag recorded from a
 #: previous run) is not fed back into the graph under these names
+#: what ``process`` changes from the nodes' live defaults (a params file or -p wins):
+#: offline, the georeference node smooths the whole trajectory (RTS) before georeferencing
+PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {"georeference": {"offline_smoothing": True}}
+
 #: recorded 1 in n by default: the fused cloud is K times the input (``record_all`` keeps all)
 RECORD_EVERY_DEFAULT = {"/points/fused": 10}
 
@@ -203,7 +207,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             skipped_nodes[name] = f"not available: {exc}"
             log.warning("node %s not available: %s", name, exc)
             continue
-        params = _node_overrides(params_file, name)
+        params = dict(PROCESS_DEFAULTS.get(name, {}))
+        params.update(_node_overrides(params_file, name))
         params.update(_calibration_params(cls, calibration))
         params.update((overrides or {}).get(name, {}))
         params["use_sim_time"] = True

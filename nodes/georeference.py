@@ -79,6 +79,11 @@ class GeoreferenceNode(Node):
                                                 "points/georeferenced", QoS.default())
         self.pub_odom = self.create_publisher("nav_msgs/msg/Odometry", "odometry/georeferenced",
                                               QoS.default(50))
+        # the datum of the map frame (WGS84 lat/lon/h of the ENU origin), latched, so that
+        # map_building and users' nodes can reproject without sharing parameters
+        self.pub_datum = self.create_publisher("sensor_msgs/msg/NavSatFix", "map/datum",
+                                               QoS.transient_local())
+        self._publish_datum()
         self.tf = self.tf_broadcaster() if cfg.publish_tf else None
         self.tf_buffer()  # subscribes /tf and /tf_static (mounting)
         self.create_subscription("sensor_msgs/msg/PointCloud2", "points", self.on_points,
@@ -98,6 +103,20 @@ class GeoreferenceNode(Node):
         self.enu = LocalFrame(datum, "enu")
         self.out_frame = (LocalFrame(datum, "utm", self.cfg.utm_epsg)
                           if self.cfg.map_projection == "utm" else self.enu)
+        if hasattr(self, "pub_datum"):
+            self._publish_datum()
+
+    def _publish_datum(self) -> None:
+        """``map/datum``: NavSatFix at the datum, frame_id the map frame (covariance unknown:
+        a definition, not a measurement)."""
+        if self.enu is None:
+            return
+        d = self.enu.datum
+        self.pub_datum.publish(msgs.NavSatFix(
+            header=msgs.make_header(self.get_clock().now_ns(), self.cfg.map_frame),
+            status=msgs.NavSatStatus(status=0, service=1),
+            latitude=float(d.lat_deg), longitude=float(d.lon_deg), altitude=float(d.h_m),
+            position_covariance=np.zeros(9), position_covariance_type=0))
         self.get_logger().info(f"map frame: {self.out_frame.header_line()}")
 
     def _to_output(self, xyz_enu: np.ndarray) -> np.ndarray:
@@ -140,7 +159,8 @@ class GeoreferenceNode(Node):
         self.inputs.used("imu/data")
         self._settle_measurements()
         if self.fusion.initialised:
-            self._publish_odometry()
+            if not self.cfg.offline_smoothing:  # offline: the smoothed odometry, in finalize
+                self._publish_odometry()
             self._drain_waiting()
 
     _TOPIC_OF = {"fix": "gnss/fix", "vel": "gnss/vel", "odom": "odom"}
@@ -314,16 +334,43 @@ class GeoreferenceNode(Node):
         tw_cov = np.zeros((6, 6))
         tw_cov[:3, :3] = f.R.T @ P[3:6, 3:6] @ f.R
         tw_cov[3:, 3:] = np.eye(3) * f.cfg.gyro_noise ** 2
-        odo = make_odometry(T, t, self.cfg.map_frame, self.cfg.base_frame, cov,
-                            twist_linear=f.R.T @ f.v, twist_angular=w, twist_cov6=tw_cov)
-        self.pub_odom.publish(odo)
-        if self.tf is not None:
-            self.tf.send(T, self.cfg.map_frame, self.cfg.base_frame, t)
+        self._emit_odometry(t, T, cov, f.R.T @ f.v, w, tw_cov)
         pr = self._products
         pr["t"].append(t)
         pr["p"].append(T[:3, 3].copy())
         pr["R"].append(T[:3, :3].copy())
         pr["sig"].append(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+
+    def _emit_odometry(self, t: int, T: np.ndarray, cov: np.ndarray, lin: np.ndarray,
+                       ang: np.ndarray, tw_cov: np.ndarray) -> None:
+        odo = make_odometry(T, t, self.cfg.map_frame, self.cfg.base_frame, cov,
+                            twist_linear=lin, twist_angular=ang, twist_cov6=tw_cov)
+        self.pub_odom.publish(odo)
+        if self.tf is not None:
+            self.tf.send(T, self.cfg.map_frame, self.cfg.base_frame, t)
+
+    def _publish_smoothed_until(self, nav: Any, until_ns: int) -> None:
+        """Offline mode: publish the smoothed odometry (and TF) up to ``until_ns``, at
+        ``odometry_rate_hz``, so downstream nodes see it before each cloud it covers."""
+        period = int(1e9 / self.cfg.odometry_rate_hz) if self.cfg.odometry_rate_hz > 0 else 0
+        i = self._smoothed_idx
+        n = len(nav)
+        while i < n and nav.stamps_ns[i] <= until_ns:
+            t = int(nav.stamps_ns[i])
+            if self._smoothed_last_ns is None or t - self._smoothed_last_ns >= period - 1000:
+                self._smoothed_last_ns = t
+                R = nav.R_map_base[i]
+                T = np.eye(4)
+                T[:3, :3] = R
+                T[:3, 3] = self._to_output(nav.positions[i])
+                if nav.cov_pose is not None:
+                    cov = nav.cov_pose[i]
+                else:
+                    cov = np.diag(np.asarray(nav.sigmas[i], float) ** 2)
+                self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
+                                    np.zeros((6, 6)))
+            i += 1
+        self._smoothed_idx = i
 
     # ------------------------------------------------------------------ timer / diagnostics
     def on_timer(self) -> None:
@@ -418,6 +465,8 @@ class GeoreferenceNode(Node):
     def _georeference_spool(self, smoothed: Any) -> None:
         """Offline mode: georeference every spooled cloud with the smoothed trajectory."""
         spool, self._spool = self._spool, []
+        self._smoothed_idx = 0
+        self._smoothed_last_ns: int | None = None
         try:
             for path, header_ns in spool:
                 if smoothed is None:
@@ -436,7 +485,10 @@ class GeoreferenceNode(Node):
                 off = int(round(self.calib.lidar_clock_offset_s * 1e9))
                 t_min = int(stamps.min()) + off if len(stamps) else header_ns + off
                 t_max = int(stamps.max()) + off if len(stamps) else header_ns + off
+                self._publish_smoothed_until(smoothed, t_max + 200_000_000)
                 self._georeference((msg, arr, stamps, t_min, t_max, 0), smoothed)
+            if smoothed is not None and len(smoothed):
+                self._publish_smoothed_until(smoothed, int(smoothed.stamps_ns[-1]))
         finally:
             if self._spool_dir is not None:
                 shutil.rmtree(self._spool_dir, ignore_errors=True)

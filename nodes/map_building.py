@@ -63,6 +63,10 @@ class MapBuildingNode(Node):
                                  QoS.sensor_data(depth=100))
         self.create_subscription("std_msgs/msg/String", "save_map", self.on_save_map,
                                  QoS.default())
+        # datum of the map frame, from the georeference node (latched) when not configured
+        self.datum_from_topic: tuple[float, float, float] | None = None
+        self.create_subscription("sensor_msgs/msg/NavSatFix", "map/datum", self.on_datum,
+                                 QoS.transient_local())
         if cfg.map_publish_period_s > 0:
             self.create_timer(cfg.map_publish_period_s, self.publish_map)
         self.odom: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
@@ -90,6 +94,28 @@ class MapBuildingNode(Node):
             self.odom.popleft()
         self.inputs.used(ODOM)
         self._process_pending(stamp)
+
+    def on_datum(self, msg: Any) -> None:
+        lat, lon, h = float(msg.latitude), float(msg.longitude), float(msg.altitude)
+        if not (np.isfinite(lat) and np.isfinite(lon) and abs(lat) <= 90 and abs(lon) <= 180):
+            self.inputs.rejected("map/datum", "bad_datum", f"lat {lat} lon {lon}")
+            return
+        if self.datum_from_topic is not None and \
+                np.hypot(lat - self.datum_from_topic[0], lon - self.datum_from_topic[1]) > 1e-9:
+            self.get_logger().warning("map/datum changed: the map frame moved; products use "
+                                      "the newest datum")
+        self.datum_from_topic = (lat, lon, h if np.isfinite(h) else 0.0)
+        self.inputs.used("map/datum")
+
+    def map_config_with_datum(self) -> MapBuildingConfig:
+        """The config, with the datum from ``map/datum`` where the parameters leave it NaN."""
+        cfg = self.config
+        if self.datum_from_topic is not None and not np.isfinite(cfg.datum_lat_deg):
+            import dataclasses
+
+            lat, lon, h = self.datum_from_topic
+            cfg = dataclasses.replace(cfg, datum_lat_deg=lat, datum_lon_deg=lon, datum_h_m=h)
+        return cfg
 
     def on_points(self, msg: Any) -> None:
         try:
@@ -234,12 +260,12 @@ class MapBuildingNode(Node):
         """Write the map products (LAS with CRS, PLY, PCD), planes, per-scan records."""
         output_dir = Path(output_dir)
         output_dir.mkdir(parents=True, exist_ok=True)
-        crs = map_crs(self.config)
+        crs = map_crs(self.map_config_with_datum())
         if crs is None:
             from lidar_registration.map_io import MapCRS
 
-            self.get_logger().warning("map datum unknown (datum_* parameters NaN): LAS "
-                                      "written as local ENU at (0, 0, 0)")
+            self.get_logger().warning("map datum unknown (datum_* parameters NaN and nothing "
+                                      "on map/datum): LAS written as local ENU at (0, 0, 0)")
             crs = MapCRS()
         out = save_map(output_dir, self.mapper.points(), crs)
         if self.mapper.planar_map is not None:
