@@ -97,9 +97,10 @@ class ObstacleDetectionConfig:
     recent_frames: int = 0
     """> 0: a cell is also dense when the points of the newest ``recent_frames`` fused
     frames reach the threshold for that many frames (moving objects smear over the
-    fused window), and an object needs ``box_min_points`` points of those frames (no
-    ghosts at the old positions of a moving object); 0: the method (all fused points,
-    one threshold)."""
+    fused window); 0: the method (all fused points, one threshold)."""
+    min_newest_points: int = 0
+    """> 0: an object needs this many points of the newest fused frame (age 0): no ghosts
+    at the old positions of a moving object; 0: off (the method)."""
     box_max_age: int = -1
     """>= 0: report each object's box from its points of fused frames up to this age (the
     newest positions of a moving object), when it has ``box_min_points`` of them; -1:
@@ -295,11 +296,11 @@ def detect_obstacles(
             out_y = np.where(use[:, 0], y2, yaws)
     keep = ((sizes[:, 1] <= config.max_width_m) & (sizes[:, 0] <= config.max_length_m)
             & (n_cells >= config.min_cells))
-    if config.recent_frames > 0 and point_age is not None and n_frames > config.recent_frames:
-        # an object with no point in the newest frames is a ghost: where a moving object
-        # was (its old positions in the fused window), or no longer seen
-        recent_pts = np.asarray(point_age).reshape(-1)[pidx_all] < config.recent_frames
-        keep &= np.bincount(comp_all[recent_pts], minlength=n_comp) >= config.box_min_points
+    if config.min_newest_points > 0 and point_age is not None and n_frames > 1:
+        # an object without points in the newest frame is a ghost: where a moving object
+        # was (its old positions in the fused window), or what is no longer seen
+        newest = np.asarray(point_age).reshape(-1)[pidx_all] == 0
+        keep &= np.bincount(comp_all[newest], minlength=n_comp) >= config.min_newest_points
     new_id = np.full(n_comp, -1, dtype=np.int32)
     new_id[keep] = np.arange(np.count_nonzero(keep), dtype=np.int32)
     point_cluster[pidx_all] = new_id[comp_all]

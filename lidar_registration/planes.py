@@ -56,18 +56,18 @@ class PlanarMapConfig:
     enabled: bool = True
     sigma_m: float = 0.05            # measurement noise of the point-to-plane distance
     z_max_m: float = 100.0           # range of the uniform non-flat class
-    voxel_m: float = 0.25            # downsampling of each update's points
-    em_iterations: int = 2           # E/M iterations per update
+    voxel_m: float = 0.35            # downsampling of each update's points
+    em_iterations: int = 1           # E/M iterations per update
     extent_margin_m: float = 0.3     # in-plane growth allowed per step outside a rectangle
     freeze_after: int = 2            # consecutive stable E-steps before a point is retired
     settled_probability: float = 0.9  # below: boundary point (not frozen by the counter)
-    max_point_age: int = 6           # steps an unexplained / boundary point stays active
+    max_point_age: int = 4           # steps an unexplained / boundary point stays active
     max_active_points: int = 30000   # hard bound of the active set (oldest retired first)
     seed_min_points: int = 40        # minimal support of a new surface
     seed_min_width_m: float = 0.5    # smallest in-plane spread (second axis, std) of a seed
     seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component ...
     seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
-    seed_max_rms_factor: float = 0.5  # a seed's rms distance to its plane <= this * sigma
+    seed_max_rms_factor: float = 0.7  # a seed's rms distance to its plane <= this * sigma
     seed_ransac_iterations: int = 100
     seed_max_per_step: int = 8
     max_rms_factor: float = 1.0      # surfaces thicker than this * sigma are removed
@@ -284,21 +284,22 @@ class OnlinePlanarMap:
         self._age = np.concatenate([self._age, np.zeros(len(new), np.int64)])
         t1 = time.perf_counter()
         prev_ml = self._ml_id.copy()
-        refit = np.zeros(len(self._ids), bool)
         for _ in range(self.config.em_iterations):
             cand, R, ml_idx = self._e_step()
             changed = self._changed_planes(ml_idx, prev_ml, cand)
-            refit |= changed
             self._m_step(cand, R, ml_idx, changed)
             prev_ml = self._ids_of(ml_idx)
         t2 = time.perf_counter()
+        structural = False
         if self._seed(viewpoint, ml_idx):
             cand, R, ml_idx = self._e_step()
             self._m_step(cand, R, ml_idx, np.ones(len(self._ids), bool))
-        self._merge()
-        self._remove_unsupported()
+            structural = True
+        structural |= self._merge()
+        structural |= self._remove_unsupported()
         t3 = time.perf_counter()
-        cand, R, ml_idx = self._e_step()
+        if structural:  # surfaces were added, merged or removed: correspondences are stale
+            cand, R, ml_idx = self._e_step()
         self._retire(cand, R, ml_idx)
         self._step += 1
         t4 = time.perf_counter()
@@ -342,15 +343,20 @@ class OnlinePlanarMap:
 
     def _sq_dist(self, P: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """(N, K) squared distance of points to the (margin-grown) rectangles idx."""
+        K = len(idx)
         c = self._center[idx]
-        n, u, v = self._n[idx], self._u[idx], self._v[idx]
-        h = P @ n.T - np.einsum("kc,kc->k", n, c)
-        a = np.abs(P @ u.T - np.einsum("kc,kc->k", u, c))
-        b = np.abs(P @ v.T - np.einsum("kc,kc->k", v, c))
+        axes = np.concatenate([self._n[idx], self._u[idx], self._v[idx]])      # (3K, 3)
+        off = np.einsum("kc,kc->k", axes, np.concatenate([c, c, c]))
+        X = P.astype(np.float32) @ axes.T.astype(np.float32)
+        X -= off.astype(np.float32)
+        h, a, b = X[:, :K], np.abs(X[:, K:2 * K]), np.abs(X[:, 2 * K:])
         m = self.config.extent_margin_m
-        du = np.maximum(a - self._half[idx, 0] - m, 0.0)
-        dv = np.maximum(b - self._half[idx, 1] - m, 0.0)
-        return h * h + du * du + dv * dv
+        du = np.maximum(a - (self._half[idx, 0] + m).astype(np.float32), 0.0)
+        dv = np.maximum(b - (self._half[idx, 1] + m).astype(np.float32), 0.0)
+        d2 = h * h
+        d2 += du * du
+        d2 += dv * dv
+        return d2
 
     def _e_step(self):
         """Soft correspondences of the active points: (candidates, R (N, K), ML index)."""
@@ -574,12 +580,12 @@ class OnlinePlanarMap:
             added = True
         return added
 
-    def _merge(self) -> None:
+    def _merge(self) -> bool:
         """Merge near-coplanar neighbouring surfaces (union of their statistics)."""
         c = self.config
         cand = self._candidates()
         if len(cand) < 2:
-            return
+            return False
         n, mu, ctr = self._n[cand], self._mu[cand], self._center[cand]
         hull = self._hull[cand]                                  # (K, 8, 3)
         beta = np.einsum("kc,kc->k", n, mu)
@@ -589,7 +595,7 @@ class OnlinePlanarMap:
             & ((off < c.merge_offset_m) | (off.T < c.merge_offset_m))
         np.fill_diagonal(close, False)
         if not np.any(close):
-            return
+            return False
         # rectangle overlap (grown by the gap): hull points of i against the rectangle of j
         half = self._half[cand]
         rel = hull[:, None, :, :] - ctr[None, :, None, :]      # (i, j, 8, 3)
@@ -601,7 +607,7 @@ class OnlinePlanarMap:
             & (b.min(axis=2) <= half[None, :, 1] + g) & (b.max(axis=2) >= -half[None, :, 1] - g)
         close &= overlap | overlap.T
         if not np.any(close):
-            return
+            return False
         ii, jj = np.nonzero(close)
         ncomp, lab = connected_components(
             coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(len(cand), len(cand))),
@@ -632,17 +638,20 @@ class OnlinePlanarMap:
                 self.merged_into[int(self._ids[o])] = int(head_id)
             keep[others] = False
         self._keep_planes(keep, remap_to=np.zeros(0))
+        return True
 
-    def _remove_unsupported(self) -> None:
+    def _remove_unsupported(self) -> bool:
         c = self.config
         if len(self._ids) == 0:
-            return
+            return False
         old = (self._step - self._born) >= c.remove_after_steps
         weak = self._support() < c.min_support_points
         thick = self._rms > c.max_rms_factor * c.sigma_m
         drop = (old & weak) | thick
         if np.any(drop):
             self._keep_planes(~drop)
+            return True
+        return False
 
     def _retire(self, cand, R, ml_idx) -> None:
         """Per-point counters; fold settled / expired points into the frozen statistics."""

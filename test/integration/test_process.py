@@ -55,6 +55,31 @@ def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: 
     assert out_topics["/diagnostics"].count > 0
 
 
+def _numbers(obj, out: list) -> None:
+    """Every number in a decoded message, in order (clouds as their float coordinates)."""
+    import dataclasses
+
+    from lidar_registration.msgs import pointcloud2 as pc2
+
+    if getattr(obj, "__msgtype__", "") == "sensor_msgs/msg/PointCloud2":
+        out.extend(pc2.read_points_numpy(obj).ravel().tolist())
+        return
+    if dataclasses.is_dataclass(obj):
+        for f in dataclasses.fields(obj):
+            _numbers(getattr(obj, f.name), out)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _numbers(v, out)
+    elif isinstance(obj, np.ndarray):
+        out.extend(np.asarray(obj, float).ravel().tolist())
+    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        out.append(float(obj))
+
+
+#: topics computed through open3d's parallel reductions: equal to round-off, not to the bit
+_ROUNDOFF_TOPICS = {"/odometry/mapped", "/map/planes", "/map", "/map/path"}
+
+
 def test_rerun_with_effective_config_reproduces(processed_run: Path, short_drive: Path,
                                                 tmp_path: Path) -> None:
     from lidar_registration.offline import process_bag
@@ -63,11 +88,16 @@ def test_rerun_with_effective_config_reproduces(processed_run: Path, short_drive
                 progress=False, report=False)
     a = list(BagReader(processed_run / "output.mcap").messages())
     b = list(BagReader(tmp_path / "output.mcap").messages())
-    assert len(a) == len(b)
-    diffs = [(x.topic) for x, y in zip(a, b)
-             if (x.topic, x.log_time_ns, bytes(x.data)) != (y.topic, y.log_time_ns, bytes(y.data))]
-    # the only non-deterministic content allowed: diagnostics carrying wall-clock timings
-    assert {d for d in diffs} <= {"/diagnostics"}, set(diffs)
+    assert [(m.topic, m.log_time_ns) for m in a] == [(m.topic, m.log_time_ns) for m in b]
+    for x, y in zip(a, b):
+        if bytes(x.data) == bytes(y.data) or x.topic == "/diagnostics":
+            continue  # diagnostics carry wall-clock timings
+        assert x.topic in _ROUNDOFF_TOPICS, f"{x.topic} differs between identical runs"
+        nx, ny = [], []
+        _numbers(x.message(), nx)
+        _numbers(y.message(), ny)
+        np.testing.assert_allclose(nx, ny, rtol=1e-9, atol=1e-9, err_msg=x.topic)
+
 
 
 def test_report_has_pictures(processed_run: Path) -> None:

@@ -267,3 +267,33 @@ def test_georeference_queue_memory_bounded():
     per_cloud = 20_000 * (22 + 22 + 8)  # message bytes, decoded copy, stamps
     assert max(sizes) <= 5 * per_cloud * 1.01
     assert h.node.inputs.as_dict()["points"]["rejected_by_reason"].get("queue_full", 0) >= 190
+
+
+# ---------------------------------------------------------------------------- byte order
+
+
+@pytest.mark.parametrize("node", [pytest.param(n, marks=[pytest.mark.xfail(
+    strict=True, reason="F5: a big-endian cloud is deferred, then create_cloud_from_array "
+    "raises 'fields of mixed byte order' (appended little-endian time field) in a later "
+    "callback: the cloud is never accounted")] if n == "motion_correction" else [])
+    for n in hh.NODES])
+def test_big_endian_cloud_is_settled(node):
+    """A valid big-endian cloud (is_bigendian = true) is used, or rejected with a reason;
+    never held for ever or lost (found by test_node_fuzz)."""
+    h = hh.Harness(node)
+    h.warm_up()
+    h.align("cloud")
+    stamp = h.now_ns + 4_500_000
+    good = velodyne_cloud(stamp, n=400, frame_id=h.cloud_frame)
+    if node == "map_building":
+        good = h._to_vehicle(good)
+    arr = pc2.read_points(good)
+    # xyz + intensity, no time field (motion_correction then appends one)
+    big = np.zeros(len(arr), [("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("intensity", ">f4")])
+    for c in big.dtype.names:
+        big[c] = arr[c]
+    cloud = pc2.create_cloud_from_array(good.header, big)
+    assert cloud.is_bigendian
+    out = h.deliver(h.subs["cloud"], hh.CLOUD, cloud, t_log=stamp)
+    assert out.result in ("used", "rejected") and "exception" not in out.reasons, out
+    assert out.clean, out

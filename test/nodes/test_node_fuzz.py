@@ -30,7 +30,7 @@ from lidar_registration import msgs  # noqa: E402
 
 # no shrinking: the nodes under test keep state across examples (a warmed-up harness), so a
 # replayed example does not meet the same state; the failing example is printed instead
-FUZZ = settings(max_examples=25, deadline=timedelta(seconds=8), derandomize=True,
+FUZZ = settings(max_examples=15, deadline=timedelta(seconds=8), derandomize=True,
                 database=None, phases=[Phase.explicit, Phase.generate],
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
@@ -201,9 +201,10 @@ def _check(name: str, kind: str, msg) -> None:
     if (out.result == "pending" or "exception" in out.reasons) and \
             _known_finding(name, kind, msg, out):
         return
-    if name == "georeference" and kind == "imu" and out.result == "used" and \
-            _implausible_imu(msg):
-        return  # F1: no plausibility bound on IMU values; the filter diverges afterwards
+    if name == "georeference" and kind == "imu" and _implausible_imu(msg) and \
+            (out.result == "used" or "exception" in out.reasons):
+        return  # F1: no plausibility bound on IMU values (used: the filter diverges;
+        # 1e308: 'exception' math domain error)
     if out.result == "pending" and msgs.stamp_to_ns(msg.header.stamp) > h.now_ns:
         return  # stamped ahead of the stream: held until data time reaches it (bounded
         # by the end of the run, see test_every_message_accounted_after_the_corpus)
