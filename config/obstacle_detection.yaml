@@ -20,9 +20,11 @@ obstacle_detection:
     min_cells: 2
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
-    recent_frames: 3               # > 0: cells dense in the newest N frames count too
+    recent_frames: 3               # > 0: cells dense in the newest N frames count too;
+                                   # 0, 0, -1 for these three: the method as published
                                    # (moving objects smear over the fused window)
-    box_max_age: -1                # >= 0: boxes from fused frames up to this age; -1: all
+    min_newest_points: 1           # an object needs points of the newest frame (no ghosts)
+    box_max_age: 0                 # >= 0: boxes from fused frames up to this age; -1: all
     box_min_points: 3
     age_field: age
     reflectance_field: intensity

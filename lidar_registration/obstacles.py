@@ -94,14 +94,14 @@ class ObstacleDetectionConfig:
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
-    recent_frames: int = 0
+    recent_frames: int = 3
     """> 0: a cell is also dense when the points of the newest ``recent_frames`` fused
     frames reach the threshold for that many frames (moving objects smear over the
-    fused window); 0: the method (all fused points, one threshold)."""
-    min_newest_points: int = 0
+    fused window); 0: the method as published (all fused points, one threshold)."""
+    min_newest_points: int = 1
     """> 0: an object needs this many points of the newest fused frame (age 0): no ghosts
     at the old positions of a moving object; 0: off (the method)."""
-    box_max_age: int = -1
+    box_max_age: int = 0
     """>= 0: report each object's box from its points of fused frames up to this age (the
     newest positions of a moving object), when it has ``box_min_points`` of them; -1:
     from all fused points (the method)."""

@@ -137,12 +137,14 @@ class ProgressBar:
         self.stream.flush()
 
 
-def _node_overrides(params_file: str | Path | None, name: str) -> dict[str, Any]:
-    from lidar_registration.params import load_params_file
+def _node_overrides(params_file: str | Path | None, name: str
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(shared /** parameters, the node's own)`` from a params file."""
+    from lidar_registration.params import load_params_sections
 
     if params_file is None:
-        return {}
-    return load_params_file(params_file, name)
+        return {}, {}
+    return load_params_sections(params_file, name)
 
 
 def _calibration_params(cls: type, calibration: dict[str, Any] | None) -> dict[str, Any]:
@@ -207,13 +209,14 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             skipped_nodes[name] = f"not available: {exc}"
             log.warning("node %s not available: %s", name, exc)
             continue
+        shared, own = _node_overrides(params_file, name)
         params = dict(PROCESS_DEFAULTS.get(name, {}))
-        params.update(_node_overrides(params_file, name))
+        params.update(own)
         params.update(_calibration_params(cls, calibration))
         params.update((overrides or {}).get(name, {}))
         params["use_sim_time"] = True
         params.pop("output_dir", None)  # products go to out_dir, through finalize()
-        built[name] = cls(context=ctx, parameter_overrides=params)
+        built[name] = cls(context=ctx, parameter_overrides=params, shared_overrides=shared)
 
     points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
     n_scans = reader.topics()[points_topic].count if points_topic else 0

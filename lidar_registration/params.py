@@ -28,6 +28,7 @@ __all__ = [
     "config_to_dict",
     "load_params_file",
     "load_params_dict",
+    "load_params_sections",
     "dump_yaml",
     "flatten",
 ]
@@ -201,6 +202,22 @@ def load_params_file(path: str | Path, node_name: str) -> dict[str, Any]:
     with open(path, encoding="utf-8") as fh:
         doc = yaml.safe_load(fh) or {}
     return load_params_dict(doc, node_name)
+
+
+def load_params_sections(path: str | Path, node_name: str
+                         ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(shared, own)``: the ``/**`` section and the node's own sections, flat.
+
+    As in ROS 2, a ``/**`` parameter that a node does not declare is ignored by that node;
+    a parameter in the node's own section that it does not declare is an error.
+    """
+    with open(path, encoding="utf-8") as fh:
+        doc = yaml.safe_load(fh) or {}
+    if not isinstance(doc, dict):
+        raise ParameterError("<file>", "a params file must be a mapping of node names")
+    shared = load_params_dict({k: v for k, v in doc.items() if k == "/**"}, node_name)
+    own = load_params_dict({k: v for k, v in doc.items() if k != "/**"}, node_name)
+    return shared, own
 
 
 def dump_yaml(configs: dict[str, Any], extra: dict[str, dict[str, Any]] | None = None) -> str:

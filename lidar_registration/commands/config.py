@@ -45,9 +45,10 @@ def default_configs() -> dict:
 def run(args: argparse.Namespace) -> int:
     from lidar_registration.params import (
         ParameterError,
+        config_fields,
         config_from_dict,
         dump_yaml,
-        load_params_file,
+        load_params_sections,
     )
 
     configs = default_configs()
@@ -55,7 +56,11 @@ def run(args: argparse.Namespace) -> int:
         ok = True
         for name, cfg in configs.items():
             try:
-                config_from_dict(type(cfg), load_params_file(args.check, name))
+                shared, own = load_params_sections(args.check, name)
+                declared = {n for n, _, _ in config_fields(type(cfg))}
+                values = {k: v for k, v in shared.items() if k in declared}
+                values.update(own)
+                config_from_dict(type(cfg), values)
                 print(f"{name}: ok")
             except ParameterError as exc:
                 ok = False

@@ -140,16 +140,19 @@ def run_node(node_cls: type, argv: list[str] | None = None, node_name: str | Non
              ) -> int:
     """Entry point of a node executable: parse args, pick a backend, spin until
     SIGINT/SIGTERM, finalize products, shut down cleanly."""
-    from lidar_registration.params import ParameterError, load_params_file
+    from lidar_registration.params import ParameterError, load_params_sections
 
     args = parse_node_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
                         format="[%(levelname)s] [%(name)s]: %(message)s")
     name = args.node_name or node_name or getattr(node_cls, "NODE_NAME", node_cls.__name__)
     overrides: dict[str, Any] = {}
+    shared: dict[str, Any] = {}
     try:
         for path in args.params_file:
-            overrides.update(load_params_file(path, name))
+            file_shared, own = load_params_sections(path, name)
+            shared.update(file_shared)
+            overrides.update(own)
     except (OSError, ParameterError) as exc:
         logging.getLogger("lidar_registration").error("cannot load parameters: %s", exc)
         return 2
@@ -157,7 +160,7 @@ def run_node(node_cls: type, argv: list[str] | None = None, node_name: str | Non
     ctx = create_context(args.backend)
     set_default_context(ctx)
     try:
-        node = node_cls(context=ctx, parameter_overrides=overrides,
+        node = node_cls(context=ctx, parameter_overrides=overrides, shared_overrides=shared,
                         remappings=args.remappings, namespace=args.namespace)
     except ParameterError as exc:
         logging.getLogger("lidar_registration").error("%s", exc)

@@ -405,6 +405,7 @@ class Node:
     def __init__(self, node_name: str, *, context: Context | None = None,
                  namespace: str = "/", parameter_overrides: dict[str, Any] | None = None,
                  remappings: dict[str, str] | None = None,
+                 shared_overrides: dict[str, Any] | None = None,
                  diagnostics_period_s: float = 1.0) -> None:
         from lidar_registration.runtime import get_default_context
 
@@ -412,6 +413,8 @@ class Node:
         self._namespace = namespace if namespace.startswith("/") else "/" + namespace
         self._context = context if context is not None else get_default_context()
         self._overrides = dict(parameter_overrides or {})
+        #: ``/**`` parameters: applied where declared, ignored otherwise (ROS 2 semantics)
+        self._shared_overrides = dict(shared_overrides or {})
         self._remappings = dict(remappings or {})
         self._parameters: dict[str, Parameter] = {}
         self._logger = _Logger(node_name)
@@ -455,7 +458,7 @@ class Node:
 
     # -- parameters ---------------------------------------------------------
     def declare_parameter(self, name: str, default: Any = None) -> Parameter:
-        value = self._overrides.get(name, default)
+        value = self._overrides.get(name, self._shared_overrides.get(name, default))
         param = Parameter(name, value)
         self._parameters[name] = param
         return param

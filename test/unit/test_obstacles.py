@@ -197,13 +197,16 @@ def _face_frames(step_m: float, n: int = 6):
 
 
 def test_recent_frames_recover_a_moving_object():
-    cfg = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8))
+    # the method as published: one threshold over all fused points
+    cfg = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=0,
+                                  min_newest_points=0, box_max_age=-1)
     static, age_s = _face_frames(0.0)
     assert detect_obstacles(static, cfg, n_frames=6, point_age=age_s).n_objects == 1
     moving, age_m = _face_frames(1.3)
     # smeared over 6.5 m, no cell reaches the six-frame threshold
     assert detect_obstacles(moving, cfg, n_frames=6, point_age=age_m).n_objects == 0
-    cfg3 = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3)
+    cfg3 = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=3,
+                                   box_max_age=-1)
     det = detect_obstacles(moving, cfg3, n_frames=6, point_age=age_m)
     assert det.n_objects >= 1
     # no ghosts: nothing reported where the object only was in older frames (ages 3-5)
