@@ -200,6 +200,15 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
 
     record_every = {} if record_all else dict(RECORD_EVERY_DEFAULT)
     ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every)
+    # no GNSS in the bag: map_building becomes pure LiDAR odometry on the deskewed clouds
+    lidar_only = "/gnss/fix" in plan.missing
+    auto: dict[str, Any] = {}
+    remaps: dict[str, dict[str, str]] = {}
+    if lidar_only and "map_building" in wanted:
+        source = "/points/deskewed" if "motion_correction" in wanted else "/points"
+        auto["map_building"] = {"input_mode": "sensor"}
+        remaps["map_building"] = {"points/georeferenced": source}
+        log.warning("no GNSS in the bag: map_building runs as LiDAR odometry on %s", source)
     built: dict[str, Any] = {}
     skipped_nodes: dict[str, str] = {}
     for name in wanted:
@@ -211,12 +220,14 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             continue
         shared, own = _node_overrides(params_file, name)
         params = dict(PROCESS_DEFAULTS.get(name, {}))
+        params.update(auto.get(name, {}))
         params.update(own)
         params.update(_calibration_params(cls, calibration))
         params.update((overrides or {}).get(name, {}))
         params["use_sim_time"] = True
         params.pop("output_dir", None)  # products go to out_dir, through finalize()
-        built[name] = cls(context=ctx, parameter_overrides=params, shared_overrides=shared)
+        built[name] = cls(context=ctx, parameter_overrides=params, shared_overrides=shared,
+                          remappings=remaps.get(name))
 
     points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
     n_scans = reader.topics()[points_topic].count if points_topic else 0
@@ -268,6 +279,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         "bag": str(bag),
         "output_dir": str(out_dir),
         "topics": plan.as_dict(),
+        "modes": {"lidar_only": lidar_only, "automatic": auto,
+                  "remappings": remaps},
         "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
                     "ignored_topics": plan.ignored},
         "replay": {"recorded_one_in": record_every, "not_recorded": dict(ctx.record_skipped),
