@@ -189,10 +189,11 @@ def estimate_sensor_height(
     pts = np.asarray(points, dtype=float)
     if search_m <= 0.0 or pts.shape[0] == 0:
         return float(prior_m)
-    ax = np.abs(pts[:, 0])
-    sel = (np.abs(pts[:, 1]) < corridor_m) & (ax > 1.0) & (ax < x_max_m)
-    sel &= pts[:, 2] < -prior_m + search_m + 0.5
-    x, z = pts[sel, 0], pts[sel, 2]
+    lane = np.flatnonzero(np.abs(pts[:, 1]) < corridor_m)   # cheap first cut
+    ax = np.abs(pts[lane, 0])
+    zl = pts[lane, 2]
+    sel = (ax > 1.0) & (ax < x_max_m) & (zl < -prior_m + search_m + 0.5)
+    x, z = pts[lane[sel], 0], zl[sel]
     if x.size > max_points:  # subsample: the fit needs a few hundred points
         pick = np.random.default_rng(0).random(x.size) < max_points / x.size
         x, z = x[pick], z[pick]
@@ -240,9 +241,10 @@ def classify_ground(
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
-    valid = np.all(np.isfinite(pts), axis=1)
+    valid = _finite_rows(pts)
     if config.estimate_sensor_height:
-        h = estimate_sensor_height(pts[valid], prior, config.height_search_m)
+        # (non-finite points fail every comparison of the corridor selection)
+        h = estimate_sensor_height(pts, prior, config.height_search_m)
     else:
         h = prior
     if config.method == "zvar":
@@ -253,8 +255,7 @@ def classify_ground(
     if config.step_height_m > 0.0 or config.column_height_m > 0.0:
         # heights above the fitted road (overhead structure above column_top_m ignored)
         z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
-        z_local = np.where(res.is_ground, res.height_m, z_local)
-        local = local_structure_points(np.c_[pts[:, :2], z_local], res.is_ground,
+        local = local_structure_points(pts[:, :2], z_local, res.is_ground,
                                        config.step_cell_m, config.step_extent_m,
                                        config.step_height_m, config.column_height_m,
                                        cand_top=config.ground_tolerance_m)
@@ -263,9 +264,16 @@ def classify_ground(
     return res
 
 
-def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: float,
-                           extent_m: float, step_m: float = 0.0, column_m: float = 0.3,
-                           neighbourhood: int = 3, cand_top: float = 0.2) -> np.ndarray:
+def _finite_rows(pts: np.ndarray) -> np.ndarray:
+    """Rows of (N, 3) ``pts`` with all coordinates finite (NaN/inf propagate in a sum)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
+
+
+def local_structure_points(xy: np.ndarray, z: np.ndarray, candidates: np.ndarray,
+                           cell_m: float, extent_m: float, step_m: float = 0.0,
+                           column_m: float = 0.3, neighbourhood: int = 3,
+                           cand_top: float = 0.2) -> np.ndarray:
     """Ground candidates that lie on local vertical structure, from a fine 2-D grid.
 
     - column (``column_m > 0``): the candidate's own ``cell_m`` cell holds at least two
@@ -278,17 +286,19 @@ def local_structure_points(points: np.ndarray, candidates: np.ndarray, cell_m: f
       also takes the first decimetres of a sidewalk behind a curb).
     Cells cover ``|x|, |y| < extent_m``. Non-finite z (e.g. excluded points) is ignored.
     """
-    pts = np.asarray(points, dtype=float)
-    out = np.zeros(pts.shape[0], dtype=bool)
+    xy = np.asarray(xy, dtype=float)
+    z_all = np.asarray(z, dtype=float)
+    out = np.zeros(z_all.shape[0], dtype=bool)
     n_side = int(math.ceil(2.0 * extent_m / cell_m))
     with np.errstate(invalid="ignore"):
-        ij = np.floor((pts[:, :2] + extent_m) / cell_m)
-    ok = np.all((ij >= 0) & (ij < n_side), axis=1) & np.isfinite(pts[:, 2])
+        ix = np.floor((xy[:, 0] + extent_m) / cell_m)
+        iy = np.floor((xy[:, 1] + extent_m) / cell_m)
+        ok = (ix >= 0) & (ix < n_side) & (iy >= 0) & (iy < n_side) & np.isfinite(z_all)
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out
-    flat = ij[idx, 0].astype(np.int64) * n_side + ij[idx, 1].astype(np.int64)
-    z = pts[idx, 2]
+    flat = ix[idx].astype(np.int64) * n_side + iy[idx].astype(np.int64)
+    z = z_all[idx]
     flag = np.zeros(idx.size, dtype=bool)
     if column_m > 0.0:
         # a column: at least two points more than column_m above the candidates' band
@@ -315,7 +325,7 @@ def line_sweep_ground(
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
     if valid is None:
-        valid = np.all(np.isfinite(pts), axis=1)
+        valid = _finite_rows(pts)
     h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     edges = np.asarray(config.band_edges_m, dtype=float)
     n_bands = edges.size - 1
@@ -337,7 +347,11 @@ def line_sweep_ground(
     if vidx.size == 0:
         return GroundResult(is_ground, height, valid, h, "line_sweep",
                             {"tan_pitch": tan_pitch, "z0": z0, "support": support})
-    x, y, z = pts[vidx, 0], pts[vidx, 1], pts[vidx, 2]
+    all_valid = vidx.size == n
+    if all_valid:   # no gathers
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    else:
+        x, y, z = pts[vidx, 0], pts[vidx, 1], pts[vidx, 2]
     r = np.hypot(x, y)
     az = np.arctan2(y, x)
     sector = np.minimum(((az + math.pi) / (2.0 * math.pi) * n_sectors).astype(np.int64),
@@ -438,10 +452,15 @@ def line_sweep_ground(
         tan_prev = best_tan
 
     # road height under every point from its sector's piecewise-linear profile
-    road = z0[sector, band] + (r - edges[band]) * tan_pitch[sector, band]
+    sb = sector * n_bands + band
+    road = z0.ravel()[sb] + (r - edges[band]) * tan_pitch.ravel()[sb]
     hv = z - road
-    height[vidx] = hv
-    is_ground[vidx] = hv <= config.ground_tolerance_m
+    if all_valid:
+        height = hv
+        is_ground = hv <= config.ground_tolerance_m
+    else:
+        height[vidx] = hv
+        is_ground[vidx] = hv <= config.ground_tolerance_m
     return GroundResult(is_ground, height, valid, h, "line_sweep",
                         {"tan_pitch": tan_pitch, "z0": z0, "support": support})
 
@@ -554,7 +573,7 @@ def zvar_ground(
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
     if valid is None:
-        valid = np.all(np.isfinite(pts), axis=1)
+        valid = _finite_rows(pts)
     h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     height = np.full(n, np.nan)
     is_ground = np.zeros(n, dtype=bool)

@@ -212,13 +212,11 @@ def detect_obstacles(
 
     # every valid point inside the grid marks its cell as seen
     valid = ground.valid
-    ix = np.full(n, -1, dtype=np.int64)
-    iy = np.full(n, -1, dtype=np.int64)
-    vi = np.flatnonzero(valid)
-    ix[vi] = np.floor((pts[vi, 0] - config.x_min_m) / config.cell_length_m).astype(np.int64)
-    iy[vi] = np.floor((pts[vi, 1] + config.lateral_m) / config.cell_width_m).astype(np.int64)
-    inside = valid & (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    flat = ix * ny + iy
+    with np.errstate(invalid="ignore"):   # NaN rows fail every comparison
+        fx = np.floor((pts[:, 0] - config.x_min_m) / config.cell_length_m)
+        fy = np.floor((pts[:, 1] + config.lateral_m) / config.cell_width_m)
+        inside = valid & (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)
+    flat = np.where(inside, fx * ny + fy, -1.0).astype(np.int64)
     seen = np.bincount(flat[inside], minlength=nx * ny) > 0
     grid.reshape(-1)[seen] = GRID_FREE
 
@@ -233,8 +231,6 @@ def detect_obstacles(
                         minlength=nx * ny) > 0
     ci = np.flatnonzero(low)
     count = np.bincount(flat[ci], minlength=nx * ny)
-    max_h = np.full(nx * ny, -np.inf)
-    np.maximum.at(max_h, flat[ci], hgt[ci])
     dense = count >= thr
     if config.recent_frames > 0 and point_age is not None and n_frames > config.recent_frames:
         # a moving object smears over the fused frames: its cells of the newest frames

@@ -69,6 +69,7 @@ class PlanarMapConfig:
     seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
     seed_max_rms_factor: float = 0.7  # a seed's rms distance to its plane <= this * sigma
     seed_ransac_iterations: int = 100
+    seed_radius_m: float = 10.0      # seeds are fitted in a neighbourhood of this radius
     seed_max_per_step: int = 8
     max_rms_factor: float = 1.0      # surfaces thicker than this * sigma are removed
     min_support_points: int = 40     # surfaces below this support are removed ...
@@ -76,6 +77,7 @@ class PlanarMapConfig:
     merge_angle_deg: float = 6.0
     merge_offset_m: float = 0.15
     merge_gap_m: float = 0.8
+    merge_max_rms_factor: float = 0.6  # merge only if the joint fit stays this flat (* sigma)
     seed: int = 0                    # RNG seed of the RANSAC (deterministic runs)
 
     def __post_init__(self) -> None:
@@ -547,10 +549,17 @@ class OnlinePlanarMap:
         for _ in range(c.seed_max_per_step):
             if len(pool) < c.seed_min_points or failures >= 2:
                 break
-            found = self._ransac(self._P[pool], thresh)
+            # a local neighbourhood of a random unexplained point: surfaces seed as tiles
+            centre = self._P[pool[self._rng.integers(len(pool))]]
+            near = np.sum((self._P[pool] - centre) ** 2, axis=1) <= c.seed_radius_m ** 2
+            found = self._ransac(self._P[pool[near]], thresh)
             if found is None:
-                break
-            n, d, inl = found
+                failures += 1
+                pool = pool[~near] if near.sum() < c.seed_min_points else pool
+                continue
+            n, d, inl_near = found
+            inl = np.zeros(len(pool), bool)
+            inl[np.flatnonzero(near)[inl_near]] = True
             members = pool[inl]
             comp = self._component(self._P[members], n, viewpoint)
             members = members[comp]
@@ -608,7 +617,15 @@ class OnlinePlanarMap:
         close &= overlap | overlap.T
         if not np.any(close):
             return False
-        ii, jj = np.nonzero(close)
+        # the joint fit of each pair must stay flat
+        ii, jj = np.nonzero(np.triu(close | close.T, 1))
+        _, vals, _ = _fit_scatter(self._tW[cand[ii]] + self._tW[cand[jj]],
+                                  self._tS1[cand[ii]] + self._tS1[cand[jj]],
+                                  self._tS2[cand[ii]] + self._tS2[cand[jj]])
+        flat = np.sqrt(vals[:, 0]) <= c.merge_max_rms_factor * c.sigma_m
+        ii, jj = ii[flat], jj[flat]
+        if len(ii) == 0:
+            return False
         ncomp, lab = connected_components(
             coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(len(cand), len(cand))),
             directed=False)

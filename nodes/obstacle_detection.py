@@ -28,6 +28,7 @@ from lidar_registration.obstacle_output import (
 )
 from lidar_registration.obstacles import ObstacleDetectionConfig, detect_obstacles
 from lidar_registration.runtime import ERROR, OK, WARN, Node, QoS, run_node
+from lidar_registration.se3 import invert_T, se3_fraction
 from lidar_registration.tracking import Tracker
 
 MAX_RECORDS = 200_000
@@ -54,6 +55,7 @@ class ObstacleDetectionNode(Node):
         self.tracker = Tracker(self.config.tracking)
         self.odom: deque = deque(maxlen=400)
         self.tracking_frame: str | None = None
+        self.pose_source: tuple[str, str] | None = None
         self.prev_marker_ids: set[int] = set()
         self.height_prior = self.config.ground.sensor_height_m
         self.height_from_tf = False
@@ -73,20 +75,45 @@ class ObstacleDetectionNode(Node):
         self.inputs.used("odom")
 
     def _fixed_pose(self, frame: str, stamp_ns: int) -> tuple[str, np.ndarray] | None:
-        """``(fixed_frame, T_fixed_cloud)`` from TF, else from odometry, else None."""
-        for fixed in self.config.fixed_frames:
-            T = self.tf.lookup(fixed, frame, stamp_ns)
-            if T is not None:
-                return fixed, T
-        if self.odom:
-            stamps = np.fromiter((o[0] for o in self.odom), np.int64, len(self.odom))
-            i = int(np.argmin(np.abs(stamps - stamp_ns)))
-            if abs(int(stamps[i]) - stamp_ns) <= 100_000_000:
-                _s, T_odom_child, parent, child = self.odom[i]
-                T_child_cloud = self.tf.lookup(child, frame, None)
-                if T_child_cloud is not None:
-                    return parent or "odom", T_odom_child @ T_child_cloud
+        """``(fixed_frame, T_fixed_cloud)`` from TF (``fixed_frames`` in order), else from
+        the ``odom`` topic, else None.
+
+        The source in use is tried first, so tracking does not hop between frames (and
+        reset) when another source is available only now and then."""
+        sources = [("tf", f) for f in self.config.fixed_frames] + [("odom_topic", "")]
+        if self.pose_source in sources:
+            sources.remove(self.pose_source)
+            sources.insert(0, self.pose_source)
+        for source in sources:
+            found = self._pose_from(source, frame, stamp_ns)
+            if found is not None:
+                self.pose_source = source
+                return found
         return None
+
+    def _pose_from(self, source: tuple[str, str], frame: str, stamp_ns: int
+                   ) -> tuple[str, np.ndarray] | None:
+        if source[0] == "tf":
+            T = self.tf.lookup(source[1], frame, stamp_ns)
+            return None if T is None else (source[1], T)
+        if not self.odom:
+            return None
+        stamps = np.fromiter((o[0] for o in self.odom), np.int64, len(self.odom))
+        i = int(np.argmin(np.abs(stamps - stamp_ns)))
+        if abs(int(stamps[i]) - stamp_ns) > 100_000_000:
+            return None
+        _s, T_odom_child, parent, child = self.odom[i]
+        # between two odometry poses: interpolate (SE(3) fraction of the relative motion)
+        j = i + 1 if stamps[i] < stamp_ns else i - 1
+        if 0 <= j < len(stamps) and stamps[j] != stamps[i]:
+            w = (stamp_ns - int(stamps[i])) / (int(stamps[j]) - int(stamps[i]))
+            if 0.0 <= w <= 1.0:
+                T_j = self.odom[j][1]
+                T_odom_child = T_odom_child @ se3_fraction(invert_T(T_odom_child) @ T_j, w)
+        T_child_cloud = self.tf.lookup(child, frame, None)
+        if T_child_cloud is None:
+            return None
+        return parent or "odom", T_odom_child @ T_child_cloud
 
     def on_points(self, msg: Any) -> None:
         """Detect and track obstacles in one cloud, publish the results."""

@@ -13,7 +13,10 @@ scans), and the simulator truth. Figures (all dotted names ``obstacles.*``):
   ``1 m`` of the true centre, or the ground-plane IoU of the two oriented boxes is
   ``>= 0.3``, or (a partial view: a sparse sensor sees the rear of a car) at least
   half of the detection's footprint lies inside the true box. ``recall_strict`` /
-  ``precision_strict`` use only the first two criteria. Detections on static
+  ``precision_strict`` use only the first two criteria. A moving object's returns
+  were measured anywhere within the last sweep (deskewing assumes a static world),
+  so its box for matching is stretched backwards along its velocity by the distance
+  it moves in one sweep (0.1 s: 1.1 m at 11 m/s). Detections on static
   structure (poles, barriers, building parts: truth hits labelled static inside the
   box) are what the method reports by design ("poles, barriers and building parts
   are kept as objects"): they are counted in ``static_detections`` and are neither
@@ -104,7 +107,8 @@ def match_detections(dets: list[dict], truths: list[dict], strict: bool = False
                      ) -> np.ndarray:
     """(D, T) bool: detection d matches truth t (centre, IoU or, unless strict, inside).
 
-    ``dets``/``truths``: dicts with ``xy`` (2,), ``lw`` (2,), ``yaw`` (ENU).
+    ``dets``/``truths``: dicts with ``xy`` (2,), ``lw`` (2,), ``yaw`` (ENU); a truth may
+    carry ``xy_sweep``/``lw_sweep``: its box over the last sweep (a moving object).
     """
     ok = np.zeros((len(dets), len(truths)), dtype=bool)
     for i, d in enumerate(dets):
@@ -115,9 +119,13 @@ def match_detections(dets: list[dict], truths: list[dict], strict: bool = False
             if dist <= CENTER_TOL_M:
                 ok[i, j] = True
                 continue
-            if dist > 0.5 * (np.hypot(*t["lw"]) + np.hypot(*d["lw"])) + 0.5:
+            xy, lw = t.get("xy_sweep", t["xy"]), t.get("lw_sweep", t["lw"])
+            if np.hypot(*(np.asarray(d["xy"]) - xy)) <= CENTER_TOL_M:
+                ok[i, j] = True
                 continue
-            ct = box_corners(*t["xy"], *t["lw"], t["yaw"])
+            if dist > 0.5 * (np.hypot(*lw) + np.hypot(*d["lw"])) + 1.5:
+                continue
+            ct = box_corners(*xy, *lw, t["yaw"])
             iou, inside = box_iou(cd, ct)
             ok[i, j] = iou >= IOU_MIN or (not strict and inside >= INSIDE_MIN)
     return ok
@@ -193,13 +201,22 @@ def _truth_objects_at(truth: Any, stamp_true_ns: int, scan_k: int, n_fused: int,
         for o in truth.objects(k):
             returns[o["id"]] = returns.get(o["id"], 0) + int(o.get("n_returns", 0))
     t_mid = int(truth.scan_stamps_ns[scan_k]) + int(truth.lidar_clock_offset_ns) + dt_mid_ns
+    sweep_s = 2 * dt_mid_ns * 1e-9
     out = []
     for o in truth.objects(scan_k):
         v = np.asarray(o["velocity_enu"], float)
         c = np.asarray(o["center_enu"], float) + v * (stamp_true_ns - t_mid) * 1e-9
+        lw = np.asarray(o["size_lwh"][:2], float)
+        yaw = float(o["yaw_rad"])
+        # the object's returns were measured anywhere within the last sweep: the box
+        # used for matching covers its positions over that sweep (stretched backwards
+        # along its velocity); centre, size and the reported velocity stay the true ones
+        move = v[:2] * sweep_s
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        lw_sweep = lw + np.abs([move @ [cy, sy], move @ [-sy, cy]])
         out.append({"id": o["id"], "class": o["class"], "moving": bool(o.get("moving")),
-                    "center": c, "xy": c[:2], "lw": np.asarray(o["size_lwh"][:2], float),
-                    "yaw": float(o["yaw_rad"]), "velocity": v[:2],
+                    "center": c, "xy": c[:2], "lw": lw, "yaw": yaw, "velocity": v[:2],
+                    "xy_sweep": c[:2] - 0.5 * move, "lw_sweep": lw_sweep,
                     "returns": returns.get(o["id"], 0)})
     return out
 

@@ -380,6 +380,9 @@ def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
+    with open(path, "rb") as head:
+        if head.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError(f"{path} is not an MCAP file (bad magic)")
     with open(path, "rb") as stream:
         reader = StreamReader(stream, skip_magic=False)
         try:

@@ -101,7 +101,8 @@ class Harness:
     """One node on a ReplayContext fed by a synthetic 10 m/s drive."""
 
     def __init__(self, name: str, overrides: dict[str, Any] | None = None,
-                 duration_s: float = 120.0, cloud_points: int = 400) -> None:
+                 duration_s: float = 120.0, cloud_points: int = 400,
+                 gnss_outage_s: tuple[float, float] | None = None) -> None:
         logging.getLogger("lidar_registration").setLevel(logging.CRITICAL)
         self.name = name
         self.subs = SUBSCRIPTIONS[name]
@@ -119,7 +120,8 @@ class Harness:
                                        self.diag.append, QoS.default(100))
         self.cloud_points = cloud_points
         self.sy = gs.make(gs.straight(speed=10.0, heading_deg=30.0), duration_s=duration_s,
-                          imu_hz=100.0, fix_hz=5.0, fix_sigma=0.02, odom_hz=50.0, seed=3)
+                          imu_hz=100.0, fix_hz=5.0, fix_sigma=0.02, odom_hz=50.0, seed=3,
+                          outage=gnss_outage_s)
         self.enu = LocalFrame(DATUM)
         self.lat, self.lon, self.h = self.enu.from_map(self.sy.fix_enu)
         self._events = self._schedule()

@@ -180,3 +180,40 @@ def test_finalize_writes_obstacles_json(tmp_path):
     assert len(doc["frames"]) == 3 and doc["grid"]["mode"] == "360"
     d = doc["frames"][-1]["detections"]
     assert len(d) == 2 and {"center", "size_lwh", "yaw_rad", "track_id"} <= set(d[0])
+
+
+def test_ground_prior_from_tf_base_height(tmp_path):
+    ctx, node, _ = _graph({"base_height_m": 0.6, "ground.estimate_sensor_height": False})
+    T = np.eye(4)
+    T[:3, 3] = [0.4, 0.0, 1.2]
+    ctx.inject("/tf_static", "tf2_msgs/msg/TFMessage",
+               make_tf_message([make_transform_stamped(T, "base_link", "lidar", T0)]), T0)
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2", _cloud(_scan(0), T0), T0 + 1)
+    assert node.records[-1]["sensor_height_m"] == pytest.approx(1.8, abs=1e-6)
+    assert len(node.records[-1]["detections"]) == 2
+
+
+def test_tracking_in_odom_from_the_odom_topic():
+    from lidar_registration.msgs.convert import make_odometry
+
+    ctx, node, _ = _graph()
+    ctx.inject("/tf_static", "tf2_msgs/msg/TFMessage",
+               make_tf_message([make_transform_stamped(np.eye(4), "base_link", "lidar", T0)]),
+               T0)
+    for i in range(8):
+        stamp = T0 + i * DT
+        for t in (stamp - DT // 4, stamp + DT // 4):   # 40 Hz odometry around each cloud
+            T = np.eye(4)
+            T[0, 3] = 1.0 * (t - T0) / DT
+            ctx.inject("/odom", "nav_msgs/msg/Odometry",
+                       make_odometry(T, t, "odom", "base_link"), t)
+        ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+                   _cloud(_scan(i, car_x0=12.0, car_v=1.0, ego_step=1.0), stamp), stamp + DT // 4)
+    rec = node.records[-1]
+    assert rec["tracking_frame"] == "odom" and rec["tracking_fixed"]
+    tracks = [t for t in rec["tracks"] if t["confirmed"]]
+    ped = min(tracks, key=lambda t: abs(t["position"][1] + 5.0))
+    car = min(tracks, key=lambda t: abs(t["position"][1]))
+    assert np.hypot(*ped["velocity"]) < 1.0
+    assert car["velocity"][0] == pytest.approx(10.0, abs=1.5)
+    assert node.inputs.balanced()
