@@ -40,6 +40,14 @@ _HEADER = struct.Struct("<Q32s")
 _META_KEY = "__meta__"
 
 
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):  # numpy scalars inside the metadata (np.bool_, np.float64)
+        return o.item()
+    if isinstance(o, np.ndarray) and not o.dtype.hasobject:
+        return o.tolist()
+    raise TypeError(f"Object of type {type(o).__name__} is not JSON serializable")
+
+
 def _encode(state: dict[str, Any]) -> bytes:
     arrays: dict[str, np.ndarray] = {}
     meta: dict[str, Any] = {}
@@ -54,7 +62,7 @@ def _encode(state: dict[str, Any]) -> bytes:
         else:
             meta[key] = value
     try:
-        meta_json = json.dumps(meta, allow_nan=True)
+        meta_json = json.dumps(meta, allow_nan=True, default=_json_default)
     except TypeError as exc:
         raise ValueError(f"checkpoint metadata is not JSON-serialisable: {exc}") from exc
     buf = io.BytesIO()

@@ -12,15 +12,20 @@ Two methods, selected by :attr:`GroundConfig.method`:
 
     Robustness to slopes and curbs: the road line is fitted **per azimuth sector
     and per distance band, chained**. Every azimuth sector (``sector_deg`` wide)
-    gets a piecewise-linear road profile: band 0 starts at ``r = 0``, ``z = -h``
-    (``h`` the height of the cloud's frame origin above the road, a parameter,
-    estimated robustly from the scan); band ``k`` sweeps its lines from the point
-    where band ``k-1``'s road line ends. A slope that starts 20 m ahead, a roll of
-    the vehicle (left and right sectors see different slopes) and a curb (a
-    0.15 m step between road and sidewalk, inside the tolerance) are followed.
-    A sector/band with too few supporting points takes the line fitted over all
-    sectors of that band; when that is unsupported too, the previous band's slope
-    continues. The winning line is refined by least squares over its inliers.
+    gets a piecewise-linear road profile over the distance bands ``band_edges_m``.
+    The lines of band ``k`` are swept through the sector's anchor: where the last
+    band with a trusted fit had its data (initially ``(0, -h)``, ``h`` the height of
+    the cloud frame's origin above the road, a parameter estimated robustly from the
+    scan). The winner (middle of the histogram plateau) is refined by least squares
+    over its inliers (offset and slope when they spread over >= 1 m of range, so a
+    curb or a grade change re-anchors the profile). Safeguards: the pitch may change
+    by ``max_pitch_change_deg`` from band to band, by ``ring_max_change_deg`` when the
+    line rests on one ring (a ring on an object face looks like road); a sector whose
+    pitch deviates from its neighbours' median is replaced by it; an unsupported
+    sector continues its own line (borrows its neighbours' before it has any road);
+    ground candidates at the foot of a vertical surface (``column_height_m``) are not
+    ground. A slope ahead, a roll of the vehicle (left and right sectors see
+    different slopes) and a curb (a 0.15 m step, inside the tolerance) are followed.
 
 ``zvar`` (METHODS.md section 3, Li et al.)
     Occupancy grid; a cell whose z standard deviation is below a threshold and
@@ -99,12 +104,17 @@ class GroundConfig:
     ring_max_change_deg: float = 1.0
     """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
     change the road pitch by at most this (a ring on an object face looks like road)."""
+    compact_max_coverage: float = 0.0
+    """> 0: a trusted line in a band beyond ``compact_min_range_m`` whose inliers cover
+    less than this fraction of the sector's azimuth span (a car's ring, not a road ring)
+    is no road: the road continues, the arc's points are not ground; 0: off."""
+    compact_min_range_m: float = 30.0
     neighbour_sectors: int = 2
     sector_outlier_deg: float = 1.0
     """A sector's road pitch deviating more than this from its neighbours' median is
     replaced (an object's lowest ring taken for road)."""
     """A sector with too little support takes the line of its ±N neighbouring sectors."""
-    column_height_m: float = 0.3
+    column_height_m: float = 0.05
     """A ground candidate with a point more than this above it in its ``step_cell_m``
     cell is on a vertical surface (wall, pole or car foot): not ground; 0 disables."""
     column_top_m: float = 2.0
@@ -385,6 +395,13 @@ def line_sweep_ground(
     anchored = np.zeros(n_sectors, dtype=bool)
     tan_prev = np.zeros(n_sectors)
     all_rows = np.arange(n_sectors)
+    arcs = np.full((n_sectors, n_bands, 4), np.nan)
+    # azimuth span the sensor covers in each sector (a forward scanner's edge sectors)
+    smin = np.full(n_sectors, np.inf)
+    smax = np.full(n_sectors, -np.inf)
+    np.minimum.at(smin, sector[fit], az[fit])
+    np.maximum.at(smax, sector[fit], az[fit])
+    sector_span = np.where(np.isfinite(smax - smin), smax - smin, 0.0)
     for k in range(n_bands):
         r_k = edges[k]
         sl = order[bounds[k]:bounds[k + 1]]
@@ -397,6 +414,7 @@ def line_sweep_ground(
         if bright is not None:
             keep |= bright[sl]
         s, dr, dr_true, dz = s[keep], dr[keep], dr_true[keep], dz[keep]
+        az_b = az[sl][keep]
         off = np.zeros(n_sectors)
         sec_r = np.zeros(n_sectors)
         best_tan = tan_prev.copy()
@@ -440,6 +458,26 @@ def line_sweep_ground(
             best_tan, off, trusted = _sector_outliers(
                 anchor_r, anchor_z, off, best_tan, trusted, edges[k + 1],
                 config.neighbour_sectors, config.sector_outlier_deg)
+        if config.compact_max_coverage > 0.0 and r_k >= config.compact_min_range_m and s.size:
+            # a far line resting on a short arc (a car's ring) rather than on a ring
+            # across the sector is no road: continue the road, mark the arc
+            inl = trusted[s] & (np.abs(dz - (off[s] + dr_true * best_tan[s])) <= half_w)
+            amin = np.full(n_sectors, np.inf)
+            amax = np.full(n_sectors, -np.inf)
+            np.minimum.at(amin, s[inl], az_b[inl])
+            np.maximum.at(amax, s[inl], az_b[inl])
+            cover = (amax - amin) / np.maximum(sector_span, 1e-6)
+            compact = trusted & (cover < config.compact_max_coverage)
+            if compact.any():
+                rr = r[sl][keep]
+                rmin = np.full(n_sectors, np.inf)
+                rmax = np.full(n_sectors, -np.inf)
+                np.minimum.at(rmin, s[inl], rr[inl])
+                np.maximum.at(rmax, s[inl], rr[inl])
+                arcs[compact, k] = np.stack([amin, amax, rmin, rmax], 1)[compact]
+                best_tan = np.where(compact, tan_prev, best_tan)
+                off = np.where(compact, 0.0, off)
+                trusted = trusted & ~compact
         z0[:, k] = anchor_z + off + (r_k - anchor_r) * best_tan
         tan_pitch[:, k] = best_tan
         support[:, k] = sup
@@ -455,6 +493,12 @@ def line_sweep_ground(
     sb = sector * n_bands + band
     road = z0.ravel()[sb] + (r - edges[band]) * tan_pitch.ravel()[sb]
     hv = z - road
+    if np.isfinite(arcs[..., 0]).any():
+        arc = arcs.reshape(-1, 4)[sb]
+        on_arc = ((az >= arc[:, 0] - 1e-3) & (az <= arc[:, 1] + 1e-3)
+                  & (r >= arc[:, 2] - 0.3) & (r <= arc[:, 3] + 0.3)
+                  & (np.abs(hv) <= config.ground_tolerance_m))
+        hv = np.where(on_arc, np.maximum(hv, config.ground_tolerance_m + 0.01), hv)
     if all_valid:
         height = hv
         is_ground = hv <= config.ground_tolerance_m

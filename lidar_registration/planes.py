@@ -54,7 +54,7 @@ class PlanarMapConfig:
     """Online EM planar-map parameters (the ``planes`` section of map_building)."""
 
     enabled: bool = True
-    sigma_m: float = 0.05            # measurement noise of the point-to-plane distance
+    sigma_m: float = 0.03            # measurement noise of the point-to-plane distance
     z_max_m: float = 100.0           # range of the uniform non-flat class
     voxel_m: float = 0.35            # downsampling of each update's points
     em_iterations: int = 1           # E/M iterations per update

@@ -39,6 +39,10 @@ from lidar_registration.runtime import Node, QoS, run_node
 
 __all__ = ["GeoreferenceNode", "main"]
 
+#: IMU samples beyond these are rejected 'implausible' (docs/RELIABILITY.md, F1)
+IMU_MAX_ACCEL_MPS2 = 16 * 9.80665
+IMU_MAX_RATE_RADPS = 35.0
+
 
 class GeoreferenceNode(Node):
     """GNSS/INS fusion + georeferencing of every point at its own time."""
@@ -152,6 +156,14 @@ class GeoreferenceNode(Node):
     def on_imu(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
         a, w = msg.linear_acceleration, msg.angular_velocity
+        v = np.array([a.x, a.y, a.z, w.x, w.y, w.z], float)
+        if np.all(np.isfinite(v)) and (np.abs(v[:3]).max() > IMU_MAX_ACCEL_MPS2
+                                       or np.abs(v[3:]).max() > IMU_MAX_RATE_RADPS):
+            # beyond any IMU's range (16 g, 2000 deg/s): one such sample wrecks the filter
+            self.inputs.rejected("imu/data", "implausible",
+                                 f"|a| {np.abs(v[:3]).max():.3g} m/s^2, |w| "
+                                 f"{np.abs(v[3:]).max():.3g} rad/s")
+            return
         rej = self.fusion.add_imu(stamp, [a.x, a.y, a.z], [w.x, w.y, w.z])
         if rej is not None:
             self.inputs.rejected("imu/data", rej.reason, rej.detail)
@@ -388,6 +400,8 @@ class GeoreferenceNode(Node):
         d.set("position_sigma_m", round(float(math.sqrt(max(np.trace(P[:3, :3]), 0.0))), 4))
         d.set("yaw_sigma_deg", round(math.degrees(math.sqrt(max(P[8, 8], 0.0))), 4))
         d.set("clouds_waiting", len(self.waiting))
+        d.set("imu_gaps", f.stats.get("imu_gap", 0))
+        d.set("fix_covariance_defaulted", f.stats.get("fix_covariance_defaulted", 0))
         rej = self.inputs.as_dict().get("points", {})
         d.set("clouds_rejected", rej.get("rejected", 0))
         d.set("clouds_rejected_by_reason", rej.get("rejected_by_reason", {}))

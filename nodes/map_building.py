@@ -46,6 +46,9 @@ class MapBuildingNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        # atomic checkpoints of the map (lidar_registration.map_checkpoint, RELIABILITY.md)
+        self.declare_parameter("checkpoint_path", "")
+        self.declare_parameter("checkpoint_interval_s", 0.0)
         self.config: MapBuildingConfig = self.declare_config(MapBuildingConfig)
         cfg = self.config
         self.mapper = Mapper(cfg)
@@ -73,14 +76,28 @@ class MapBuildingNode(Node):
         self.pending: deque[tuple[int, Any]] = deque()
         self.saved: list[str] = []
         self.last_stamp_ns = 0
+        from lidar_registration.map_checkpoint import MapCheckpointer
+
+        self.checkpointer = MapCheckpointer(
+            self, str(self.get_parameter("checkpoint_path").value),
+            float(self.get_parameter("checkpoint_interval_s").value), cfg.output_dir)
+        self.checkpointer.diagnostics()
 
     # ------------------------------------------------------------------ inputs
     def on_odom(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        T = convert.pose_to_matrix(msg.pose.pose)
+        try:
+            T = convert.pose_to_matrix(msg.pose.pose)
+        except ValueError as exc:
+            self.inputs.rejected(ODOM, "bad_quaternion", str(exc))
+            return
         cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
         if not np.all(np.isfinite(T)):
             self.inputs.rejected(ODOM, "non_finite", "pose not finite")
+            return
+        if msg.header.frame_id.lstrip("/") != self.config.map_frame:
+            self.inputs.rejected(ODOM, "wrong_frame", f"pose in {msg.header.frame_id!r}, "
+                                 f"expected {self.config.map_frame!r}")
             return
         if self.odom and stamp <= self.odom[-1][0]:
             if stamp < self.odom[-1][0] - 1_000_000_000:
@@ -124,6 +141,10 @@ class MapBuildingNode(Node):
             self.inputs.rejected(POINTS, exc.reason, exc.detail)
             return
         stamp = msgs.stamp_to_ns(msg.header.stamp)
+        if stamp == self.last_stamp_ns or any(s == stamp for s, _ in self.pending):
+            self.inputs.rejected(POINTS, "duplicate_stamp", f"cloud at {stamp} ns received "
+                                 "twice")
+            return
         if self.config.input_mode == "sensor":
             self._register(msg, stamp)
             return
@@ -248,6 +269,14 @@ class MapBuildingNode(Node):
             self.inputs.rejected("save_map", "no_output_dir",
                                  "empty save_map request and no output_dir parameter")
             return
+        if self.config.output_dir:  # requests stay inside the configured output directory
+            from lidar_registration.paths import confined_path
+
+            try:
+                target = str(confined_path(self.config.output_dir, target))
+            except ValueError as exc:
+                self.inputs.rejected("save_map", "path_not_confined", str(exc))
+                return
         try:
             self.finalize(Path(target))
         except OSError as exc:
@@ -258,6 +287,7 @@ class MapBuildingNode(Node):
 
     def finalize(self, output_dir: Path) -> dict[str, str]:
         """Write the map products (LAS with CRS, PLY, PCD), planes, per-scan records."""
+        self.checkpointer.save()  # no-op without checkpoint_path
         output_dir = Path(output_dir)
         output_dir.mkdir(parents=True, exist_ok=True)
         crs = map_crs(self.map_config_with_datum())

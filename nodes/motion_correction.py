@@ -88,7 +88,11 @@ class MotionCorrectionNode(Node):
 
     def on_odom(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        T = convert.pose_to_matrix(msg.pose.pose)
+        try:
+            T = convert.pose_to_matrix(msg.pose.pose)
+        except ValueError as exc:
+            self.inputs.rejected("odom", "bad_quaternion", str(exc))
+            return
         v = np.array([msg.twist.twist.linear.x, msg.twist.twist.linear.y,
                       msg.twist.twist.linear.z])
         w = np.array([msg.twist.twist.angular.x, msg.twist.twist.angular.y,
@@ -124,7 +128,12 @@ class MotionCorrectionNode(Node):
             self.inputs.rejected("points", exc.reason, exc.detail)
             return
         arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+        if not arr.dtype.isnative:  # native byte order: a time field appended later must
+            arr = arr.astype(arr.dtype.newbyteorder("="))  # not mix byte orders
         header_ns = msgs.stamp_to_ns(msg.header.stamp)
+        if arr.size == 0:
+            self.inputs.rejected("points", "empty_cloud", "cloud without points")
+            return
         if not all(c in (dtype.names or ()) for c in "xyz"):
             self.inputs.rejected("points", "no_xyz", "cloud has no x/y/z fields")
             return
@@ -174,7 +183,12 @@ class MotionCorrectionNode(Node):
 
     def _process_pending(self) -> None:
         while self.pending and self._ready(self.pending[0]):
-            self._deskew(self.pending.popleft())
+            p = self.pending.popleft()
+            try:
+                self._deskew(p)
+            except Exception as exc:  # noqa: BLE001 - runs in another message's callback:
+                # the sweep must still be accounted, and the next ones processed
+                self.inputs.rejected("points", "deskew_failed", f"{type(exc).__name__}: {exc}")
 
     def _deskew(self, p: _Pending) -> None:
         cfg = self.config

@@ -66,7 +66,11 @@ class ObstacleDetectionNode(Node):
     # -- inputs ----------------------------------------------------------------
     def on_odom(self, msg: Any) -> None:
         """Keep recent odometry poses (ego pose fallback when TF has no fixed frame)."""
-        T = pose_to_matrix(msg.pose.pose)
+        try:
+            T = pose_to_matrix(msg.pose.pose)
+        except ValueError as exc:
+            self.inputs.rejected("odom", "bad_quaternion", str(exc))
+            return
         if not np.all(np.isfinite(T)):
             self.inputs.rejected("odom", "non_finite_pose", "odometry pose has NaN/inf")
             return

@@ -52,7 +52,11 @@ class TemporalFusionNode(Node):
 
     def on_odom(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        T = convert.pose_to_matrix(msg.pose.pose)
+        try:
+            T = convert.pose_to_matrix(msg.pose.pose)
+        except ValueError as exc:
+            self.inputs.rejected("odom", "bad_quaternion", str(exc))
+            return
         if not np.all(np.isfinite(T)):
             self.inputs.rejected("odom", "non_finite", "pose not finite")
             return

@@ -25,9 +25,10 @@ scans), and the simulator truth. Figures (all dotted names ``obstacles.*``):
   ground). The published ``points/ground`` / ``points/obstacles`` do not keep the
   input order, so the evaluator re-runs the library's ground classifier
   (:func:`lidar_registration.ground.classify_ground`, the run's effective
-  ``obstacle_detection`` parameters) on every raw scan of ``output.mcap``, whose point
-  order is the truth order; this is single-scan accuracy (the node classifies fused
-  clouds with the same code). ``ground_accuracy_min`` is the worst scan;
+  ``obstacle_detection`` parameters, the node's ground prior from ``base_height_m`` and
+  ``/tf_static``) on every raw scan of ``output.mcap``, whose point order is the truth
+  order; this is single-scan accuracy (the node classifies fused clouds with the same
+  code). ``ground_accuracy_min`` is the worst scan;
 - ``velocity_rmse_mps``: tracked moving true objects (confirmed tracks matched to a
   moving object), the track's horizontal velocity against the true velocity, in
   ENU. A track in ``map`` is compared directly; in ``odom`` the odom axes are taken
@@ -167,7 +168,7 @@ def _ground_accuracy(run_dir: Path, truth: Any, cfg: Any) -> dict[str, float]:
             return {}
     correct = total = 0
     per_scan = []
-    prior = cfg.ground.sensor_height_m
+    prior = _ground_prior(reader, cfg)
     for bm in reader.messages([topic]):
         msg = bm.message()
         k = truth.scan_index(stamp_to_ns(msg.header.stamp))
@@ -190,6 +191,22 @@ def _ground_accuracy(run_dir: Path, truth: Any, cfg: Any) -> dict[str, float]:
     return {"obstacles.ground_accuracy": correct / total,
             "obstacles.ground_accuracy_min": float(np.min(per_scan)),
             "obstacles.ground_scans": len(per_scan)}
+
+
+def _ground_prior(reader: Any, cfg: Any) -> float:
+    """The ground prior the node uses: ``base_height_m`` + z of the LiDAR in
+    ``base_link`` (``/tf_static`` of the run) when ``base_height_m >= 0``, else
+    ``ground.sensor_height_m``."""
+    if cfg.base_height_m < 0.0 or "/tf_static" not in reader.topics():
+        return cfg.ground.sensor_height_m
+    from lidar_registration.msgs.convert import transform_to_matrix
+
+    for bm in reader.messages(["/tf_static"]):
+        for tf in bm.message().transforms:
+            if (tf.header.frame_id.strip("/") == "base_link"
+                    and tf.child_frame_id.strip("/") == "lidar"):
+                return cfg.base_height_m + float(transform_to_matrix(tf.transform)[2, 3])
+    return cfg.ground.sensor_height_m
 
 
 def _truth_objects_at(truth: Any, stamp_true_ns: int, scan_k: int, n_fused: int,

@@ -133,9 +133,8 @@ def test_injected_faults_visible_on_diagnostics(injected_run):
     assert shown >= 10
 
 
-@pytest.mark.xfail(strict=True, reason="F3: a zero-quaternion Odometry raises in "
-                   "pose_to_matrix (motion_correction, temporal_fusion, obstacle_detection)")
 def test_injected_faults_never_counted_as_exception(injected_run):
+    """No injected message ends as 'exception' (a missing check) on any node (F3 fixed)."""
     _run, summary, _counts, _ = injected_run
     exc = {(n, t): c["rejected_by_reason"]["exception"]
            for n, node in summary["nodes"].items() for t, c in node["inputs"].items()
@@ -176,18 +175,19 @@ def test_imu_gap_of_1s(imu_gap_run, short_drive, clean_error):
     _not_worse(_georef_error(run, short_drive), clean_error)
 
 
-@pytest.mark.xfail(strict=True, reason="F10: an IMU gap is only counted in summary.json "
-                   "(fusion_stats.imu_gap) and logged: no /diagnostics value or level")
 def test_imu_gap_visible_on_diagnostics(imu_gap_run):
+    """The gap is counted on georeference's /diagnostics (imu_gaps: 0 before, >= 1 after;
+    fixed F10)."""
     run, _summary, _counts = imu_gap_run
-    seen = set()
+    gaps = []
     for bm in BagReader(run / "output.mcap").messages(topics=["/diagnostics"]):
         for st in msgs.deserialize(bm.data, bm.typename).status:
             if st.name == "georeference":
-                seen |= {kv.key for kv in st.values if "gap" in kv.key}
-                if "gap" in st.message.lower():
-                    seen.add(st.message)
-    assert seen
+                values = {kv.key: kv.value for kv in st.values}
+                gaps.append((bm.log_time_ns, int(values["imu_gaps"])))
+    t0 = BagReader(run / "output.mcap").time_span_ns()[0]
+    assert all(n == 0 for t, n in gaps if t < t0 + 2.0e9), gaps
+    assert gaps[-1][1] >= 1, gaps
 
 
 def test_bag_loop_clock_jump_backwards(short_drive, tmp_path, clean_error):
@@ -231,9 +231,9 @@ def test_out_of_order_and_duplicate_stamps(short_drive, tmp_path, clean_error):
     _not_worse(_georef_error(tmp_path / "run", short_drive), clean_error)
 
 
-@pytest.mark.xfail(strict=True, reason="F8: a cloud received twice (same header stamp) is "
-                   "processed twice: map_building registers and inserts it again")
 def test_duplicate_cloud_not_mapped_twice(short_drive, tmp_path):
+    """A cloud received twice (same header stamp) is registered once; the copy is
+    rejected 'duplicate_stamp' by map_building (fixed F8)."""
     bag, counts = _faulty_bag(tmp_path, short_drive, "dup",
                               lambda b, o: fb.reorder(b, o, ("/points",), every=10**9,
                                                       duplicate_every=4))
@@ -242,6 +242,9 @@ def test_duplicate_cloud_not_mapped_twice(short_drive, tmp_path):
     scans = json.loads((tmp_path / "run" / "map_scans.json").read_text())["scans"]
     stamps = [s["stamp_ns"] for s in scans]
     assert len(stamps) == len(set(stamps))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    c = summary["nodes"]["map_building"]["inputs"]["points/georeferenced"]
+    assert c["rejected_by_reason"].get("duplicate_stamp", 0) >= 1, c
 
 
 def test_lidar_stop_and_restart(short_drive, tmp_path, clean_error):

@@ -24,7 +24,6 @@ from lidar_registration import msgs  # noqa: E402
 from lidar_registration.io.bags import BagReader, read_mcap_stream  # noqa: E402
 from lidar_registration.paths import confined_path  # noqa: E402
 
-
 # ------------------------------------------------------------------- crash of process
 
 
@@ -110,10 +109,9 @@ def test_finalize_writes_only_inside_output_dir(node, tmp_path: Path, monkeypatc
     assert not _files(work)
 
 
-@pytest.mark.xfail(strict=True, reason="F9: map_building's save_map (std_msgs/String) "
-                   "writes the map into any directory the message names, outside "
-                   "output_dir too (no confined_path)")
 def test_save_map_outside_output_dir_refused(tmp_path: Path):
+    """With output_dir set, a save_map request naming a directory outside it is rejected
+    'path_not_confined' and nothing is written there (fixed F9)."""
     import hostile_harness as hh
 
     out = tmp_path / "out"
@@ -125,7 +123,7 @@ def test_save_map_outside_output_dir_refused(tmp_path: Path):
             "std_msgs/msg/String")(data=target), h.now_ns + 1000)
     acc = h.node.inputs.as_dict()["save_map"]
     assert not elsewhere.exists()
-    assert acc["rejected"] == 2, acc
+    assert acc["rejected_by_reason"] == {"path_not_confined": 2}, acc
 
 
 def test_save_map_inside_output_dir_works(tmp_path: Path):

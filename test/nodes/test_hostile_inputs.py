@@ -60,19 +60,6 @@ OVERRIDE = {
 
 #: known gaps: (node, item) -> the finding (docs/RELIABILITY.md "Open findings")
 FINDINGS = {
-    ("georeference", "imu_absurd_accel"):
-        "F1: a 1e6 m/s^2 IMU sample is used; the filter diverges and the following good "
-        "fixes fail the innovation gate (~1 km residuals)",
-    ("motion_correction", "zero_points"):
-        "F2: an empty cloud is deferred, then MotionCorrector.correct raises in a later "
-        "IMU/odom callback: the cloud is never accounted (pending for ever)",
-    ("motion_correction", "odom_zero_quaternion"):
-        "F3: pose_to_matrix raises ValueError on a zero quaternion (counted 'exception')",
-    ("temporal_fusion", "odom_zero_quaternion"): "F3: zero quaternion -> 'exception'",
-    ("obstacle_detection", "odom_zero_quaternion"): "F3: zero quaternion -> 'exception'",
-    ("map_building", "odom_zero_quaternion"): "F3: zero quaternion -> 'exception'",
-    ("map_building", "odom_wrong_frame"):
-        "F4: odometry/georeferenced in a frame other than map_frame is used as the prior",
 }
 
 
@@ -272,14 +259,10 @@ def test_georeference_queue_memory_bounded():
 # ---------------------------------------------------------------------------- byte order
 
 
-@pytest.mark.parametrize("node", [pytest.param(n, marks=[pytest.mark.xfail(
-    strict=True, reason="F5: a big-endian cloud is deferred, then create_cloud_from_array "
-    "raises 'fields of mixed byte order' (appended little-endian time field) in a later "
-    "callback: the cloud is never accounted")] if n == "motion_correction" else [])
-    for n in hh.NODES])
+@pytest.mark.parametrize("node", hh.NODES)
 def test_big_endian_cloud_is_settled(node):
     """A valid big-endian cloud (is_bigendian = true) is used, or rejected with a reason;
-    never held for ever or lost (found by test_node_fuzz)."""
+    never held for ever or lost (found by test_node_fuzz: F5, fixed in motion_correction)."""
     h = hh.Harness(node)
     h.warm_up()
     h.align("cloud")

@@ -5,8 +5,8 @@ patterns: NaN, Inf, 1e38, denormals; plus arbitrary layouts), random Imu / NavSa
 Odometry field values (NaN, Inf, huge, negative and out-of-range stamps), each delivered
 through ``ReplayContext.inject`` into a warmed-up node between good messages
 (hostile_harness). Properties: no exception escapes the executor, the message is not
-counted as ``exception`` (that means a missing check: the known ones are the corpus
-findings F1-F4, filtered out here and tested as xfail in test_hostile_inputs.py), it is
+counted as ``exception`` (that means a missing check; the ones found, F1-F5 in
+docs/RELIABILITY.md, are fixed), it is
 settled (used or rejected, not held for ever), every rejection reason is a short code
 shown on /diagnostics, and the node still uses the next good cloud. Bounded examples
 and a deadline catch hangs.
@@ -14,7 +14,6 @@ and a deadline catch hangs.
 
 from __future__ import annotations
 
-import math
 import sys
 from datetime import timedelta
 from pathlib import Path
@@ -165,26 +164,6 @@ def _odometry(h, d):
     return m
 
 
-def _implausible_imu(msg) -> bool:
-    a, w = msg.linear_acceleration, msg.angular_velocity
-    return max(abs(a.x), abs(a.y), abs(a.z)) > 500.0 or max(abs(w.x), abs(w.y), abs(w.z)) > 50.0
-
-
-def _known_finding(node: str, kind: str, msg, out) -> bool:
-    """The known findings (test_hostile_inputs / docs/RELIABILITY.md): F2 / F5 an empty or
-    big-endian cloud held for ever by motion_correction, F3 a zero / non-finite quaternion
-    counted as 'exception' by the pose users."""
-    if kind == "cloud":
-        return node == "motion_correction" and out.result == "pending" and \
-            (int(msg.width) * int(msg.height) == 0 or bool(msg.is_bigendian))
-    if kind != "odom" or node == "georeference":
-        return False
-    q = msg.pose.pose.orientation
-    v = np.array([q.x, q.y, q.z, q.w])
-    return not np.all(np.isfinite(v)) or float(np.linalg.norm(v)) < 1e-9 or \
-        not math.isfinite(float(np.linalg.norm(v)))
-
-
 def _check(name: str, kind: str, msg) -> None:
     h = harness(name)
     topic = h.subs[kind]
@@ -198,13 +177,6 @@ def _check(name: str, kind: str, msg) -> None:
     good_cloud_used = out.good_used if kind == "cloud" else None
     if not out.clean or out.result == "pending":
         _HARNESS.pop(name, None)  # the next example gets a fresh node
-    if (out.result == "pending" or "exception" in out.reasons) and \
-            _known_finding(name, kind, msg, out):
-        return
-    if name == "georeference" and kind == "imu" and _implausible_imu(msg) and \
-            (out.result == "used" or "exception" in out.reasons):
-        return  # F1: no plausibility bound on IMU values (used: the filter diverges;
-        # 1e308: 'exception' math domain error)
     if out.result == "pending" and msgs.stamp_to_ns(msg.header.stamp) > h.now_ns:
         return  # stamped ahead of the stream: held until data time reaches it (bounded
         # by the end of the run, see test_every_message_accounted_after_the_corpus)
@@ -222,8 +194,9 @@ def _check(name: str, kind: str, msg) -> None:
 
 def _describe(msg) -> str:
     if hasattr(msg, "fields"):
+        fields = [(f.name, f.offset, f.datatype, f.count) for f in msg.fields]
         return (f"{msg.width}x{msg.height} step {msg.point_step}/{msg.row_step} "
-                f"{len(msg.data)} B fields {[(f.name, f.offset, f.datatype, f.count) for f in msg.fields]}"
+                f"{len(msg.data)} B big-endian {msg.is_bigendian} fields {fields}"
                 f" stamp {msg.header.stamp} frame {msg.header.frame_id!r}")
     return repr(msg)[:400]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import logging
 import os
 import signal
@@ -21,7 +23,8 @@ from lidar_registration.checkpoint import (
 )
 
 
-def _state(i: int) -> dict:
+def _state(i):
+    """The state of index i (its source is also run by the kill test's writer)."""
     n = 50_000 + (i * 7919) % 150_000
     return {"values": np.full(n, float(i)), "ids": np.arange(n % 97, dtype=np.int32),
             "voxels": np.full((3, 4), i, np.int64), "i": i, "n": n,
@@ -87,8 +90,6 @@ def test_unstorable_state_refused_and_old_checkpoint_kept(tmp_path):
 
 _WRITER = r"""
 import sys, numpy as np
-sys.path.insert(0, {test_dir!r})
-from test_checkpoint import _state
 from lidar_registration.checkpoint import load_checkpoint, save_checkpoint
 path = sys.argv[1]
 old = load_checkpoint(path)
@@ -106,7 +107,7 @@ def test_kill_9_always_leaves_a_complete_checkpoint(tmp_path):
     and a restarted writer resumes from it."""
     path = tmp_path / "map.ckpt"
     script = tmp_path / "writer.py"
-    script.write_text(_WRITER.format(test_dir=str(Path(__file__).parent)))
+    script.write_text("import numpy as np\n" + inspect.getsource(_state) + _WRITER)
     rng = np.random.default_rng(11)
     last_i = -1
     starts = []
@@ -136,3 +137,132 @@ def test_kill_9_always_leaves_a_complete_checkpoint(tmp_path):
     assert last_i > 0 and starts[-1] > 0 and starts == sorted(starts)
     # stale temporary files from killed writers do not pile up
     assert len(stale_temp_files(path)) <= 1
+
+
+# ------------------------------------------------------------------ the map building state
+
+
+@functools.cache
+def _mapping_harness():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "nodes"))
+    import hostile_harness as hh
+
+    h = hh.Harness("map_building")
+    h.warm_up()
+    h.play_for(1.0)
+    return hh, h
+
+
+def test_mapper_state_round_trip_resumes_identically(tmp_path):
+    """Save the mapper mid-run, restore into a fresh Mapper: same map, path, correction,
+    records; the next scan registers on both to nearly the same pose (not bit-identical:
+    the restored mapper rebuilds its registration target around the new scan)."""
+    from lidar_registration.map_checkpoint import mapper_state, restore_mapper
+    from lidar_registration.mapping import Mapper
+
+    hh, h = _mapping_harness()
+    m0 = h.node.mapper
+    path = save_checkpoint(tmp_path / "map.ckpt", mapper_state(m0, h.now_ns))
+    m1 = Mapper(h.node.config)
+    n = restore_mapper(m1, load_checkpoint(path))
+    assert n == m0.map.n_points > 1000
+    a = np.asarray(sorted(map(tuple, m0.points())))
+    b = np.asarray(sorted(map(tuple, m1.points())))
+    assert np.array_equal(a, b)
+    assert np.array_equal(m0.C, m1.C) and np.array_equal(m0.P, m1.P)
+    assert [t for t, _ in m0.path] == [t for t, _ in m1.path]
+    assert len(m1.records) == len(m0.records)
+    # the next scan: same input to both mappers
+    from lidar_registration.msgs import pointcloud2 as pc2
+
+    _topic, _t, cloud = h.good_message("cloud", int((h.now_ns - hh.T0_NS) / 1e8) + 1)
+    stamp = hh.msgs.stamp_to_ns(cloud.header.stamp)
+    arr = pc2.read_points(cloud)
+    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(float)
+    T = h._pose(stamp)
+    cov = np.diag([0.02 ** 2] * 3 + [0.002 ** 2] * 3)
+    r0 = m0.process(stamp, xyz, T, cov)
+    r1 = m1.process(stamp, xyz, T, cov)
+    assert r0.accepted and r1.accepted
+    d = np.linalg.norm(r0.T_map_base[:3, 3] - r1.T_map_base[:3, 3])
+    assert d < 0.3, d
+
+
+def test_mapper_state_of_other_voxel_size_refused(tmp_path):
+    from lidar_registration.map_checkpoint import mapper_state, restore_mapper
+    from lidar_registration.mapping import MapBuildingConfig, Mapper
+    from lidar_registration.voxel_map import VoxelMapConfig
+
+    _hh, h = _mapping_harness()
+    st = mapper_state(h.node.mapper)
+    other = MapBuildingConfig(voxel_map=VoxelMapConfig(
+        voxel_size_m=h.node.config.voxel_map.voxel_size_m * 2))
+    with pytest.raises(ValueError, match="voxel size"):
+        restore_mapper(Mapper(other), st)
+
+
+_NODE_WRITER = r"""
+import sys
+sys.path.insert(0, {nodes_dir!r})
+import hostile_harness as hh
+h = hh.Harness("map_building", overrides={overrides!r})
+h.warm_up()
+while True:
+    h.play_for(0.5)
+    print(h.now_ns, h.node.mapper.map.n_points, flush=True)
+"""
+
+
+def test_map_building_node_resumes_after_kill_9(tmp_path):
+    """A map_building node checkpointing every 0.5 s of data is SIGKILLed mid-run; a node
+    restarted with the same parameters resumes from the checkpoint (map, scans) and keeps
+    mapping."""
+    import json as _json
+
+    out = tmp_path / "out"
+    over = {"output_dir": str(out), "checkpoint_path": "map.ckpt",
+            "checkpoint_interval_s": 0.5}
+    script = tmp_path / "node.py"
+    script.write_text(_NODE_WRITER.format(
+        nodes_dir=str(Path(__file__).resolve().parents[1] / "nodes"),
+        overrides=_json.loads(_json.dumps(over))))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                            stderr=subprocess.DEVNULL)
+    try:
+        lines = [proc.stdout.readline() for _ in range(4)]
+        assert all(lines), lines
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        proc.stdout.close()
+    state = load_checkpoint(out / "map.ckpt")
+    assert state is not None and len(state["map_points"]) > 1000
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "nodes"))
+    import hostile_harness as hh
+
+    h = hh.Harness("map_building", overrides=over)
+    node = h.node
+    assert node.mapper.map.n_points == len(state["map_points"])
+    assert len(node.mapper.records) == len(state["records"]) > 0
+    node.update_diagnostics()
+    assert node.diagnostics.values.get("checkpoint") == "resumed"
+    n0 = node.mapper.map.n_points
+    used0 = node.inputs.as_dict().get("points/georeferenced", {}).get("used", 0)
+    h.warm_up()
+    assert node.inputs.as_dict()["points/georeferenced"]["used"] > used0
+    assert node.mapper.map.n_points >= n0
+
+
+def test_map_building_checkpoint_path_escaping_output_dir_refused(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "nodes"))
+    import hostile_harness as hh
+
+    out = tmp_path / "out"
+    h = hh.Harness("map_building", overrides={
+        "output_dir": str(out), "checkpoint_path": "../escape.ckpt",
+        "checkpoint_interval_s": 0.2})
+    h.warm_up()
+    h.node.update_diagnostics()
+    assert h.node.diagnostics.values.get("checkpoint") == "refused"
+    assert not (tmp_path / "escape.ckpt").exists()

@@ -147,3 +147,27 @@ def test_reflectance_keeps_bright_points_in_the_histogram():
 def test_config_rejects_bad_values(kw):
     with pytest.raises(ValueError):
         GroundConfig(**kw)
+
+
+def _rings(radii, z, az_span=(-np.pi, np.pi), n=720):
+    az = np.linspace(az_span[0], az_span[1], n, endpoint=False)
+    return np.vstack([np.c_[r * np.cos(az), r * np.sin(az), np.full(n, zr)]
+                      for r, zr in zip(radii, np.broadcast_to(z, len(radii)))])
+
+
+def test_compact_far_arc_is_not_road():
+    """A single short arc far out (one ring on a car at 45 m) that lies on the road line
+    extrapolated from the near rings (the road itself curves away below it) is road by
+    height; by its azimuth extent (4 degrees of a 10 degree sector) it is not."""
+    radii = np.array([6.7, 7.8, 9.3, 11.2, 14.0, 18.5, 27.4])
+    road = _rings(radii, -1.8 - 0.01 * radii)
+    car = _rings([45.0], -1.8 - 0.45, az_span=(np.radians(-2), np.radians(2)), n=40)
+    far_ring = _rings([70.0], -1.8 - 0.7 - 0.6)     # the road 0.6 m below the line there
+    pts = np.vstack([road, car, far_ring])
+    is_car = np.r_[np.zeros(len(road), bool), np.ones(len(car), bool),
+                   np.zeros(len(far_ring), bool)]
+    base = classify_ground(pts, GroundConfig(sensor_height_m=1.8))
+    assert base.is_ground[is_car].mean() > 0.5      # the plain profile takes it for road
+    res = classify_ground(pts, GroundConfig(sensor_height_m=1.8, compact_max_coverage=0.3))
+    assert not res.is_ground[is_car].any()
+    assert res.is_ground[~is_car][: len(road)].mean() > 0.995
