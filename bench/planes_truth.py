@@ -31,9 +31,10 @@ def keyframes(sim_dir, every_m: float = 1.0, sigma_m: float | None = None, seed:
     truth = pathlib.Path(sim_dir) / "truth"
     scen = json.loads((truth / "scenario.json").read_text())
     sigma = scen["lidar"]["range_sigma_m"] if sigma_m is None else sigma_m
-    z = np.load(truth / "points_truth.npz")
-    if "hit_enu" not in z.files:
-        raise ValueError(f"{sim_dir}: simulate with --full-truth (hit_enu needed)")
+    with np.load(truth / "points_truth.npz") as npz:
+        if "hit_enu" not in npz.files:
+            raise ValueError(f"{sim_dir}: simulate with --full-truth (hit_enu needed)")
+        z = {k: npz[k] for k in ("offsets", "point_stamps_ns", "hit_enu")}
     t, pos, _ = load_tum(truth / "poses_lidar.tum")
     off = z["offsets"]
     rng = np.random.default_rng(seed)

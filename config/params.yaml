@@ -173,11 +173,13 @@ obstacle_detection:
       max_pitch_change_deg: 5.0    # road pitch change from one band to the next
       ring_spread_m: 1.0           # a line on one ring (inliers within this) may change
       ring_max_change_deg: 1.0     # ... the pitch by at most this
+      compact_max_coverage: 0.0    # > 0 (0.3 for spinning sensors): a far line on a short
+      compact_min_range_m: 30.0    # ... arc (a car's ring) is no road
       neighbour_sectors: 2         # a sector with no road yet borrows +-N sectors' line
       sector_outlier_deg: 1.0      # a sector pitch this far from its neighbours' median
       fit_max_points: 12000        # fit on a subsample (thinning points nearer than ...)
       fit_dense_range_m: 20.0
-      column_height_m: 0.3         # candidate with raised points above it in its cell: wall foot
+      column_height_m: 0.05        # candidate with raised points above it in its cell: wall foot
       column_top_m: 2.0
       step_height_m: 0.0           # > 0: candidates above their 3x3 cells' lowest point (off)
       step_cell_m: 0.25

@@ -257,6 +257,53 @@ def match_planes(src: list[PlaneFeature], tgt: list[PlaneFeature], T_target_sour
     return matches
 
 
+def _fit_plane(points: np.ndarray, sign_ref: np.ndarray, config: AlignConfig) -> PlaneFeature:
+    mu = points.mean(axis=0)
+    _, sv, vt = np.linalg.svd(points - mu, full_matrices=False)
+    n = vt[2] if vt[2] @ sign_ref >= 0 else -vt[2]
+    u = vt[0]
+    v = np.cross(n, u)
+    rel = points - mu
+    a, b = rel @ u, rel @ v
+    N = len(points)
+    rms = sv[2] / np.sqrt(N)
+    lam2 = max((sv[1] ** 2) / N, 1e-6)
+    sigma = max(rms, config.sigma_m / 3)
+    s_n = float(np.hypot(sigma / np.sqrt(N * lam2), config.normal_sigma_floor_rad))
+    s_d = float(np.hypot(sigma / np.sqrt(N), config.offset_sigma_floor_m))
+    center = mu + 0.5 * (a.min() + a.max()) * u + 0.5 * (b.min() + b.max()) * v
+    return PlaneFeature(normal=n, offset=float(n @ mu), center=center, axis_u=u, axis_v=v,
+                        extent=np.array([np.ptp(a), np.ptp(b)]), points=points,
+                        sigma_normal_rad=s_n, sigma_offset_m=s_d)
+
+
+def overlap_planes(src: list[PlaneFeature], tgt: list[PlaneFeature],
+                   matches: list[tuple[int, int, float]], T_target_source: np.ndarray,
+                   config: AlignConfig | None = None, radius_m: float | None = None):
+    """Re-fit each matched pair on the common patch only (points within ``radius_m`` of the
+    other dataset's support under the current transform): conjugate planes are then the
+    same physical patch, which matters for surfaces that are only nearly flat."""
+    c = config or AlignConfig()
+    r = radius_m if radius_m is not None else 2.0 * c.plane_voxel_m
+    sR = T_target_source[:3, :3]
+    R = sR / np.cbrt(np.linalg.det(sR))
+    new_s, new_t, new_m = [], [], []
+    for i, j, sgn in matches:
+        ps, pt = src[i].points, tgt[j].points
+        ps_t = apply_similarity(T_target_source, ps)
+        ds, _ = cKDTree(pt).query(ps_t, distance_upper_bound=r)
+        dt, _ = cKDTree(ps_t).query(pt, distance_upper_bound=r)
+        ms, mt = ds < r, dt < r
+        if ms.sum() < c.min_plane_support // 2 or mt.sum() < c.min_plane_support // 2:
+            continue
+        fs = _fit_plane(ps[ms], src[i].normal, c)
+        ft = _fit_plane(pt[mt], sgn * (R @ fs.normal), c)
+        new_m.append((len(new_s), len(new_t), 1.0))
+        new_s.append(fs)
+        new_t.append(ft)
+    return new_s, new_t, new_m
+
+
 def conjugate_features(src: list[PlaneFeature], tgt: list[PlaneFeature],
                        matches: list[tuple[int, int, float]], config: AlignConfig | None = None
                        ) -> tuple[ConjugateFeatures, list[np.ndarray]]:
@@ -349,7 +396,10 @@ def align_clouds(points_source: np.ndarray, points_target: np.ndarray,
     feats, plane_pts, res = None, None, None
     for ang, off in zip(c.match_angle_deg, c.match_offset_m):
         matches = match_planes(planes_s, planes_t, T, ang, off, c.overlap_slack_m)
-        f, pp = conjugate_features(planes_s, planes_t, matches, c)
+        if res is not None:  # a good transform: conjugate patches, not whole planes
+            f, pp = conjugate_features(*overlap_planes(planes_s, planes_t, matches, T, c), c)
+        else:
+            f, pp = conjugate_features(planes_s, planes_t, matches, c)
         try:
             r = estimate_similarity(f, fix_scale=c.fix_scale)
         except SimilarityError as err:

@@ -48,3 +48,20 @@ def vlp32_bag() -> Path:
 def husky_bag() -> Path:
     """rosbag2 folder: Husky GNSS / IMU / odometry drive."""
     return _need(HUSKY_BAG)
+
+
+@pytest.fixture(autouse=True)
+def _restore_package_log_levels():
+    """A test that quietens the package's loggers must not silence the next test's
+    log assertions: every ``lidar_registration*`` logger level is restored afterwards."""
+    import logging
+
+    def levels() -> dict[str, int]:
+        names = ["lidar_registration"] + [
+            n for n in logging.root.manager.loggerDict if n.startswith("lidar_registration.")]
+        return {n: logging.getLogger(n).level for n in names}
+
+    saved = levels()
+    yield
+    for name, _level in levels().items():
+        logging.getLogger(name).setLevel(saved.get(name, logging.NOTSET))
