@@ -288,7 +288,7 @@ def overlap_planes(src: list[PlaneFeature], tgt: list[PlaneFeature],
     sR = T_target_source[:3, :3]
     R = sR / np.cbrt(np.linalg.det(sR))
     new_s, new_t, new_m = [], [], []
-    for i, j, sgn in matches:
+    for i, j, _sgn in matches:
         ps, pt = src[i].points, tgt[j].points
         ps_t = apply_similarity(T_target_source, ps)
         ds, _ = cKDTree(pt).query(ps_t, distance_upper_bound=r)
@@ -297,7 +297,7 @@ def overlap_planes(src: list[PlaneFeature], tgt: list[PlaneFeature],
         if ms.sum() < c.min_plane_support // 2 or mt.sum() < c.min_plane_support // 2:
             continue
         fs = _fit_plane(ps[ms], src[i].normal, c)
-        ft = _fit_plane(pt[mt], sgn * (R @ fs.normal), c)
+        ft = _fit_plane(pt[mt], R @ fs.normal, c)
         new_m.append((len(new_s), len(new_t), 1.0))
         new_s.append(fs)
         new_t.append(ft)
@@ -334,7 +334,8 @@ def conjugate_features(src: list[PlaneFeature], tgt: list[PlaneFeature],
                 if sin < 0.5:
                     continue
                 lt = np.cross(pt[a, :3], pt[b, :3])
-                for P_, C_, l_, out in ((ps, centres_s, ls, lines_s), (pt, centres_t, lt, lines_t)):
+                pairs = ((ps, centres_s, ls, lines_s), (pt, centres_t, lt, lines_t))
+                for P_, C_, l_, out in pairs:
                     l_ = l_ / np.linalg.norm(l_)
                     A = np.vstack([P_[a, :3], P_[b, :3], l_])
                     x = np.linalg.solve(A, [P_[a, 3], P_[b, 3], l_ @ (0.5 * (C_[a] + C_[b]))])

@@ -42,6 +42,8 @@ __all__ = ["GeoreferenceNode", "main"]
 #: IMU samples beyond these are rejected 'implausible' (docs/RELIABILITY.md, F1)
 IMU_MAX_ACCEL_MPS2 = 16 * 9.80665
 IMU_MAX_RATE_RADPS = 35.0
+#: clouds whose per-point times span more than this are rejected 'sweep_too_long' (F7)
+MAX_SWEEP_S = 1.0
 
 
 class GeoreferenceNode(Node):
@@ -255,6 +257,10 @@ class GeoreferenceNode(Node):
         off = int(round(self.calib.lidar_clock_offset_s * 1e9))
         t_min, t_max = (int(stamps.min()) + off, int(stamps.max()) + off) if len(stamps) \
             else (header_ns + off, header_ns + off)
+        if t_max - t_min > MAX_SWEEP_S * 1e9:  # said now, not after max_wait_s
+            self.inputs.rejected("points", "sweep_too_long", f"per-point times span "
+                                 f"{(t_max - t_min) * 1e-9:.3f} s > {MAX_SWEEP_S} s")
+            return
         item = (msg, arr, stamps, t_min, t_max, self.get_clock().now_ns())
         if self.cfg.offline_smoothing:
             if self._spool_dir is None:

@@ -157,6 +157,11 @@ class MotionCorrectionNode(Node):
             self.get_logger().info(f"no time field in the cloud: per-point times from {source}",
                                    throttle_duration_sec=30.0)
         usable = valid & np.all(np.isfinite(xyz), axis=1)
+        span_s = float(np.ptp(stamps[usable])) * 1e-9 if usable.any() else 0.0
+        if span_s > self.config.max_sweep_s:  # said now, not after waiting for ego-motion
+            self.inputs.rejected("points", "sweep_too_long", f"per-point times span "
+                                 f"{span_s:.3f} s > max_sweep_s {self.config.max_sweep_s}")
+            return
         t_hi = int(stamps[usable].max()) if usable.any() else header_ns
         t_hi = max(t_hi, header_ns) + round(self.config.lidar_clock_offset_s * 1e9)
         self.pending.append(_Pending(array=arr, header_ns=header_ns,

@@ -66,6 +66,13 @@ def run(args: argparse.Namespace) -> int:
         if "calibration" in calibration and isinstance(calibration["calibration"], dict):
             calibration = calibration["calibration"]
     params_file = args.params_file or default_params_file()
+    if args.params_file is None:
+        # the shipped params.yaml holds the live defaults; offline ones win over it
+        from lidar_registration.offline import PROCESS_DEFAULTS
+
+        for node, values in PROCESS_DEFAULTS.items():
+            for key, value in values.items():
+                overrides.setdefault(node, {}).setdefault(key, value)
     try:
         summary = process_bag(bag, out, params_file=params_file, topics=topics,
                               nodes=args.nodes.split(",") if args.nodes else None,

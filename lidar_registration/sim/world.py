@@ -419,7 +419,7 @@ def add_traffic(world: World, t_s, s_ego, seed: int) -> None:
             side = rng.choice([-1.0, 1.0])
             v = rng.uniform(1.0, 1.6) * rng.choice([-1.0, 1.0])
             objs.append(MovingObject(next_id, "pedestrian", (0.5, 0.6, 1.75), side *
-                                     rng.uniform(6.8, 8.3), ego_s(tm) + rng.uniform(5, 25) -
+                                     rng.uniform(6.0, 7.0), ego_s(tm) + rng.uniform(5, 25) -
                                      v * tm, v, 0.3, ped))
             next_id += 1
     elif world.scenario == "highway":

@@ -131,6 +131,16 @@ def test_hostile_item(node, item):
                        f"used, other rejections {out.other_rejections}")
 
 
+@pytest.mark.parametrize("node", ["georeference", "motion_correction"])
+def test_implausible_sweep_rejected_on_arrival(node):
+    """A cloud whose per-point times span 100 s is rejected at once ('sweep_too_long'),
+    not held until a timeout under a misleading reason (fixed F7)."""
+    _h, outcomes, _ = corpus_run(node)
+    out = outcomes["times_outside_sweep"]
+    assert out.result == "rejected" and out.reason == "sweep_too_long", out
+    assert out.settle_s == 0.0
+
+
 def test_layout_faults_get_the_decoder_reason_on_every_node():
     """Malformed layouts are rejected by every node with the same validate_cloud reason."""
     expected = {}

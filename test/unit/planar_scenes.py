@@ -26,8 +26,9 @@ def corridor(length=60.0, width=4.0, height=3.0):
     ]
 
 
-def urban(length=120.0, street=16.0):
-    """Ground plus façades of separate buildings (with gaps) on both sides of a street."""
+def urban(length=120.0, street=16.0, end_walls=False, depth=8.0):
+    """Ground plus façades of separate buildings (with gaps) on both sides of a street;
+    ``end_walls`` adds the buildings' side walls (normal along the street)."""
     ex, ey, ez = np.eye(3)
     out = [rect([length / 2, 0, 0], ex, ey, length / 2 + 10, street / 2 + 2)]
     x = 0.0
@@ -40,6 +41,11 @@ def urban(length=120.0, street=16.0):
             setback = rng.uniform(0, 1.5)
             y = side * (street / 2 + setback)
             out.append(rect([x + w / 2, y, h / 2], ex if side > 0 else -ex, ez, w / 2, h / 2))
+            if end_walls:
+                yc = y + side * depth / 2
+                out.append(rect([x, yc, h / 2], ey if side > 0 else -ey, ez, depth / 2, h / 2))
+                out.append(rect([x + w, yc, h / 2], -ey if side > 0 else ey, ez, depth / 2,
+                                h / 2))
             x += w + rng.uniform(4, 8)
     return out
 

@@ -19,7 +19,7 @@ from lidar_registration.sim import SimConfig, simulate_drive, write_drive
 #: sha256 of the arrays of SimConfig(duration_s=1.0, seed=42, horizontal_resolution_deg=1.0)
 #: (regenerate with ``digest(simulate_drive(cfg))`` only when
 #: the simulator's physics deliberately change, and say so in the commit).
-DIGEST_SEED42 = "61b0cc2af2fd5ece58ad9620138e027a1439381f53c5632f201992bc3e4363eb"
+DIGEST_SEED42 = "86fce460f5c876a8861d0f4a3739ed327fdf5d5ebc182b0b5f4aa67fb8b0d2d4"
 
 
 def digest(drive) -> str:
