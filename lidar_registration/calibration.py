@@ -37,12 +37,21 @@ log = logging.getLogger(__name__)
 @dataclass
 class ControlObservations:
     """``stamps_ns`` (M,) LiDAR clock, ``points_lidar`` (M, 3), ``points_map`` (M, 3),
-    ``target_ids`` (M,) (for reporting)."""
+    ``target_ids`` (M,) (for reporting), optional ``normals_map`` (M, 3).
+
+    Where an observation has a finite ``normals_map`` row (a plate target whose surveyed
+    centre and normal are known, observed as the centroid of its returns), only two
+    components of its residual are used: along the plate normal and along the plate's
+    horizontal in-plane axis. The third (the plate's in-plane "up" axis) is dropped: a
+    scanner's rings sample a plate at a few fixed heights, so the centroid of the returns
+    is not the plate centre in that direction. Rows of NaN use all three components.
+    """
 
     stamps_ns: np.ndarray
     points_lidar: np.ndarray
     points_map: np.ndarray
     target_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    normals_map: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.stamps_ns = np.asarray(self.stamps_ns, np.int64).reshape(-1)
@@ -53,6 +62,36 @@ class ControlObservations:
             raise ValueError("control observations: stamps / points_lidar / points_map sizes")
         if len(self.target_ids) != m:
             self.target_ids = np.arange(m)
+        if self.normals_map is not None:
+            self.normals_map = np.asarray(self.normals_map, float).reshape(-1, 3)
+            if len(self.normals_map) != m:
+                raise ValueError("control observations: normals_map size")
+
+    def residual_basis(self) -> np.ndarray:
+        """(M, 3, 3) rows onto which each residual is projected (zero rows: unused)."""
+        m = len(self.stamps_ns)
+        W = np.tile(np.eye(3), (m, 1, 1))
+        if self.normals_map is None:
+            return W
+        n = self.normals_map
+        ok = np.isfinite(n).all(axis=1) & (np.linalg.norm(n, axis=1) > 0)
+        if not ok.any():
+            return W
+        nn = n[ok] / np.linalg.norm(n[ok], axis=1, keepdims=True)
+        side = np.cross([0.0, 0.0, 1.0], nn)
+        horiz = np.linalg.norm(side, axis=1) > 0.3            # else: a lying plate
+        side[horiz] /= np.linalg.norm(side[horiz], axis=1, keepdims=True)
+        side[~horiz] = 0.0
+        Wk = np.zeros((len(nn), 3, 3))
+        Wk[:, 0] = nn
+        Wk[:, 1] = side
+        W[ok] = Wk
+        return W
+
+    @property
+    def n_equations(self) -> int:
+        """Number of used residual components."""
+        return int(np.count_nonzero(np.abs(self.residual_basis()).sum(axis=2) > 0))
 
     @classmethod
     def from_json(cls, doc: dict) -> ControlObservations:
@@ -63,20 +102,30 @@ class ControlObservations:
         is its own ``p_map`` / ``centroid_enu_true`` when given (the surveyed position of
         the observed point), else the target centre.
         """
-        centers = {int(t["id"]): t["center_enu"] for t in doc.get("targets", [])}
-        st, pl, pm, ids = [], [], [], []
+        centers = {int(t["id"]): t for t in doc.get("targets", [])}
+        st, pl, pm, ids, nrm = [], [], [], [], []
         for ob in doc.get("observations", []):
-            p_l = ob.get("p_lidar", ob.get("centroid_lidar_true"))
-            p_m = ob.get("p_map", ob.get("centroid_enu_true",
-                                         centers.get(int(ob.get("target_id", -1)))))
+            tgt = centers.get(int(ob.get("target_id", -1)), {})
+            if "p_lidar" in ob:         # measured in the scan: pair with the surveyed target
+                p_l = ob["p_lidar"]
+                p_m = ob.get("p_map", tgt.get("center_enu"))
+                n = ob.get("normal_map", tgt.get("normal_enu")) if "p_map" not in ob \
+                    else ob.get("normal_map")
+            else:                       # the simulator's exact centroids (a check only)
+                p_l = ob.get("centroid_lidar_true")
+                p_m = ob.get("centroid_enu_true")
+                n = None
             if p_l is None or p_m is None:
                 continue
             st.append(int(ob["stamp_ns"]))
             pl.append(p_l)
             pm.append(p_m)
             ids.append(int(ob.get("target_id", -1)))
+            nrm.append(n if n is not None else [np.nan] * 3)
+        normals = np.asarray(nrm, float).reshape(-1, 3)
         return cls(np.asarray(st, np.int64), np.asarray(pl, float).reshape(-1, 3),
-                   np.asarray(pm, float).reshape(-1, 3), np.asarray(ids, int))
+                   np.asarray(pm, float).reshape(-1, 3), np.asarray(ids, int),
+                   normals if np.isfinite(normals).any() else None)
 
 
 @dataclass
@@ -85,14 +134,15 @@ class CalibrationResult:
 
     calibration: CalibrationConfig
     sigma: dict
-    residuals_m: np.ndarray           # (M, 3) p_map_observed - p_map_adjusted
-    rms_m: float
+    residuals_m: np.ndarray           # (M, 3) observed - adjusted, in the residual basis
+    rms_m: float                      # RMS over the used residual components
     s0: float
     n_observations: int
     n_parameters: int
     correlation: np.ndarray
     success: bool
     message: str
+    target_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
     def as_yaml_dict(self) -> dict:
         """The calibration YAML (DEVELOPING.md keys) plus an ``adjustment`` section."""
@@ -102,13 +152,14 @@ class CalibrationResult:
             "sigma": {k: [float(x) for x in v] if isinstance(v, (list, np.ndarray))
                       else float(v) for k, v in self.sigma.items()},
             "residual_rms_m": float(self.rms_m),
-            "residual_rms_enu_m": [float(np.sqrt(np.mean(res[:, i] ** 2))) if len(res)
-                                   else float("nan") for i in range(3)],
+            "residual_axes": "per observation: [E, N, U] (point targets) or [normal, "
+                             "horizontal in-plane, 0 = unused] (plate targets)",
             "residual_max_m": float(np.linalg.norm(res, axis=1).max()) if len(res) else 0.0,
             "a_posteriori_sigma0_m": float(self.s0),
             "observations": int(self.n_observations),
             "parameters": int(self.n_parameters),
             "converged": bool(self.success),
+            "target_ids": [int(i) for i in self.target_ids],
             "residuals_m": [[round(float(x), 5) for x in r] for r in res],
         }
         return d
@@ -137,8 +188,10 @@ def calibrate(obs: ControlObservations, trajectory: PoseTrajectory,
     initial = initial or CalibrationConfig()
     n_par = 7 if estimate_clock_offset else 6
     m = len(obs.stamps_ns)
-    if 3 * m <= n_par:
-        raise ValueError(f"{m} control observations give {3 * m} equations for {n_par} "
+    W = obs.residual_basis()
+    n_eq = obs.n_equations
+    if n_eq <= n_par:
+        raise ValueError(f"{m} control observations give {n_eq} equations for {n_par} "
                          "parameters: need more")
     t_chk = obs.stamps_ns + int(round(initial.lidar_clock_offset_s * 1e9))
     if not trajectory.covers(t_chk).all():
@@ -149,16 +202,17 @@ def calibrate(obs: ControlObservations, trajectory: PoseTrajectory,
         x0 = np.r_[x0, initial.lidar_clock_offset_s]
 
     def fun(x: np.ndarray) -> np.ndarray:
-        return (_model(x, obs, trajectory, estimate_clock_offset,
-                       initial.lidar_clock_offset_s) - obs.points_map).ravel()
+        r = _model(x, obs, trajectory, estimate_clock_offset,
+                   initial.lidar_clock_offset_s) - obs.points_map
+        return np.einsum("mij,mj->mi", W, r).ravel()
 
     scale = np.r_[np.full(3, 0.01), np.full(3, 0.01)]
     if estimate_clock_offset:
         scale = np.r_[scale, 1e-3]
     sol = least_squares(fun, x0, x_scale=scale, loss=loss, method="trf", xtol=1e-12,
                         ftol=1e-12, gtol=1e-12, diff_step=1e-7)
-    r = sol.fun.reshape(-1, 3)
-    dof = 3 * m - n_par
+    r = sol.fun.reshape(-1, 3)          # in each observation's residual basis
+    dof = n_eq - n_par
     s0 = math.sqrt(float(sol.fun @ sol.fun) / dof)
     J = sol.jac
     try:
@@ -178,7 +232,7 @@ def calibrate(obs: ControlObservations, trajectory: PoseTrajectory,
     sigma = {"lever_arm_m": sig[0:3], "boresight_rpy_deg": sig[3:6]}
     if estimate_clock_offset:
         sigma["lidar_clock_offset_s"] = float(sig[6])
-    rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))) if m else float("nan")
+    rms = float(np.sqrt(np.sum(r ** 2) / n_eq)) if m else float("nan")
     log.info("calibration: %d observations, rms %.4f m, s0 %.4f m", m, rms, s0)
     return CalibrationResult(cal, sigma, -r, rms, s0, m, n_par, corr, bool(sol.success),
-                             str(sol.message))
+                             str(sol.message), obs.target_ids.copy())

@@ -104,6 +104,13 @@ class GroundConfig:
     ring_max_change_deg: float = 1.0
     """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
     change the road pitch by at most this (a ring on an object face looks like road)."""
+    level_start: bool = False
+    """The first band's road line is held within ``max_pitch_change_deg`` (and
+    ``ring_max_change_deg`` when it rests on one ring) of level, as later bands are held
+    to the previous band's pitch; False: any pitch in the swept range."""
+    level_ring_rise_m: float = 0.3
+    """With ``level_start``: a one-ring line before any road is no road when it lies more
+    than this above (or below) the level road at its ring."""
     compact_max_coverage: float = 0.0
     """> 0: a trusted line in a band beyond ``compact_min_range_m`` whose inliers cover
     less than this fraction of the sector's azimuth span (a car's ring, not a road ring)
@@ -392,7 +399,12 @@ def line_sweep_ground(
     # fit was trusted (initially the ground point under the origin, (0, -h))
     anchor_r = np.zeros(n_sectors)
     anchor_z = np.full(n_sectors, -h)
-    anchored = np.zeros(n_sectors, dtype=bool)
+    # the road under the vehicle is level in its frame (the vehicle stands on it): with
+    # ``level_start`` the first band's line is held to the pitch window around level, like
+    # any later band around its predecessor (a car face's ring next to a bumper scanner is
+    # no road); ``has_road``: the sector had a trusted line
+    anchored = np.full(n_sectors, bool(config.level_start))
+    has_road = np.zeros(n_sectors, dtype=bool)
     tan_prev = np.zeros(n_sectors)
     all_rows = np.arange(n_sectors)
     arcs = np.full((n_sectors, n_bands, 4), np.nan)
@@ -442,8 +454,15 @@ def line_sweep_ground(
             # change from the face of an object: it may bend only a little
             one_ring = sec_spread < config.ring_spread_m
             bend = np.abs(np.arctan(sec_tan) - np.arctan(tan_prev))
-            ring_bad = trusted & one_ring & anchored & (
+            ring_bad = trusted & one_ring & has_road & (
                 bend > math.radians(config.ring_max_change_deg))
+            if config.level_start:
+                # before any road: a one-ring line may leave the level road under the
+                # vehicle by at most level_ring_rise_m at its ring (a sidewalk ring: yes;
+                # the face of a car next to a bumper scanner: no)
+                rise = np.abs(sec_off + sec_r * (sec_tan - tan_prev))
+                ring_bad |= (trusted & one_ring & ~has_road
+                             & (rise > config.level_ring_rise_m))
             sec_tan = np.where(ring_bad, tan_prev, sec_tan)
             sec_off = np.where(ring_bad, 0.0, sec_off)
             trusted &= ~ring_bad
@@ -487,6 +506,7 @@ def line_sweep_ground(
         anchor_z = np.where(trusted, z0[:, k] + (new_r - r_k) * best_tan, anchor_z)
         anchor_r = np.where(trusted, new_r, anchor_r)
         anchored |= trusted
+        has_road |= trusted
         tan_prev = best_tan
 
     # road height under every point from its sector's piecewise-linear profile

@@ -92,6 +92,10 @@ class ObstacleDetectionConfig:
     gap_fill_cells: int = 1
     """Unobserved cells (no point) within this many cells of an obstacle cell connect
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
+    gap_fill_lateral: bool = True
+    """Unobserved cells bridge sideways (y) too; False: only along x (the gaps between a
+    scanner's rings on one object, and its shadow, lie along the range, mostly x ahead: a
+    pedestrian's shadow on a wall beside him no longer joins the two)."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
     recent_frames: int = 3
@@ -246,7 +250,8 @@ def detect_obstacles(
         # roof, occluded by the object) connect its parts; observed free cells do not
         # geodesic dilation: grow only through unobserved cells
         unknown = ~seen.reshape(nx, ny)
-        connect = ndimage.binary_dilation(obstacle, eight, iterations=config.gap_fill_cells,
+        grow = eight if config.gap_fill_lateral else np.array([[0, 1, 0]] * 3, bool)
+        connect = ndimage.binary_dilation(obstacle, grow, iterations=config.gap_fill_cells,
                                           mask=unknown | obstacle)
     labels, n_comp = ndimage.label(connect, structure=eight)
     labels[~obstacle] = 0

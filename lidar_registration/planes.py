@@ -56,10 +56,10 @@ class PlanarMapConfig:
     enabled: bool = True
     sigma_m: float = 0.03            # measurement noise of the point-to-plane distance
     z_max_m: float = 100.0           # range of the uniform non-flat class
-    voxel_m: float = 0.35            # downsampling of each update's points
+    voxel_m: float = 0.4             # downsampling of each update's points
     em_iterations: int = 1           # E/M iterations per update
     extent_margin_m: float = 0.3     # in-plane growth allowed per step outside a rectangle
-    freeze_after: int = 2            # consecutive stable E-steps before a point is retired
+    freeze_after: int = 2            # stable E-steps (incl. its first) before a point retires
     settled_probability: float = 0.9  # below: boundary point (not frozen by the counter)
     max_point_age: int = 4           # steps an unexplained / boundary point stays active
     max_active_points: int = 30000   # hard bound of the active set (oldest retired first)
@@ -76,8 +76,8 @@ class PlanarMapConfig:
     remove_after_steps: int = 3      # ... once they are this many steps old
     merge_angle_deg: float = 6.0
     merge_offset_m: float = 0.15
-    merge_gap_m: float = 0.8
-    merge_max_rms_factor: float = 0.6  # merge only if the joint fit stays this flat (* sigma)
+    merge_gap_m: float = 2.0
+    merge_max_rms_factor: float = 1.0  # merge only if the joint fit stays this flat (* sigma)
     seed: int = 0                    # RNG seed of the RANSAC (deterministic runs)
 
     def __post_init__(self) -> None:
@@ -343,22 +343,29 @@ class OnlinePlanarMap:
         gap = np.maximum(lo - self._center, 0) + np.maximum(self._center - hi, 0)
         return np.flatnonzero(np.linalg.norm(gap, axis=1) <= reach)
 
-    def _sq_dist(self, P: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """(N, K) squared distance of points to the (margin-grown) rectangles idx."""
-        K = len(idx)
-        c = self._center[idx]
-        axes = np.concatenate([self._n[idx], self._u[idx], self._v[idx]])      # (3K, 3)
-        off = np.einsum("kc,kc->k", axes, np.concatenate([c, c, c]))
-        X = P.astype(np.float32) @ axes.T.astype(np.float32)
-        X -= off.astype(np.float32)
-        h, a, b = X[:, :K], np.abs(X[:, K:2 * K]), np.abs(X[:, 2 * K:])
-        m = self.config.extent_margin_m
-        du = np.maximum(a - (self._half[idx, 0] + m).astype(np.float32), 0.0)
-        dv = np.maximum(b - (self._half[idx, 1] + m).astype(np.float32), 0.0)
-        d2 = h * h
-        d2 += du * du
-        d2 += dv * dv
-        return d2
+    def _pairs(self, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(point index, candidate position) pairs with the point inside the candidate's
+        bounding box grown by the reach of the likelihood (a sparse E-step)."""
+        c = self.config
+        P = self._P
+        reach = c.extent_margin_m + 6.0 * c.sigma_m
+        corners = self._corners(cand)
+        lo = corners.min(axis=1) - reach
+        hi = corners.max(axis=1) + reach
+        order = np.argsort(P[:, 0], kind="stable")
+        xs = P[order, 0]
+        start = np.searchsorted(xs, lo[:, 0], side="left")
+        stop = np.searchsorted(xs, hi[:, 0], side="right")
+        ii, kk = [], []
+        for k in range(len(cand)):  # per surface (few), vectorised over its points
+            idx = order[start[k]:stop[k]]
+            q = P[idx, 1:]
+            inside = np.all((q >= lo[k, 1:]) & (q <= hi[k, 1:]), axis=1)
+            ii.append(idx[inside])
+            kk.append(np.full(int(inside.sum()), k, np.int64))
+        if not ii:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(ii), np.concatenate(kk)
 
     def _e_step(self):
         """Soft correspondences of the active points: (candidates, R (N, K), ML index)."""
@@ -367,16 +374,33 @@ class OnlinePlanarMap:
         if len(cand) == 0:
             self._pbest = np.ones(N)
             return cand, np.zeros((N, 0)), np.full(N, -1, np.int64)
-        logl = -0.5 * self._sq_dist(self._P, cand) / self.config.sigma_m ** 2
-        top = np.maximum(logl.max(axis=1), self._log_star)
-        L = np.exp(logl - top[:, None])
+        c = self.config
+        ii, kk = self._pairs(cand)
+        # squared distance of each pair to its (margin-grown) rectangle
+        j = cand[kk]
+        rel = self._P[ii] - self._center[j]
+        h = np.einsum("mc,mc->m", rel, self._n[j])
+        a = np.abs(np.einsum("mc,mc->m", rel, self._u[j]))
+        b = np.abs(np.einsum("mc,mc->m", rel, self._v[j]))
+        du = np.maximum(a - self._half[j, 0] - c.extent_margin_m, 0.0)
+        dv = np.maximum(b - self._half[j, 1] - c.extent_margin_m, 0.0)
+        logl = -0.5 * (h * h + du * du + dv * dv) / c.sigma_m ** 2
+        top = np.full(N, self._log_star)
+        np.maximum.at(top, ii, logl)
+        L = np.exp(logl - top[ii])
         L_star = np.exp(self._log_star - top)
-        denom = L.sum(axis=1) + L_star
-        R = L / denom[:, None]
-        best = np.argmax(R, axis=1)
-        pbest = R[np.arange(N), best]
-        ml = np.where(pbest > L_star / denom, cand[best], -1)
-        self._pbest = np.where(ml >= 0, pbest, L_star / denom)
+        denom = L_star + np.bincount(ii, weights=L, minlength=N)
+        r = L / denom[ii]
+        R = np.zeros((N, len(cand)))
+        R[ii, kk] = r
+        pbest = np.zeros(N)
+        np.maximum.at(pbest, ii, r)
+        best = np.full(N, -1, np.int64)
+        hit = r >= pbest[ii]
+        best[ii[hit]] = kk[hit]
+        p_star = L_star / denom
+        ml = np.where((best >= 0) & (pbest > p_star), cand[np.maximum(best, 0)], -1)
+        self._pbest = np.where(ml >= 0, pbest, p_star)
         return cand, R, ml
 
     def _changed_planes(self, ml_idx, prev_ml_id, cand) -> np.ndarray:
@@ -674,7 +698,8 @@ class OnlinePlanarMap:
         """Per-point counters; fold settled / expired points into the frozen statistics."""
         c = self.config
         ml_id = self._ids_of(ml_idx)
-        same = (ml_id == self._ml_id) & (ml_id >= 0)
+        # a new point counts its first settled E-step; an old one each step it kept its surface
+        same = ((ml_id == self._ml_id) | (self._ml_id == -2)) & (ml_id >= 0)
         settled = self._pbest >= c.settled_probability
         self._count = np.where(same & settled, self._count + 1, 0)
         self._ml_id = ml_id

@@ -4,9 +4,12 @@ Inputs: control points (``--control-points FILE`` or the simulator's
 ``TRUTH/control_points.json`` via ``--truth``), a trajectory ``T_map_base`` (``--trajectory``
 TUM: a run's ``trajectory.tum`` or the truth's ``poses_base.tum``; default the truth's),
 the starting calibration (``--initial``, e.g. the nominal YAML). With ``--bag`` the LiDAR
-observation of each control point is measured from the bag's clouds (mean of the listed
-``point_indices``) instead of being taken from the file. Writes the calibration YAML
-(DEVELOPING.md keys) with an ``adjustment`` section (formal sigmas, residuals).
+observation of each control point is measured from the bag's clouds (centroid of the
+target's high-intensity returns near its predicted position, averaged per static scene) and
+paired with the surveyed target centre and normal; without it the simulator's exact
+centroids are used (a check of the adjustment only, not what a user has). Writes the
+calibration YAML (DEVELOPING.md keys) with an ``adjustment`` section (formal sigmas,
+residuals).
 """
 
 from __future__ import annotations
@@ -27,40 +30,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", default=None,
                         help="measure the observations from this bag's clouds (point_indices)")
     parser.add_argument("--points-topic", default="/points")
+    parser.add_argument("--min-intensity", type=float, default=180.0,
+                        help="target returns: intensity threshold (retro-reflective plates)")
+    parser.add_argument("--gate", type=float, default=1.0,
+                        help="target returns: radius (m) around the predicted target centre")
     parser.add_argument("--clock-offset", action="store_true",
                         help="also estimate the LiDAR clock offset (needs motion)")
     parser.add_argument("--robust", action="store_true", help="soft-L1 loss (outliers)")
     parser.add_argument("--out", required=True, help="output calibration YAML")
 
 
-def _measure_from_bag(bag: str, topic: str, doc: dict) -> dict:
+def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intensity: float,
+                      gate_m: float) -> dict:
+    """Measure each target's centre in the scans (what a user has, not the truth).
+
+    For every scan that the control file lists as observing a target, the target's returns
+    are segmented like a user would: intensity >= ``min_intensity`` (retro-reflective plate)
+    within ``gate_m`` of the target's surveyed centre predicted into the LiDAR frame by the
+    trajectory and the initial calibration. Their centroid (noisy measured points) is
+    averaged over the consecutive static scans of one scene: one observation per target and
+    scene, ``p_lidar`` + the mean stamp.
+    """
     import numpy as np
 
     from lidar_registration.io.bags import BagReader
     from lidar_registration.msgs import pointcloud2 as pc2
     from lidar_registration.msgs import stamp_to_ns
 
-    wanted = {int(o["stamp_ns"]) for o in doc.get("observations", []) if "point_indices" in o}
-    clouds = {}
+    targets = {int(t["id"]): t for t in doc.get("targets", [])}
+    listed = {}
+    for o in doc.get("observations", []):
+        listed.setdefault(int(o["stamp_ns"]), set()).add(int(o["target_id"]))
+    R_b = initial.R_base_lidar
+    a = np.asarray(initial.lever_arm_m, float)
+    off = int(round(initial.lidar_clock_offset_s * 1e9))
+    per = []                                   # (stamp, target, centroid, n)
     for bm in BagReader(bag).messages(topics=[topic]):
         c = bm.message()
         st = stamp_to_ns(c.header.stamp)
-        if st in wanted:
-            arr = pc2.read_points(c)
-            clouds[st] = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(float)
-    out = dict(doc)
+        if st not in listed or not traj.covers(np.array([st + off])).all():
+            continue
+        arr = pc2.read_points(c)
+        xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(float)
+        inten = np.asarray(arr["intensity"], float) if "intensity" in arr.dtype.names \
+            else np.full(len(xyz), np.inf)
+        rot, tr, _ = traj.interpolate(np.array([st + off]))
+        for tid in sorted(listed[st]):
+            if tid not in targets:
+                continue
+            c_map = np.asarray(targets[tid]["center_enu"], float)
+            c_l = R_b.T @ (rot.inv().apply(c_map - tr[0])[0] - a)
+            sel = (np.linalg.norm(xyz - c_l, axis=1) <= gate_m) & (inten >= min_intensity)
+            sel &= np.isfinite(xyz).all(axis=1)
+            if np.count_nonzero(sel) >= 3:
+                per.append((st, tid, xyz[sel].mean(axis=0), int(np.count_nonzero(sel))))
+    # Average per target over each run of consecutive observed scans (one static scene).
+    stamps = sorted(listed)
+    scene_of, scene = {}, 0
+    for i, st in enumerate(stamps):
+        if i and st - stamps[i - 1] > 1_000_000_000:
+            scene += 1
+        scene_of[st] = scene
+    groups = {}
+    for st, tid, cen, n in per:
+        groups.setdefault((scene_of[st], tid), []).append((st, cen, n))
     obs = []
-    for o in doc.get("observations", []):
-        pts = clouds.get(int(o["stamp_ns"]))
-        if pts is None or "point_indices" not in o:
-            continue
-        sel = pts[np.asarray(o["point_indices"], int)]
-        sel = sel[np.isfinite(sel).all(axis=1)]
-        if not len(sel):
-            continue
-        o2 = {k: v for k, v in o.items() if k != "centroid_lidar_true"}
-        o2["p_lidar"] = sel.mean(axis=0).tolist()
-        obs.append(o2)
+    for (sc, tid), items in sorted(groups.items()):
+        obs.append({"stamp_ns": int(np.mean([it[0] for it in items])), "target_id": tid,
+                    "scene": sc, "n_scans": len(items),
+                    "n_points": int(sum(it[2] for it in items)),
+                    "p_lidar": np.mean([it[1] for it in items], axis=0).tolist()})
+    out = dict(doc)
     out["observations"] = obs
     return out
 
@@ -88,9 +128,6 @@ def run(args: argparse.Namespace) -> int:
         print("calibrate: no trajectory (--trajectory or --truth)", file=sys.stderr)
         return 2
     doc = json.loads(cp.read_text())
-    if args.bag:
-        doc = _measure_from_bag(args.bag, args.points_topic, doc)
-    obs = ControlObservations.from_json(doc)
     frame, stamps, T = read_trajectory_tum(traj_path)
     if frame is not None and truth is not None:
         from lidar_registration.geodesy import Datum, LocalFrame
@@ -102,6 +139,10 @@ def run(args: argparse.Namespace) -> int:
     stamps, idx = np.unique(stamps, return_index=True)
     traj = PoseTrajectory.from_matrices(stamps, T[idx])
     initial = load_calibration_yaml(args.initial) if args.initial else CalibrationConfig()
+    if args.bag:
+        doc = _measure_from_bag(args.bag, args.points_topic, doc, traj, initial,
+                                args.min_intensity, args.gate)
+    obs = ControlObservations.from_json(doc)
     try:
         res = calibrate(obs, traj, initial, estimate_clock_offset=args.clock_offset,
                         loss="soft_l1" if args.robust else "linear")

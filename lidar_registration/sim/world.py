@@ -110,6 +110,18 @@ def _truncate(base, total_needed):
 URBAN_STOP_STATIONS = (190.0, 305.0, 475.0)
 
 
+#: Extra plates of a calibration scene (station offset, lateral, height above the ground):
+#: near and far, left and right, low and high, so that lever arm, boresight and the
+#: trajectory decorrelate (Talaya et al.: ~15 signalised points per scene). Fourth value:
+#: extra tilt (deg, up positive) of the plate beyond facing the sensor, so that plate normals
+#: also point up and down (the normal-direction residual then constrains height, roll, pitch).
+CALIBRATION_SCENE_TARGETS = ((-24.0, 7.9, 3.8, 35.0), (-20.0, -8.3, 0.6, -35.0),
+                             (-12.0, 6.4, 0.5, 40.0), (-6.0, -6.3, 4.0, -40.0),
+                             (0.5, 7.3, 2.0, 45.0), (2.0, -8.0, 0.9, 40.0),
+                             (18.0, -6.5, 3.6, -35.0), (21.0, 8.2, 0.7, 40.0),
+                             (26.0, -7.8, 2.4, -30.0))
+
+
 def build_world(scenario: str, route_length_m: float, seed: int, n_stops: int = 0) -> World:
     """The static world of a scenario, long enough for ``route_length_m`` of driving;
     ``n_stops`` (urban) adds that many calibration stops with signalised targets."""
@@ -151,16 +163,25 @@ def _add_target(mb, targets, target_tris, centerline, terrain, s, lateral, heigh
 
 
 def _add_post_target(mb, targets, target_tris, centerline, terrain, s, lateral, height,
-                     look_at_xy):
+                     look_at_xy, look_at_z=None, tilt_deg=0.0):
     """A signalised target on a thin post: a 0.6 m retro-reflective plate at ``height``,
-    facing the point ``look_at_xy`` (horizontal normal)."""
+    facing the point ``look_at_xy`` (horizontal normal), or the 3D point (``look_at_xy``,
+    ``look_at_z``) when ``look_at_z`` is given (plate tilted towards the sensor), then
+    tilted ``tilt_deg`` further up (normal elevation + tilt)."""
     p = centerline.offset([s], [lateral])[0]
     z0 = terrain.height(p[0], p[1]) + 0.15
     mb.add(*cylinder(0.04, height, [p[0], p[1], z0], resolution=8), LABEL_STATIC, 0.4)
-    nrm = np.array([look_at_xy[0] - p[0], look_at_xy[1] - p[1], 0.0])
+    dz = 0.0 if look_at_z is None else look_at_z - (z0 + height)
+    nrm = np.array([look_at_xy[0] - p[0], look_at_xy[1] - p[1], dz])
     nrm /= np.linalg.norm(nrm)
     side = np.array([-nrm[1], nrm[0], 0.0])
     up = np.array([0.0, 0.0, 1.0])
+    if look_at_z is not None:
+        side /= np.linalg.norm(side)
+        h_dir = np.array([nrm[0], nrm[1], 0.0]) / np.linalg.norm(nrm[:2])
+        elev = np.arcsin(np.clip(nrm[2], -1.0, 1.0)) + np.radians(tilt_deg)
+        nrm = np.cos(elev) * h_dir + np.array([0.0, 0.0, np.sin(elev)])
+        up = np.cross(nrm, side)
     c = np.array([p[0], p[1], z0 + height]) + 0.06 * nrm
     h = 0.3
     corners = [c - h * side - h * up, c + h * side - h * up, c + h * side + h * up,
@@ -263,6 +284,14 @@ def _build_urban(route_length_m, rng, n_stops=0):
         for ds, lat, hgt in [(-16, -6.6, 1.4), (-9, 7.0, 2.6), (-3, -7.4, 3.2), (5, 6.8, 1.2),
                              (9, -6.9, 2.2), (14, 7.6, 3.0)]:
             _add_post_target(mb, targets, target_tris, cl, terrain, here + ds, lat, hgt, look)
+        if n_stops:
+            # Calibration scene (only with --stops: the default world is unchanged): nine
+            # more plates, 15 per scene, spread in range (6-26 m), azimuth and height
+            # (0.5-4 m), tilted to face the sensor (~1.95 m above the road) in 3D.
+            z_look = terrain.height(look[0], look[1]) + 1.95
+            for ds, lat, hgt, tilt in CALIBRATION_SCENE_TARGETS:
+                _add_post_target(mb, targets, target_tris, cl, terrain, here + ds, lat, hgt,
+                                 look, z_look, tilt)
     # Parked cars in the parking strips (static objects).
     template = car_template()
     for side in (-1, 1):

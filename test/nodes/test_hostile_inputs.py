@@ -8,8 +8,8 @@ check), the expectation of the item holds (rejected with a specific reason / use
 either), a rejection is visible in the node's ``/diagnostics`` values, and the good
 messages after it are still processed with nothing else rejected. A node whose state an
 item disturbs is rebuilt before the next item (so one finding does not hide others).
-Known gaps are ``xfail(strict=True)`` with the finding (docs/RELIABILITY.md, "Open
-findings"): fixing the node flips them.
+A known gap goes into FINDINGS (``xfail(strict=True)`` with the finding, documented in
+docs/RELIABILITY.md "Findings"): fixing the node flips it.
 """
 
 from __future__ import annotations
@@ -59,8 +59,7 @@ OVERRIDE = {
 }
 
 #: known gaps: (node, item) -> the finding (docs/RELIABILITY.md "Open findings")
-FINDINGS = {
-}
+FINDINGS: dict[tuple[str, str], str] = {}  # all found so far are fixed (F1-F5, F7)
 
 
 def expectation(node: str, item: str) -> str:

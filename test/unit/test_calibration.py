@@ -126,3 +126,34 @@ def test_yaml_output_and_json_input(tmp_path):
     assert len(loaded["adjustment"]["sigma"]["lever_arm_m"]) == 3
     cal = CalibrationConfig.from_dict(loaded)  # the adjustment section is ignored
     assert cal.lever_arm_m == pytest.approx(res.calibration.lever_arm_m)
+
+
+def test_plate_targets_ignore_the_in_plane_vertical_offset_of_the_centroid():
+    """A plate's centroid of returns is off its centre along the plate's in-plane "up" axis
+    (rings sample it at a few heights): with the plate normals given, only the normal and
+    horizontal in-plane residuals are used and the truth is still recovered; treating the
+    same centroids as 3D points is decimetres / tenths of a degree off."""
+    traj, obs = _scenes(noise=0.002, seed=4)
+    rng = np.random.default_rng(5)
+    m = len(obs.stamps_ns)
+    az = rng.uniform(0, 2 * np.pi, m)
+    el = np.radians(rng.uniform(-45, 45, m))
+    n = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    side = np.cross([0.0, 0.0, 1.0], n)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    up = np.cross(n, side)
+    bias_map = up * rng.uniform(-0.25, 0.25, (m, 1))
+    rot, _, _ = traj.interpolate(obs.stamps_ns)
+    bias_lidar = rot.inv().apply(bias_map) @ TRUE.R_base_lidar   # R_bore^T applied per row
+    biased = ControlObservations(obs.stamps_ns, obs.points_lidar + bias_lidar, obs.points_map,
+                                 obs.target_ids, normals_map=n)
+    assert biased.n_equations == 2 * m
+    res = calibrate(biased, traj, NOMINAL)
+    assert np.all(np.abs(np.subtract(res.calibration.lever_arm_m, TRUE.lever_arm_m)) < 0.005)
+    assert np.all(np.abs(np.subtract(res.calibration.boresight_rpy_deg,
+                                     TRUE.boresight_rpy_deg)) < 0.01)
+    naive = calibrate(ControlObservations(biased.stamps_ns, biased.points_lidar,
+                                          biased.points_map), traj, NOMINAL)
+    assert naive.rms_m > 0.05                        # the centroid offsets are not noise
+    d = res.as_yaml_dict()["adjustment"]
+    assert len(d["residuals_m"]) == m and len(d["target_ids"]) == m

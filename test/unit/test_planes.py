@@ -154,3 +154,41 @@ def test_voxel_downsample_one_point_per_voxel():
     assert len(q) == 64
     keys = np.floor(q / 0.5)
     assert len(np.unique(keys, axis=0)) == 64
+
+
+def test_markers_serialize_with_stable_ids(corridor_map):
+    from lidar_registration import msgs
+    from lidar_registration.planes import planes_to_markers
+
+    _, (m, _) = corridor_map
+    arr = planes_to_markers(m.planes, "map", 5_000_000_000)
+    back = msgs.deserialize(msgs.serialize(arr), "visualization_msgs/msg/MarkerArray")
+    assert back.markers[0].action == back.markers[0].DELETEALL
+    assert [mk.id for mk in back.markers[1:]] == [p.id for p in m.planes]
+    for mk, p in zip(back.markers[1:], m.planes):
+        assert mk.header.frame_id == "map"
+        assert np.allclose([mk.pose.position.x, mk.pose.position.y, mk.pose.position.z],
+                           p.center)
+        assert abs(mk.scale.x - p.extent[0]) < 1e-9
+
+
+def test_evaluation_planes_metrics(tmp_path, corridor_map):
+    from types import SimpleNamespace
+
+    from lidar_registration.evaluation import planes as ev
+
+    scene, (m, _) = corridor_map
+    truth = SimpleNamespace(planes=[
+        {"id": k, "normal": t["normal"].tolist(), "offset": t["offset"],
+         "corners_enu": [(t["center"] + su * t["half"][0] * t["u"]
+                          + sv * t["half"][1] * t["v"]).tolist()
+                         for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))]}
+        for k, t in enumerate(scene)])
+    assert ev.compute(tmp_path, truth) == {}
+    (tmp_path / "planes.json").write_text(json.dumps(m.to_json()))
+    out = ev.compute(tmp_path, truth)
+    assert out["map.planes.count"] == len(m.planes)
+    assert out["map.planes.true_count"] == len(scene)
+    assert out["map.planes.true_found"] == len(scene)
+    assert out["map.planes.normal_error_deg"] < 0.5
+    assert abs(out["map.planes.explained_fraction"] - m.explained_fraction) < 1e-12
