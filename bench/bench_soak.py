@@ -184,7 +184,10 @@ def main(argv: list[str] | None = None) -> int:
             "georef_used": acc_g.get("used", 0), "georef_rejected": acc_g.get("rejected", 0),
             "georef_waiting": len(geo.waiting), "map_used": acc_m.get("used", 0),
             "map_rejected": acc_m.get("rejected", 0), "map_pending": len(mapper.pending),
-            "map_points": int(mapper.mapper.map.n_points)})
+            "map_points": int(mapper.mapper.map.n_points),
+            "map_voxels": int(mapper.mapper.map.n_voxels),
+            "map_mb": round(mapper.mapper.map.nbytes / 1e6, 1),
+            "rss_minus_map_mb": round(rss_mb() - mapper.mapper.map.nbytes / 2**20, 1)})
 
     while t_cloud <= duration_s:
         # deliver everything up to the end of this sweep (+ 3 ms), then the cloud
@@ -215,9 +218,10 @@ def main(argv: list[str] | None = None) -> int:
             next_sample = elapsed + args.sample_s
             s = samples[-1]
             print(f"  wall {s['wall_s']:7.1f} s  data {s['data_s']:7.1f} s  rss "
-                  f"{s['rss_mb']:7.1f} MB  fds {s['open_fds']:3d}  clouds {n_clouds:6d}  "
-                  f"waiting {s['georef_waiting']:2d}/{s['map_pending']:2d}  "
-                  f"map {s['map_points']:8d}", flush=True)
+                  f"{s['rss_mb']:7.1f} MB (map {s['map_mb']:6.1f})  fds {s['open_fds']:3d}  "
+                  f"clouds {n_clouds:6d}  waiting {s['georef_waiting']:2d}/"
+                  f"{s['map_pending']:2d}  map {s['map_points']:8d} pts "
+                  f"{s['map_voxels']:7d} vox", flush=True)
         if elapsed > wall_limit:
             stopped_early = True
             break
@@ -235,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
 
     rss = np.array([s["rss_mb"] for s in samples])
     half = rss[len(rss) // 2:]
+    other = np.array([s["rss_minus_map_mb"] for s in samples])
+    other_half = other[len(other) // 2:]
     result = {
         "config": {"minutes_requested": args.minutes, "points": args.points,
                    "radius_m": RADIUS_M, "speed_mps": SPEED_MPS,
@@ -245,7 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         "speed_x_realtime": data_s / wall if wall > 0 else None,
         "generation_s": gen_s,
         "rss_mb": {"start": rss0, "end": float(rss[-1]), "max": float(rss.max()),
-                   "second_half_growth": float(half.max() - half.min()) if len(half) else 0.0},
+                   "second_half_growth": float(half.max() - half.min()) if len(half) else 0.0,
+                   "minus_map_second_half_growth": float(other_half.max() - other_half.min())
+                   if len(other_half) else 0.0},
         "open_fds": {"start": fds0, "end": samples[-1]["open_fds"],
                      "max": max(s["open_fds"] for s in samples)},
         "backlog": {"georef_waiting_max": max(s["georef_waiting"] for s in samples),
@@ -266,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'metric':34s} {'value':>12s}")
     rows = [("RSS start / end / max (MB)", f"{rss0:.0f}/{rss[-1]:.0f}/{rss.max():.0f}"),
             ("RSS growth, 2nd half (MB)", f"{result['rss_mb']['second_half_growth']:.1f}"),
+            ("RSS - map storage, 2nd half growth",
+             f"{result['rss_mb']['minus_map_second_half_growth']:.1f}"),
+            ("map voxels at end", str(samples[-1]["map_voxels"])),
             ("open fds start / end / max", f"{fds0}/{samples[-1]['open_fds']}/"
              f"{result['open_fds']['max']}"),
             ("georef waiting max", str(result["backlog"]["georef_waiting_max"])),

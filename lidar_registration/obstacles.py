@@ -96,6 +96,10 @@ class ObstacleDetectionConfig:
     """Unobserved cells bridge sideways (y) too; False: only along x (the gaps between a
     scanner's rings on one object, and its shadow, lie along the range, mostly x ahead: a
     pedestrian's shadow on a wall beside him no longer joins the two)."""
+    split_oversize: bool = True
+    """A component joined through unobserved cells (``gap_fill_cells``) that no box within
+    the size limits can hold is split into its obstacle cells' own components (a row of
+    parked cars is several objects); False: dropped whole."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
     recent_frames: int = 3
@@ -255,6 +259,16 @@ def detect_obstacles(
                                           mask=unknown | obstacle)
     labels, n_comp = ndimage.label(connect, structure=eight)
     labels[~obstacle] = 0
+    if config.split_oversize and n_comp and connect is not obstacle:
+        # a component too large for any box within the limits, joined through unobserved
+        # cells (a row of parked cars bridged across the gaps between them), falls back
+        # to its own obstacle cells' components: several objects, or still a wall
+        big = ~_possible(_extents(labels, n_comp, config), config)
+        if big.any():
+            raw, _n_raw = ndimage.label(obstacle, structure=eight)
+            split = big[np.maximum(labels, 1) - 1] & (labels > 0)
+            labels = np.where(split, raw + n_comp, labels)
+            labels, n_comp = _compact_labels(labels)
     empty = _empty(n, grid, ground, thr, point_cluster)
     if n_comp == 0:
         empty.grid = grid
@@ -269,11 +283,7 @@ def detect_obstacles(
     # components that no box within the size limits can hold (axis-aligned extent beyond
     # the limits' diagonal: façades, walls) are dropped before fitting boxes
     diag = math.hypot(config.max_length_m, config.max_width_m)
-    slices = ndimage.find_objects(labels, max_label=n_comp)
-    ext = np.array([[(sl[0].stop - sl[0].start) * config.cell_length_m,
-                     (sl[1].stop - sl[1].start) * config.cell_width_m] if sl is not None
-                    else [0.0, 0.0] for sl in slices]).reshape(-1, 2)
-    possible = np.all(ext <= diag + max(config.cell_length_m, config.cell_width_m), axis=1)
+    possible = _possible(_extents(labels, n_comp, config), config)
     fit = possible[comp]
     pidx_all, comp_all = pidx, comp
     pidx, comp = pidx[fit], comp[fit]
@@ -314,6 +324,29 @@ def detect_obstacles(
         n_cells=n_cells[keep], point_cluster=point_cluster, grid=grid, ground=ground,
         density_threshold=thr, n_rejected=int(n_comp - np.count_nonzero(keep)),
     )
+
+
+def _extents(labels, n_comp, config) -> np.ndarray:
+    """(n_comp, 2) axis-aligned extents (x, y) in metres of labelled components."""
+    slices = ndimage.find_objects(labels, max_label=n_comp)
+    return np.array([[(sl[0].stop - sl[0].start) * config.cell_length_m,
+                      (sl[1].stop - sl[1].start) * config.cell_width_m] if sl is not None
+                     else [0.0, 0.0] for sl in slices]).reshape(-1, 2)
+
+
+def _possible(ext, config) -> np.ndarray:
+    """Components whose extent a box within the size limits could hold (façades and long
+    walls reach beyond the limits' diagonal)."""
+    diag = math.hypot(config.max_length_m, config.max_width_m)
+    return np.all(ext <= diag + max(config.cell_length_m, config.cell_width_m), axis=1)
+
+
+def _compact_labels(labels) -> tuple[np.ndarray, int]:
+    """Renumber the labels in use to 1..K (0 stays background)."""
+    used, inv = np.unique(labels, return_inverse=True)
+    if used[0] != 0:
+        return (inv + 1).reshape(labels.shape).astype(labels.dtype), int(used.size)
+    return inv.reshape(labels.shape).astype(labels.dtype), int(used.size - 1)
 
 
 def _empty(n, grid, ground, thr, point_cluster) -> Detection:
