@@ -282,7 +282,6 @@ def detect_obstacles(
 
     # components that no box within the size limits can hold (axis-aligned extent beyond
     # the limits' diagonal: façades, walls) are dropped before fitting boxes
-    diag = math.hypot(config.max_length_m, config.max_width_m)
     possible = _possible(_extents(labels, n_comp, config), config)
     fit = possible[comp]
     pidx_all, comp_all = pidx, comp

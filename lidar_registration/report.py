@@ -147,23 +147,29 @@ def _plot_gnss(series: dict[str, Any], out: Path) -> Path | None:
     return _fig_to_png(fig, out)
 
 
-def _per_scan_quality(summary: dict[str, Any]) -> dict[str, np.ndarray]:
+def _per_scan_quality(summary: dict[str, Any], run_dir: Path | None = None
+                      ) -> dict[str, np.ndarray]:
     node = summary.get("nodes", {}).get("map_building", {}).get("summary", {}) or {}
     rows = node.get("per_scan") or []
+    if not rows and run_dir is not None and (run_dir / "map_scans.json").exists():
+        rows = json.loads((run_dir / "map_scans.json").read_text()).get("scans", [])
     out: dict[str, list] = {}
     for row in rows:
         for k, v in row.items():
-            if isinstance(v, (int, float)) and v is not None:
+            if isinstance(v, bool):
+                continue
+            if isinstance(v, (int, float)):
                 out.setdefault(k, []).append(v)
             elif v is None:
                 out.setdefault(k, []).append(np.nan)
     return {k: np.asarray(v, float) for k, v in out.items()}
 
 
-def _plot_quality(summary: dict[str, Any], out: Path) -> Path | None:
+def _plot_quality(summary: dict[str, Any], out: Path, run_dir: Path | None = None
+                  ) -> Path | None:
     import matplotlib.pyplot as plt
 
-    q = _per_scan_quality(summary)
+    q = _per_scan_quality(summary, run_dir)
     keys = [k for k in ("fitness", "inlier_rmse_m", "q_a_m", "q_r_rad", "correction_m")
             if k in q and np.isfinite(q[k]).any()]
     if not keys:
@@ -190,6 +196,14 @@ def _plot_tracks(run_dir: Path, out: Path) -> Path | None:
     tracks = data.get("tracks") or {}
     if isinstance(tracks, list):
         tracks = {str(t.get("id", i)): t for i, t in enumerate(tracks)}
+    frame_name = data.get("frame") or data.get("summary", {}).get("tracking_frame", "?")
+    if not tracks:  # per-frame track states (obstacle_detection's obstacles.json)
+        paths: dict[str, list] = {}
+        for fr in data.get("frames", []):
+            for t in fr.get("tracks", []):
+                if t.get("confirmed", True) and "position" in t:
+                    paths.setdefault(str(t["id"]), []).append(t["position"][:2])
+        tracks = {tid: {"positions": pos} for tid, pos in paths.items()}
     fig, ax = plt.subplots(figsize=(8, 6))
     n = 0
     for tid, tr in tracks.items():
@@ -202,7 +216,7 @@ def _plot_tracks(run_dir: Path, out: Path) -> Path | None:
         plt.close(fig)
         return None
     ax.set_aspect("equal")
-    ax.set_title(f"Obstacle tracks ({n} tracks, frame {data.get('frame', '?')})")
+    ax.set_title(f"Obstacle tracks ({n} confirmed tracks, frame {frame_name})")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     return _fig_to_png(fig, out)
@@ -258,7 +272,8 @@ def write_report(run_dir: str | Path) -> Path:
                                                               run_dir / "report_map.png")),
         ("GNSS quality and outages", _plot_gnss(series, run_dir / "report_gnss.png")),
         ("Registration quality per scan", _plot_quality(summary,
-                                                        run_dir / "report_quality.png")),
+                                                        run_dir / "report_quality.png",
+                                                        run_dir)),
         ("Obstacle tracks", _plot_tracks(run_dir, run_dir / "report_tracks.png")),
         ("Per-stage timing", _plot_timing(summary, run_dir / "report_timing.png")),
     ]
