@@ -21,6 +21,7 @@ obstacle_detection:
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     gap_fill_lateral: false        # ... also sideways (y); false: along x only
     split_oversize: true           # a too-large bridged component: its own cells' parts
+    split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
     recent_frames: 3               # > 0: cells dense in the newest N frames count too;
                                    # 0, 0, -1 for these three: the method as published

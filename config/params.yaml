@@ -142,6 +142,9 @@ obstacle_detection:
     max_length_m: 12.0
     min_cells: 2
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
+    gap_fill_lateral: false        # ... also sideways (y); false: along x only
+    split_oversize: true           # a too-large bridged component: its own cells' parts
+    split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
     recent_frames: 3               # > 0: cells dense in the newest N frames count too;
                                    # 0, 0, -1 for these three: the method as published
@@ -173,6 +176,8 @@ obstacle_detection:
       max_pitch_change_deg: 5.0    # road pitch change from one band to the next
       ring_spread_m: 1.0           # a line on one ring (inliers within this) may change
       ring_max_change_deg: 1.0     # ... the pitch by at most this
+      level_start: true            # first band held near level (bumper scanners: car faces)
+      level_ring_rise_m: 0.3       # ... a one-ring first line at most this off level
       compact_max_coverage: 0.0    # > 0 (0.3 for spinning sensors): a far line on a short
       compact_min_range_m: 30.0    # ... arc (a car's ring) is no road
       neighbour_sectors: 2         # a sector with no road yet borrows +-N sectors' line

@@ -22,7 +22,8 @@ Two methods, selected by :attr:`GroundConfig.method`:
     by ``max_pitch_change_deg`` from band to band, by ``ring_max_change_deg`` when the
     line rests on one ring (a ring on an object face looks like road); a sector whose
     pitch deviates from its neighbours' median is replaced by it; an unsupported
-    sector continues its own line (borrows its neighbours' before it has any road);
+    sector continues its own line (borrows its neighbours' before it has any road;
+    with ``level_start`` the first band starts from the level road under the vehicle);
     ground candidates at the foot of a vertical surface (``column_height_m``) are not
     ground. A slope ahead, a roll of the vehicle (left and right sectors see
     different slopes) and a curb (a 0.15 m step, inside the tolerance) are followed.
@@ -104,10 +105,11 @@ class GroundConfig:
     ring_max_change_deg: float = 1.0
     """A line whose inliers lie within ``ring_spread_m`` of one distance (one ring) may
     change the road pitch by at most this (a ring on an object face looks like road)."""
-    level_start: bool = False
-    """The first band's road line is held within ``max_pitch_change_deg`` (and
-    ``ring_max_change_deg`` when it rests on one ring) of level, as later bands are held
-    to the previous band's pitch; False: any pitch in the swept range."""
+    level_start: bool = True
+    """The first band's road line is held within ``max_pitch_change_deg`` of the road under
+    the vehicle (level in its frame, or the own-lane pitch when the height estimate finds
+    it), as later bands are held to the previous band's pitch; False: any pitch in the
+    swept range (a car face next to a bumper scanner then becomes the road)."""
     level_ring_rise_m: float = 0.3
     """With ``level_start``: a one-ring line before any road is no road when it lies more
     than this above (or below) the level road at its ring."""
@@ -203,9 +205,19 @@ def estimate_sensor_height(
     when they span less than ``min_span_m`` in distance (a single ring: height and
     pitch cannot be separated).
     """
+    return _height_and_pitch(points, prior_m, search_m, corridor_m, x_max_m, band_m,
+                             max_pitch_deg, min_points, min_span_m, max_points)[0]
+
+
+def _height_and_pitch(
+    points: np.ndarray, prior_m: float, search_m: float, corridor_m: float = 1.5,
+    x_max_m: float = 20.0, band_m: float = 0.1, max_pitch_deg: float = 10.0,
+    min_points: int = 10, min_span_m: float = 4.0, max_points: int = 1500,
+) -> tuple[float, float | None]:
+    """:func:`estimate_sensor_height` and the lane's pitch (``tan``; None: the prior)."""
     pts = np.asarray(points, dtype=float)
     if search_m <= 0.0 or pts.shape[0] == 0:
-        return float(prior_m)
+        return float(prior_m), None
     lane = np.flatnonzero(np.abs(pts[:, 1]) < corridor_m)   # cheap first cut
     ax = np.abs(pts[lane, 0])
     zl = pts[lane, 2]
@@ -215,7 +227,7 @@ def estimate_sensor_height(
         pick = np.random.default_rng(0).random(x.size) < max_points / x.size
         x, z = x[pick], z[pick]
     if x.size < min_points:
-        return float(prior_m)
+        return float(prior_m), None
     cands = prior_m + np.arange(-search_m, search_m + 1e-9, 0.05)
     step = math.radians(0.25)
     n_bins = int(2 * max_pitch_deg / 0.25) + 1
@@ -234,16 +246,17 @@ def estimate_sensor_height(
     best = (int(counts[ib, jb]), float(cands[ib]), math.tan(theta_min + jb * step))
     n_best, h, tan_t = best
     if n_best < min_points:
-        return float(prior_m)
+        return float(prior_m), None
     inl = np.abs(z - (-h + x * tan_t)) <= 0.5 * band_m
     if np.ptp(dr[inl]) < min_span_m:  # one ring only: height and pitch are not separable
-        return float(prior_m)
+        return float(prior_m), None
     if np.count_nonzero(inl) >= 3:
         A = np.stack([np.ones(np.count_nonzero(inl)), x[inl]], axis=1)
         coef, *_ = np.linalg.lstsq(A, z[inl], rcond=None)
         if abs(-coef[0] - prior_m) <= search_m + 0.05:
             h = -float(coef[0])
-    return float(h)
+            tan_t = float(coef[1])
+    return float(h), float(tan_t)
 
 
 def classify_ground(
@@ -261,14 +274,14 @@ def classify_ground(
     valid = _finite_rows(pts)
     if config.estimate_sensor_height:
         # (non-finite points fail every comparison of the corridor selection)
-        h = estimate_sensor_height(pts, prior, config.height_search_m)
+        h, lane_tan = _height_and_pitch(pts, prior, config.height_search_m)
     else:
-        h = prior
+        h, lane_tan = prior, None
     if config.method == "zvar":
         res = zvar_ground(pts, config, valid=valid, sensor_height_m=h)
     else:
         res = line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
-                                sensor_height_m=h)
+                                sensor_height_m=h, start_tan=lane_tan)
     if config.step_height_m > 0.0 or config.column_height_m > 0.0:
         # heights above the fitted road (overhead structure above column_top_m ignored)
         z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
@@ -337,8 +350,14 @@ def local_structure_points(xy: np.ndarray, z: np.ndarray, candidates: np.ndarray
 def line_sweep_ground(
     points: np.ndarray, config: GroundConfig, reflectance: np.ndarray | None = None,
     valid: np.ndarray | None = None, sensor_height_m: float | None = None,
+    start_tan: float | None = None,
 ) -> GroundResult:
-    """Polar line-sweep histogram per azimuth sector and chained distance band."""
+    """Polar line-sweep histogram per azimuth sector and chained distance band.
+
+    ``start_tan``: the road's pitch (tan, along +x) under the vehicle in the cloud's frame
+    (from the own-lane fit; None: level), where ``config.level_start`` holds the first
+    band's lines.
+    """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
     if valid is None:
@@ -406,6 +425,10 @@ def line_sweep_ground(
     anchored = np.full(n_sectors, bool(config.level_start))
     has_road = np.zeros(n_sectors, dtype=bool)
     tan_prev = np.zeros(n_sectors)
+    if config.level_start and start_tan is not None:
+        # the lane's pitch seen along each sector's centre azimuth
+        centre = (np.arange(n_sectors) + 0.5) * (2.0 * math.pi / n_sectors) - math.pi
+        tan_prev = start_tan * np.cos(centre)
     all_rows = np.arange(n_sectors)
     arcs = np.full((n_sectors, n_bands, 4), np.nan)
     # azimuth span the sensor covers in each sector (a forward scanner's edge sectors)

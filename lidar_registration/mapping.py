@@ -110,7 +110,8 @@ class MapBuildingConfig:
     cv_step_sigma_m: float = 1.0  # per-scan uncertainty of a constant-velocity prediction
     drift_per_metre: float = 0.005  # random-walk drift of scan-to-map registration
     drift_deg_per_metre: float = 0.005
-    gnss_correlation_time_s: float = 30.0
+    gnss_correlation_time_s: float = 30.0  # at and above gnss_correlation_sigma_m
+    gnss_correlation_sigma_m: float = 0.5  # below: the correlation time scales with sigma
     gnss_lost_sigma_m: float = 3.0  # prior position sigma above this: GNSS lost
     max_correction_sigma: float = 4.0
     reanchor_step_m: float = 0.05
@@ -138,7 +139,7 @@ class MapBuildingConfig:
         for name in ("local_map_radius_m", "target_voxel_m", "target_update_distance_m",
                      "icp_sigma_floor_m", "prior_step_sigma_m", "prior_step_sigma_deg",
                      "cv_step_sigma_m",
-                     "gnss_correlation_time_s", "gnss_lost_sigma_m", "max_correction_sigma",
+                     "gnss_correlation_time_s", "gnss_correlation_sigma_m", "gnss_lost_sigma_m", "max_correction_sigma",
                      "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -436,7 +437,12 @@ class Mapper:
         # 3. GNSS anchoring (rate-limited Kalman pull, gated by the covariance)
         if gnss_ok:
             x = _vec(C_new)
-            S_eff = S_g * max(1.0, cfg.gnss_correlation_time_s / dt_s)
+            # correlated GNSS errors: one independent fix per correlation time, a time
+            # that scales with the GNSS sigma (a cm-level RTK fix is worth following
+            # closely; a metre-level SPS wander is not)
+            tau = cfg.gnss_correlation_time_s * min(1.0, gnss_sigma
+                                                    / cfg.gnss_correlation_sigma_m)
+            S_eff = S_g * max(1.0, tau / dt_s)
             K = self.P @ np.linalg.inv(self.P + S_eff)
             step_des = -K @ x
             step = step_des.copy()
@@ -452,13 +458,14 @@ class Mapper:
             x_new = x + step
             # only the applied fraction of the GNSS update is information gained
             self.P = (np.eye(6) - f * K) @ self.P
-            # the correction is bounded by the covariance: a hard Mahalanobis gate on the
-            # translation with the GNSS covariance plus the mapper's own drift covariance
-            G = S_g[3:, 3:] + self.P[3:, 3:]
-            m2 = float(x_new[3:] @ np.linalg.solve(G, x_new[3:]))
+            # the correction is bounded by the covariance: a hard 6-DoF Mahalanobis gate
+            # (attitude and position) with the GNSS/INS covariance plus the mapper's own
+            # drift covariance
+            G = S_g + self.P
+            m2 = float(x_new @ np.linalg.solve(G, x_new))
             gate = cfg.max_correction_sigma
             if m2 > gate ** 2:
-                x_new[3:] *= gate / np.sqrt(m2)
+                x_new *= gate / np.sqrt(m2)
                 rec.gated = True
                 _log.warning("map/GNSS disagreement %.1f sigma: correction clamped to the "
                              "%.0f-sigma gate", np.sqrt(m2), gate)

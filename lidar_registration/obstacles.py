@@ -92,7 +92,7 @@ class ObstacleDetectionConfig:
     gap_fill_cells: int = 1
     """Unobserved cells (no point) within this many cells of an obstacle cell connect
     obstacle cells into one object (ring gaps on a roof, occlusion); 0 disables."""
-    gap_fill_lateral: bool = True
+    gap_fill_lateral: bool = False
     """Unobserved cells bridge sideways (y) too; False: only along x (the gaps between a
     scanner's rings on one object, and its shadow, lie along the range, mostly x ahead: a
     pedestrian's shadow on a wall beside him no longer joins the two)."""
@@ -100,6 +100,9 @@ class ObstacleDetectionConfig:
     """A component joined through unobserved cells (``gap_fill_cells``) that no box within
     the size limits can hold is split into its obstacle cells' own components (a row of
     parked cars is several objects); False: dropped whole."""
+    split_length_m: float = 7.0
+    """With ``split_oversize``: a bridged component whose axis-aligned extent exceeds this
+    (longer than a car) is split as well; 0: only those no box within the limits holds."""
     box_angle_steps: int = 18
     """Orientations tried (over 90 degrees) for the minimum-area box."""
     recent_frames: int = 3
@@ -138,8 +141,8 @@ class ObstacleDetectionConfig:
             raise ValueError("range_behind_m must be >= 0")
         if self.density_threshold < 1 or self.min_density < 1:
             raise ValueError("density_threshold and min_density must be >= 1")
-        if self.gap_fill_cells < 0:
-            raise ValueError("gap_fill_cells must be >= 0")
+        if self.gap_fill_cells < 0 or self.split_length_m < 0.0:
+            raise ValueError("gap_fill_cells and split_length_m must be >= 0")
         if self.density_reference_frames < 1 or self.min_cells < 1:
             raise ValueError("density_reference_frames and min_cells must be >= 1")
         if self.box_angle_steps < 1:
@@ -260,10 +263,15 @@ def detect_obstacles(
     labels, n_comp = ndimage.label(connect, structure=eight)
     labels[~obstacle] = 0
     if config.split_oversize and n_comp and connect is not obstacle:
-        # a component too large for any box within the limits, joined through unobserved
-        # cells (a row of parked cars bridged across the gaps between them), falls back
-        # to its own obstacle cells' components: several objects, or still a wall
-        big = ~_possible(_extents(labels, n_comp, config), config)
+        # a component too large for any box within the limits (or longer than
+        # split_length_m), joined through unobserved cells (a row of parked cars bridged
+        # across the gaps between them), falls back to its own obstacle cells'
+        # components: several objects, or still a wall
+        ext0 = _extents(labels, n_comp, config)
+        big = ~_possible(ext0, config)
+        if config.split_length_m > 0.0:
+            # longer than one car: two parked cars bridged across the gap between them
+            big |= ext0.max(axis=1) > config.split_length_m
         if big.any():
             raw, _n_raw = ndimage.label(obstacle, structure=eight)
             split = big[np.maximum(labels, 1) - 1] & (labels > 0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lidar_registration.ground import GroundConfig
-from lidar_registration.obstacle_scenes import PATTERNS, Box, Scene
+from lidar_registration.ground import GroundConfig, classify_ground
+from lidar_registration.obstacle_scenes import PATTERNS, Box, Scene, SensorPattern
 from lidar_registration.obstacles import (
     GRID_OBJECT,
     GRID_REJECTED,
@@ -217,3 +217,60 @@ def test_recent_frames_recover_a_moving_object():
     det = detect_obstacles(moving, cfg3b, n_frames=6, point_age=age_m)
     i = int(np.argmax(det.centers[:, 0]))
     assert det.centers[i, 0] == pytest.approx(30.0, abs=0.3)
+
+
+# the simulator's bumper scanner: level, 0.55 m above the road; its lowest layer reaches the
+# road only at ~26 m, everything nearer is objects
+BUMPER = SensorPattern((-1.2, -0.4, 0.4, 1.2), 580, 145.0, 0.55, 0.0, 200.0)
+
+
+def _bumper_cfg(**kw) -> ObstacleDetectionConfig:
+    ground = kw.pop("ground", {})
+    return ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=0.55, **ground), **kw)
+
+
+def test_level_start_keeps_a_near_car_face_out_of_the_road():
+    """A car's rings next to a bumper scanner are no road: the first band's line is held
+    near the level road under the vehicle (truth: the ray-cast labels)."""
+    scene = Scene(boxes=[Box(8.5, 0.0, 4.5, 1.8, 1.5, label=1000),
+                         Box(14.0, -3.5, 4.5, 1.8, 1.5, label=1001)])
+    scan = scene.scan(BUMPER, noise_m=0.02)
+    car = scan.labels >= 1000
+    acc = {}
+    for level in (False, True):
+        res = classify_ground(scan.points, GroundConfig(sensor_height_m=0.55,
+                                                        level_start=level))
+        acc[level] = float(np.mean(res.is_ground == (scan.labels == 0)))
+        if level:
+            assert np.mean(res.is_ground[car]) < 0.05
+    assert acc[True] >= 0.97 and acc[True] > acc[False]
+
+
+def test_row_of_parked_cars_split_into_cars():
+    """Three parked cars 1.5 m apart: the unobserved cells between them bridge one component
+    too long for any box; it is split into the cars instead of being dropped."""
+    xs = (15.0, 21.0, 27.0)
+    scene = Scene(boxes=[Box(x, 5.0, 4.5, 1.8, 1.5, label=1000 + k) for k, x in enumerate(xs)])
+    pts = _fused(scene, BUMPER, 6)
+    whole = detect_obstacles(pts, _bumper_cfg(split_oversize=False), n_frames=6)
+    split = detect_obstacles(pts, _bumper_cfg(), n_frames=6)
+    near = [_nearest(split, (x - 1.5, 5.0)) for x in xs] if split.n_objects else []
+    assert not any(abs(c[1] - 5.0) < 1.5 for c in whole.centers)   # the row was dropped
+    assert len({i for i, _ in near}) == 3 and all(d < 2.5 for _, d in near)
+    for i, _ in near:
+        assert split.sizes[i, 0] <= 4.8
+
+
+def test_pedestrian_beside_a_wall_is_not_joined_through_its_shadow():
+    """A pedestrian 0.7 m from a wall the bumper scanner sees only to ~1 m height: his
+    shadow on the wall (unobserved cells beside him) bridges them sideways unless lateral
+    gap filling is off."""
+    ped = Box(14.0, -4.9, 0.5, 0.6, 1.75, label=1000)
+    wall = Box(16.0, -6.3, 10.0, 0.3, 5.0, label=1)
+    pts = _fused(Scene(boxes=[ped, wall]), BUMPER, 6)
+    dets = {lat: detect_obstacles(pts, _bumper_cfg(gap_fill_lateral=lat), n_frames=6)
+            for lat in (True, False)}
+    _, d_joined = _nearest(dets[True], (14.0, -4.9))
+    i, d = _nearest(dets[False], (14.0, -4.9))
+    assert d < 0.5 and dets[False].sizes[i, 0] < 1.0
+    assert d_joined > d
