@@ -40,7 +40,11 @@ INPUT_TYPES: dict[str, tuple[str, bool]] = {
 #: previous run) is not fed back into the graph under these names
 #: what ``process`` changes from the nodes' live defaults (a params file or -p wins):
 #: offline, the georeference node smooths the whole trajectory (RTS) before georeferencing
-PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {"georeference": {"offline_smoothing": True}}
+#: and map_building also builds the compact planar map (planes.json, map/planes)
+PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
+    "georeference": {"offline_smoothing": True},
+    "map_building": {"planes.enabled": True},
+}
 
 #: recorded 1 in n by default: the fused cloud is K times the input (``record_all`` keeps all)
 RECORD_EVERY_DEFAULT = {"/points/fused": 10}

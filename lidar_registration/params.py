@@ -49,8 +49,22 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def config_fields(cls: type, prefix: str = "") -> list[tuple[str, Any, Any]]:
-    """``[(dotted_name, type, default), ...]`` of a config dataclass, nested flattened."""
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def config_fields(cls: type, prefix: str = "", defaults: Any = None
+                  ) -> list[tuple[str, Any, Any]]:
+    """``[(dotted_name, type, default), ...]`` of a config dataclass, nested flattened.
+
+    A nested section's defaults come from the parent's default instance when it gives
+    one (``planes: PlanarMapConfig = PlanarMapConfig(enabled=False)``), else from the
+    section class.
+    """
     out: list[tuple[str, Any, Any]] = []
     hints = _hints(cls)
     for f in dataclasses.fields(cls):
@@ -58,14 +72,12 @@ def config_fields(cls: type, prefix: str = "") -> list[tuple[str, Any, Any]]:
             continue
         tp = hints[f.name]
         name = prefix + f.name
+        default = getattr(defaults, f.name) if defaults is not None else _field_default(f)
         if dataclasses.is_dataclass(tp):
-            out.extend(config_fields(tp, name + "."))
+            sub = default if dataclasses.is_dataclass(default) else None
+            out.extend(config_fields(tp, name + ".", sub))
             continue
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            default = f.default_factory()
-        else:
+        if default is dataclasses.MISSING:
             raise TypeError(f"config field {name} needs a default")
         out.append((name, tp, default))
     return out
@@ -120,8 +132,12 @@ def config_from_dict(cls: type, values: dict[str, Any] | None = None, prefix: st
         name = prefix + f.name
         if dataclasses.is_dataclass(tp):
             sub = {k: v for k, v in values.items() if k.startswith(name + ".")}
-            kwargs[f.name] = config_from_dict(tp, sub, name + ".", strict=strict)
             consumed.update(sub)
+            base = _field_default(f)
+            if dataclasses.is_dataclass(base):
+                # start from the parent's default instance, not the section class defaults
+                sub = {**{f"{name}.{k}": v for k, v in config_to_dict(base).items()}, **sub}
+            kwargs[f.name] = config_from_dict(tp, sub, name + ".", strict=strict)
             continue
         if name in values:
             kwargs[f.name] = _check_value(name, tp, values[name])

@@ -274,3 +274,19 @@ def test_pedestrian_beside_a_wall_is_not_joined_through_its_shadow():
     i, d = _nearest(dets[False], (14.0, -4.9))
     assert d < 0.5 and dets[False].sizes[i, 0] < 1.0
     assert d_joined > d
+
+
+def test_two_bridged_parked_cars_longer_than_a_car_are_split():
+    """Two parked cars joined through the unobserved cells between them make one 10 m
+    object within the size limits; a bridged component longer than ``split_length_m``
+    falls back to its own cells' components: the two cars."""
+    xs = (21.5, 28.0)
+    scene = Scene(boxes=[Box(15.0, 5.0, 4.5, 1.8, 1.5, label=1000)]
+                  + [Box(x, 5.0, 4.5, 1.8, 1.5, label=1001 + k) for k, x in enumerate(xs)])
+    pts = _fused(scene, BUMPER, 6)
+    joined = detect_obstacles(pts, _bumper_cfg(split_length_m=0.0), n_frames=6)
+    split = detect_obstacles(pts, _bumper_cfg(), n_frames=6)
+    assert joined.sizes[:, 0].max() > 8.0          # the two far cars as one object
+    near = [_nearest(split, (x - 1.5, 5.0)) for x in xs]
+    assert near[0][0] != near[1][0] and all(d < 2.5 for _, d in near)
+    assert split.sizes[:, 0].max() <= 4.8
