@@ -270,6 +270,12 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             "diagnostics": node.diagnostics.as_dict(),
             "summary": node_summary,
         }
+    # a last /diagnostics after finalize, so what was settled there is on the record too
+    for node in built.values():
+        try:
+            node.publish_diagnostics()
+        except Exception as exc:  # noqa: BLE001 - diagnostics must not lose the products
+            log.error("final diagnostics of %s failed: %s", node.get_name(), exc)
     ctx.close()
 
     configs = {name: node._config for name, node in built.items()

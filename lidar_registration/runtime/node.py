@@ -98,6 +98,8 @@ class InputAccounting:
         self.rejected_count: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
         self.pending: dict[str, int] = defaultdict(int)
         self.last_rejection: dict[str, str] = {}
+        #: callbacks that raised after settling their message (a bug indicator)
+        self.callback_errors: dict[str, int] = defaultdict(int)
         self._current: str | None = None
         self._settled = True
 
@@ -110,6 +112,12 @@ class InputAccounting:
     def _end(self, exc: BaseException | None) -> None:
         topic = self._current
         self._current = None
+        if topic is not None and self._settled and exc is not None:
+            # the message was settled, then the callback failed: count it, do not hide it
+            self.callback_errors[topic] += 1
+            self._logger.error(f"callback for '{topic}' failed after settling its message: "
+                               f"{type(exc).__name__}: {exc}", throttle_duration_sec=2.0,
+                               throttle_key=f"{topic}:late_exception")
         if topic is None or self._settled:
             self._settled = True
             return
@@ -161,7 +169,8 @@ class InputAccounting:
             rej = dict(self.rejected_count.get(t, {}))
             out[t] = {"received": self.received.get(t, 0), "used": self.used_count.get(t, 0),
                       "rejected": sum(rej.values()), "rejected_by_reason": rej,
-                      "pending": self.pending.get(t, 0)}
+                      "pending": self.pending.get(t, 0),
+                      "callback_errors": self.callback_errors.get(t, 0)}
         return out
 
     def balanced(self) -> bool:
@@ -196,6 +205,8 @@ class Diagnostics:
                 values[f"input {topic} rejected {reason}"] = n
             if c["pending"]:
                 values[f"input {topic} pending"] = c["pending"]
+            if c["callback_errors"]:
+                values[f"input {topic} callback errors"] = c["callback_errors"]
         level, message = self._level, self._message
         if level == OK and any(c["rejected"] for c in self._node.inputs.as_dict().values()):
             last = "; ".join(f"{t}: {r}" for t, r in self._node.inputs.last_rejection.items())

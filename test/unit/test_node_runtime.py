@@ -251,3 +251,32 @@ def test_any_callable_can_be_a_callback():
     node.create_subscription(STRING, "/a", functools.partial(cb, "q"), QoS.default())
     ctx.inject("/a", STRING, msgs.String(data="x"), T0)
     assert got == [("q", "x")] and node.inputs.as_dict()["/a"]["used"] == 1
+
+
+def test_exception_after_settling_is_counted_not_hidden():
+    from lidar_registration import msgs as _msgs
+    from lidar_registration.runtime import Node, QoS
+    from lidar_registration.runtime.replay import ReplayContext
+
+    ctx = ReplayContext()
+
+    class Late(Node):
+        def __init__(self, **kw):
+            super().__init__("late", **kw)
+            self.seen = []
+            self.create_subscription("std_msgs/msg/String", "/s", self.cb, QoS.default())
+
+        def cb(self, msg):
+            self.inputs.used("/s")
+            self.seen.append(msg.data)
+            if msg.data == "bad":
+                raise RuntimeError("after settling")
+
+    node = Late(context=ctx)
+    for i, text in enumerate(["ok", "bad", "ok2"]):
+        ctx.inject("/s", "std_msgs/msg/String", _msgs.String(data=text), 10**9 + i)
+    acc = node.inputs.as_dict()["/s"]
+    assert node.seen == ["ok", "bad", "ok2"]
+    assert acc["used"] == 3 and acc["callback_errors"] == 1 and node.inputs.balanced()
+    values = {kv.key: kv.value for kv in node.diagnostics.status_message().values}
+    assert values["input /s callback errors"] == "1"

@@ -295,7 +295,8 @@ def test_input_accounting_and_exceptions(caplog):
     acc = node.inputs.as_dict()["/n"]
     assert acc["pending"] == 0 and acc["used"] == 7 and node.inputs.balanced()
     assert node.inputs.as_dict()["/flush"] == {"received": 1, "used": 1, "rejected": 0,
-                                               "rejected_by_reason": {}, "pending": 0}
+                                               "rejected_by_reason": {}, "pending": 0,
+                                               "callback_errors": 0}
 
 
 def test_undecodable_bag_message_is_counted_not_fatal():
