@@ -35,6 +35,7 @@ __all__ = [
     "q_a",
     "q_r",
     "registration_quality",
+    "scan_to_map_quality",
 ]
 
 
@@ -181,4 +182,33 @@ def registration_quality(
     theta = angles_between(src @ R.T, tgt)
     qa, qr = q_a(v), q_r(theta)
     regime = interpret(qa, qr, thresholds)
+    return RegistrationQuality(q_a=qa, q_r=qr, n=len(v), m=len(theta), **regime)
+
+
+def scan_to_map_quality(points_registered: np.ndarray, normals_registered: np.ndarray,
+                        points_target: np.ndarray, normals_target: np.ndarray,
+                        inlier_m: float = 0.3,
+                        thresholds: QualityThresholds | None = None) -> RegistrationQuality:
+    """q_a / q_r of a scan-to-map registration from its point-to-plane correspondences.
+
+    Each correspondence pairs a registered scan point (with the normal of its local plane
+    in the scan, rotated into the map) with a map point and the map's local plane normal:
+    conjugate local planes. ``v_i`` is the vector between the point's projections on the
+    two planes (which, for a point on the registered scan plane, is its offset from the
+    map plane along the map normal), ``theta_i`` the axial angle between the two normals.
+    Correspondences farther than ``inlier_m`` from the map plane are outliers, not
+    conjugate features, and are left out.
+    """
+    p = np.asarray(points_registered, np.float64).reshape(-1, 3)
+    ns = np.asarray(normals_registered, np.float64).reshape(-1, 3)
+    q = np.asarray(points_target, np.float64).reshape(-1, 3)
+    nt = np.asarray(normals_target, np.float64).reshape(-1, 3)
+    nt = nt / np.maximum(np.linalg.norm(nt, axis=1, keepdims=True), 1e-12)
+    d = np.einsum("ij,ij->i", p - q, nt)
+    keep = np.abs(d) <= inlier_m
+    v = d[keep, None] * nt[keep]
+    theta = angles_between(ns[keep], nt[keep], axial=True)
+    qa, qr = q_a(v), q_r(theta)
+    regime = interpret(qa, qr, thresholds) if np.isfinite(qa) and np.isfinite(qr) else \
+        {"regime": "none", "text": "no conjugate features"}
     return RegistrationQuality(q_a=qa, q_r=qr, n=len(v), m=len(theta), **regime)

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from lidar_registration.quality import (
@@ -116,3 +117,36 @@ def test_registration_with_wrong_rotation_shows_in_q_r_not_only_q_a():
     assert q.q_a < 0.01
     assert abs(q.q_r - np.deg2rad(2.0)) < 1e-9
     assert q.regime == "both_moderate"
+
+
+def test_scan_to_map_quality_equals_brute_force():
+    import math
+
+    from lidar_registration.quality import scan_to_map_quality
+
+    rng = np.random.default_rng(5)
+    n = 200
+    q = rng.uniform(-10, 10, (n, 3))
+    nt = rng.normal(size=(n, 3))
+    nt /= np.linalg.norm(nt, axis=1, keepdims=True)
+    offsets = rng.normal(0, 0.02, n)
+    offsets[:5] = 1.0  # outliers beyond 0.3 m: not conjugate
+    p = q + offsets[:, None] * nt + np.cross(nt, rng.normal(size=(n, 3))) * 0.1
+    tilt = rng.normal(0, 0.01, (n, 3))
+    ns = nt + tilt
+    ns /= np.linalg.norm(ns, axis=1, keepdims=True)
+    ns[::2] *= -1  # normal signs are arbitrary
+    res = scan_to_map_quality(p, ns, q, nt, inlier_m=0.3)
+    sq, ang, count = 0.0, 0.0, 0
+    for i in range(n):
+        d = sum((p[i][k] - q[i][k]) * nt[i][k] for k in range(3))
+        if abs(d) > 0.3:
+            continue
+        count += 1
+        sq += d * d
+        c = abs(sum(ns[i][k] * nt[i][k] for k in range(3)))
+        ang += math.acos(min(c, 1.0)) ** 2
+    assert res.n == res.m == count == n - 5
+    assert res.q_a == pytest.approx(math.sqrt(sq / count), rel=1e-9)
+    assert res.q_r == pytest.approx(math.sqrt(ang / count), rel=1e-6)
+    assert 0.015 < res.q_a < 0.025 and res.q_r < 0.03
