@@ -88,6 +88,12 @@ def main() -> int:
                           f"{t['p95_ms']:8.2f} ms p95  (n={t['count']})")
     dest = REPO / "bench" / "results" / "process.json"
     dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.exists():  # keep the other sensors' figures from earlier runs
+        try:
+            old = json.loads(dest.read_text())
+            results["runs"] = {**old.get("runs", {}), **results["runs"]}
+        except ValueError:
+            pass
     dest.write_text(json.dumps(results, indent=2))
     print(f"wrote {dest}")
     return 0
