@@ -50,7 +50,8 @@ def _kiss(max_range: float, deskew: bool = True):
     cfg.data.max_range = max_range
     cfg.data.min_range = 2.0
     cfg.data.deskew = deskew
-    cfg.mapping.voxel_size = max_range / 100.0
+    cfg.mapping.voxel_size = max_range / 100.0  # KISS-ICP's own default for a dataset
+    cfg.registration.max_num_threads = 1  # one thread, as ours (0 would use every core)
     return KissICP(cfg)
 
 

@@ -265,9 +265,10 @@ map_building:
     cv_step_sigma_m: 1.0             # ... of a constant-velocity prediction
     drift_per_metre: 0.005           # random-walk drift of scan-to-map registration
     drift_deg_per_metre: 0.005
-    gnss_correlation_time_s: 30.0    # one independent GNSS fix per this many seconds
+    gnss_correlation_time_s: 30.0    # one independent GNSS fix per this many seconds ...
+    gnss_correlation_sigma_m: 0.5    # ... at this GNSS sigma and above; scales with sigma below
     gnss_lost_sigma_m: 3.0           # prior sigma above this: GNSS lost -> LiDAR odometry
-    max_correction_sigma: 4.0        # correction gate (GNSS + drift covariance)
+    max_correction_sigma: 4.0        # 6-DoF correction gate (GNSS/INS + drift covariance)
     reanchor_step_m: 0.05            # max GNSS pull per scan (re-anchoring without tearing)
     reanchor_step_deg: 0.05
     outage_prior: constant_velocity  # constant_velocity | georeferenced (INS) in outages

@@ -20,10 +20,11 @@ offset between where GNSS/INS puts the vehicle and where the map says it is. Per
    ICP failure (fitness below ``min_fitness``) with a non-empty map tries the coarse
    FPFH + RANSAC registration (no prior), rate-limited.
 3. anchor to GNSS: a Kalman update of ``C`` towards 0 with the GNSS covariance inflated
-   by ``max(1, gnss_correlation_time_s / dt)`` (correlated GNSS errors are worth one
-   independent fix per correlation time): ``K = P (P + S_eff)^-1``, ``C <- C - K C``.
-   The correction is bounded by the covariance: ``C`` is pulled inside the
-   ``max_correction_sigma`` Mahalanobis gate of the GNSS covariance. Every change of
+   by ``max(1, tau / dt)`` (correlated GNSS errors are worth one independent fix per
+   correlation time ``tau = gnss_correlation_time_s * min(1, sigma / gnss_correlation_
+   sigma_m)``, shorter for cm-level RTK): ``K = P (P + S_eff)^-1``, ``C <- C - K C``.
+   The correction is bounded by the covariance: ``C`` (attitude and position) is pulled
+   inside the ``max_correction_sigma`` 6-DoF Mahalanobis gate of ``S_gnss + P``. Every change of
    ``C`` that is not ICP's (the GNSS pull) is rate-limited to ``reanchor_step_m`` /
    ``reanchor_step_deg`` per scan.
 4. insert the corrected cloud into the voxel map; optionally update the planar map.
@@ -139,7 +140,8 @@ class MapBuildingConfig:
         for name in ("local_map_radius_m", "target_voxel_m", "target_update_distance_m",
                      "icp_sigma_floor_m", "prior_step_sigma_m", "prior_step_sigma_deg",
                      "cv_step_sigma_m",
-                     "gnss_correlation_time_s", "gnss_correlation_sigma_m", "gnss_lost_sigma_m", "max_correction_sigma",
+                     "gnss_correlation_time_s", "gnss_correlation_sigma_m",
+                     "gnss_lost_sigma_m", "max_correction_sigma",
                      "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

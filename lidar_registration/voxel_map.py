@@ -137,7 +137,9 @@ class VoxelHashMap:
         if self.origin is None:
             self.origin = np.floor(points[0] / self._vs) * self._vs
         keys = self.voxel_keys(points)
-        order = np.argsort(keys, kind="stable")
+        # the order within a voxel is immaterial (any K of one scan's candidates): the
+        # default introsort is ~5x faster than a stable sort on int64 keys
+        order = np.argsort(keys)
         keys = keys[order]
         first = np.empty(len(keys), bool)
         first[0] = True
@@ -175,9 +177,11 @@ class VoxelHashMap:
         self._points[pslot, dest] = points[keep]
         self._tag[pslot, dest] = tag
         self._dynamic[pslot, dest] = dyn[keep]
-        # pslot is sorted by voxel: count per voxel from the run lengths
-        u, c = np.unique(pslot, return_counts=True) if len(pslot) else (pslot, pslot)
-        self._count[u] += c.astype(np.int32)
+        # the points of one voxel are contiguous (sorted by key): count per voxel from
+        # the run lengths (no second sort)
+        if len(pslot):
+            run = np.flatnonzero(np.r_[True, pslot[1:] != pslot[:-1]])
+            self._count[pslot[run]] += np.diff(np.r_[run, len(pslot)]).astype(np.int32)
         return int(np.count_nonzero(keep))
 
     # ------------------------------------------------------------------ queries

@@ -197,3 +197,26 @@ def test_config_validation():
         MapBuildingConfig(min_range_m=10.0, max_range_m=5.0)
     with pytest.raises(ValueError):
         MapBuildingConfig(min_fitness=2.0)
+
+
+def test_attitude_correction_is_bounded_by_the_ins_covariance(street):
+    """A confident GNSS/INS prior whose yaw jumps by 1 deg: the map follows the prior in
+    attitude too (6-DoF gate), within a few sigma of the INS attitude covariance."""
+    rng = np.random.default_rng(4)
+    mapper = Mapper(MapBuildingConfig(max_correction_sigma=3.0))
+    sig_att = np.deg2rad(0.05)
+    rtk = np.diag([0.02**2] * 3 + [sig_att**2] * 3)
+    for i in range(30):
+        T = _truth(i)
+        Tn = T.copy()
+        if i >= 10:  # the prior's heading jumps by 1 deg about the vehicle
+            Tn[:3, :3] = Rotation.from_euler("z", 1.0, degrees=True).as_matrix() @ T[:3, :3]
+        rec = mapper.process(i * 100_000_000,
+                             cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3],
+                             Tn, rtk)
+    # ICP alone would bring the heading back by the full 1 deg (the map's first scans);
+    # the gate keeps |C| within 3 sigma of (INS + drift) covariance
+    sigma_deg = np.rad2deg(np.sqrt(sig_att**2 + mapper.P[2, 2]))
+    assert any(r.gated for r in mapper.records[10:])
+    assert rec.correction_deg <= 3.0 * sigma_deg * np.sqrt(3) + 1e-6
+    assert rec.correction_deg < 0.5
