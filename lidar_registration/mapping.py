@@ -174,6 +174,9 @@ class ScanRecord:
     accepted: bool = False
     keyframe: bool = False
     gated: bool = False  # the correction hit the covariance gate
+    q_a_m: float = float("nan")  # registration quality indexes (METHODS.md section 4)
+    q_r_rad: float = float("nan")
+    quality_regime: str = ""
     time_ms: float = 0.0
     T_map_base: np.ndarray = field(default_factory=lambda: np.eye(4), repr=False)
 
@@ -384,6 +387,8 @@ class Mapper:
             res = icp(src_ds, self._target, T_init, cfg.registration, downsampled=True)
             rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
             rec.n_inliers = res.n_inliers
+            rec.q_a_m, rec.q_r_rad, rec.quality_regime = res.q_a_m, res.q_r_rad, \
+                res.quality_regime
             rec.degenerate = res.degeneracy.degenerate
             rec.min_eig_translation = res.degeneracy.min_eig_translation
             ok = res.converged and res.fitness >= cfg.min_fitness
@@ -395,6 +400,8 @@ class Mapper:
                     res, ok = cres.refined, True
                     rec.mode = "coarse"
                     rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
+                    rec.q_a_m, rec.q_r_rad, rec.quality_regime = res.q_a_m, res.q_r_rad, \
+                        res.quality_regime
             if ok:
                 C_icp = _Tr(self._target_centre - p0) @ res.T
                 d_icp = _vec(C_icp @ invert_T(C_pred))

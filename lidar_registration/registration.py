@@ -60,6 +60,9 @@ class RegistrationConfig:
     normals_knn: int = 12
     degeneracy_threshold: float = 0.03  # min eigenvalue of H_tt / n (normal spread)
     degeneracy_min_lever_m: float = 0.3  # min RMS lever arm of a rotation
+    #: q_a / q_r (METHODS.md section 4) from the conjugate local planes of the ICP
+    #: correspondences (costs one normal estimation on the source)
+    quality_indexes: bool = True
     min_inliers: int = 50
     # coarse (FPFH + RANSAC)
     coarse_voxel_m: float = 0.8
@@ -108,6 +111,9 @@ class IcpResult:
     degeneracy: Degeneracy
     converged: bool
     iterations: int = 0
+    q_a_m: float = float("nan")  # absolute consistency of the conjugate local planes
+    q_r_rad: float = float("nan")  # relative similarity (RMS normal angle)
+    quality_regime: str = ""
 
 
 @dataclass
@@ -262,7 +268,19 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     # the point-to-point distance, dominated by the sampling of the target)
     inl = np.abs(r) < k
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float(res.inlier_rmse)
-    return IcpResult(T, float(res.fitness), rmse, int(len(corr)), H, deg, True)
+    out = IcpResult(T, float(res.fitness), rmse, int(len(corr)), H, deg, True)
+    if cfg.quality_indexes:
+        from lidar_registration.quality import scan_to_map_quality
+
+        # conjugate local planes: scan points whose neighbourhood is planar (smallest
+        # eigenvalue << middle, not a line), normal = the smallest eigenvector
+        s.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.normals_knn))
+        w, v = np.linalg.eigh(np.asarray(s.covariances)[corr[:, 0]])
+        planar = (w[:, 0] < 0.05 * w[:, 1]) & (w[:, 1] > 0.05 * w[:, 2])
+        ns = v[planar, :, 0] @ T[:3, :3].T
+        quality = scan_to_map_quality(p[planar], ns, q[planar], nrm[planar], inlier_m=k)
+        out.q_a_m, out.q_r_rad, out.quality_regime = quality.q_a, quality.q_r, quality.regime
+    return out
 
 
 def remove_ground_zvar(points: np.ndarray, cell_m: float = 1.0,

@@ -128,3 +128,25 @@ def test_too_few_points_is_reported_not_raised():
     target = RegistrationTarget(np.zeros((5, 3)))
     res = icp(np.random.default_rng(0).normal(size=(10, 3)), target, np.eye(4))
     assert not res.converged and res.n_inliers == 0
+
+
+def test_icp_reports_q_a_q_r_that_separate_good_from_bad_alignment(street):
+    """q_a / q_r of the converged registration are at the noise level; the same
+    correspondences scored at a wrong transform (no iterations) are clearly worse."""
+    rng = np.random.default_rng(1)
+    T_map_a = _pose(80.0)
+    T_map_b = _pose(81.0, 0.2, 1.0)
+    scan_a = cast_scan(street, T_map_a, rng=rng)
+    scan_b = cast_scan(street, T_map_b, rng=rng)
+    target = RegistrationTarget(downsample(scan_a, 0.3))
+    T_a_b = invert_T(T_map_a) @ T_map_b
+    good = icp(scan_b, target, T_a_b)
+    assert good.converged and np.isfinite(good.q_a_m) and np.isfinite(good.q_r_rad)
+    assert good.q_a_m < 0.06 and good.q_r_rad < 0.25
+    assert good.quality_regime
+    cfg = RegistrationConfig(max_iterations=1)
+    T_bad = T_a_b @ make_T(Rotation.from_euler("z", 3.0, degrees=True), [0.25, 0.0, 0.0])
+    bad = icp(scan_b, target, T_bad, cfg)
+    assert bad.q_a_m > 1.5 * good.q_a_m
+    off = RegistrationConfig(quality_indexes=False)
+    assert np.isnan(icp(scan_b, target, T_a_b, off).q_a_m)
