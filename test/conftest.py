@@ -52,16 +52,12 @@ def husky_bag() -> Path:
 
 @pytest.fixture(autouse=True)
 def _restore_package_log_levels():
-    """A test that quietens the package's loggers must not silence the next test's
-    log assertions: every ``lidar_registration*`` logger level is restored afterwards."""
+    """A test (or a module fixture) that quietens the package's loggers must not silence
+    the next test's log assertions: every ``lidar_registration*`` logger is back to NOTSET
+    (inherit) after each test."""
     import logging
 
-    def levels() -> dict[str, int]:
-        names = ["lidar_registration"] + [
-            n for n in logging.root.manager.loggerDict if n.startswith("lidar_registration.")]
-        return {n: logging.getLogger(n).level for n in names}
-
-    saved = levels()
     yield
-    for name, _level in levels().items():
-        logging.getLogger(name).setLevel(saved.get(name, logging.NOTSET))
+    for name in ["lidar_registration"] + [
+            n for n in logging.root.manager.loggerDict if n.startswith("lidar_registration.")]:
+        logging.getLogger(name).setLevel(logging.NOTSET)
