@@ -52,8 +52,14 @@ class TemporalFusionConfig:
     base_frame: str = "base_link"
     #: true distance = odom_scale x odometry distance (calibration ``odom_scale``)
     odom_scale: float = 1.0
+    #: point budget of the fused cloud: the newest clouds are fused while their total
+    #: stays within it (the newest always), so a dense sensor fuses fewer frames than a
+    #: sparse one (the `age` field tells how many); 0: no budget
+    max_points: int = 400_000
 
     def __post_init__(self) -> None:
+        if self.max_points < 0:
+            raise ValueError("max_points must be >= 0")
         if self.window_size < 1:
             raise ValueError("window_size must be >= 1")
         if self.age_dtype not in ("uint8", "uint16"):
@@ -232,6 +238,14 @@ class TemporalFusion:
                               "itemsize": itemsize})
         names = list(base.names)
         entries = list(reversed(self._window))              # newest first
+        if cfg.max_points:
+            total, keep = 0, 0
+            for e in entries:
+                total += len(e.array)
+                if keep and total > cfg.max_points:
+                    break
+                keep += 1
+            entries = entries[:keep]
         sizes = [len(e.array) for e in entries]
         out = np.empty(sum(sizes), dtype=out_dtype)
         T_new_odom = se3.invert_T(newest.T_odom_sensor)

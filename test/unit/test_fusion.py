@@ -145,3 +145,23 @@ def test_pose_buffer_odom_scale():
     T2[0, 3] = 10.0
     buf.add(1_000_000_000, T2)
     assert buf.pose_at(500_000_000)[0, 3] == pytest.approx(5.5)
+
+
+def test_point_budget_fuses_fewer_dense_frames():
+    """A dense sensor fuses only as many of the newest frames as the point budget allows
+    (the newest always); the age field says how many were fused."""
+    _, _, clouds = _clouds(8)
+    n = len(clouds[0][1])
+    budgets = {0: 6, 3 * n: 3, n - 1: 1}  # budget -> frames fused (window 6)
+    for budget, frames in budgets.items():
+        tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=6,
+                                                               max_points=budget))
+        for stamp, arr, T, _st in clouds[:7]:
+            tf.add(stamp, "lidar", arr, T)
+        fused = tf.fuse()
+        ages = np.unique(fused.points["age"])
+        assert fused.n_frames == frames == len(ages), budget
+        assert ages.tolist() == list(range(frames))  # the newest ones
+        assert len(fused.points) == frames * n
+    with pytest.raises(ValueError):
+        fusion.TemporalFusionConfig(max_points=-1)
