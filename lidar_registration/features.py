@@ -26,7 +26,12 @@ import logging
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lidar_registration.planes import OnlinePlanarMap, PlanarMapConfig, voxel_downsample
+from lidar_registration.planes import (
+    OnlinePlanarMap,
+    PlanarMapConfig,
+    rectangle_corners,
+    voxel_downsample,
+)
 from lidar_registration.quality import QualityThresholds, registration_quality
 from lidar_registration.similarity import (
     ConjugateFeatures,
@@ -91,10 +96,7 @@ class PlaneFeature:
 
     @property
     def corners(self) -> np.ndarray:
-        hu = 0.5 * self.extent[0] * self.axis_u
-        hv = 0.5 * self.extent[1] * self.axis_v
-        c = self.center
-        return np.array([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv])
+        return rectangle_corners(self.center, self.axis_u, self.axis_v, self.extent)
 
 
 @dataclasses.dataclass

@@ -49,6 +49,16 @@ _HULL_DIRS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [_S, _S], [-_S, -_S], [
                        [-_S, _S]])
 
 
+def rectangle_corners(center: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray,
+                      extent: np.ndarray) -> np.ndarray:
+    """(4, 3) corners of the rectangle ``center +- extent/2`` along ``axis_u``, ``axis_v``
+    (counter-clockwise about ``axis_u x axis_v``)."""
+    hu = 0.5 * extent[0] * np.asarray(axis_u)
+    hv = 0.5 * extent[1] * np.asarray(axis_v)
+    c = np.asarray(center)
+    return np.array([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv])
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanarMapConfig:
     """Online EM planar-map parameters (the ``planes`` section of map_building)."""
@@ -119,10 +129,7 @@ class Plane:
     @property
     def corners(self) -> np.ndarray:
         """(4, 3) rectangle corners (counter-clockwise about the normal)."""
-        hu = 0.5 * self.extent[0] * self.axis_u
-        hv = 0.5 * self.extent[1] * self.axis_v
-        c = self.center
-        return np.array([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv])
+        return rectangle_corners(self.center, self.axis_u, self.axis_v, self.extent)
 
     def as_dict(self) -> dict:
         """The JSON form (see docs/PLANES.md)."""
