@@ -1,2 +1,16 @@
 """Benchmarks: ``python -m bench.NAME`` (or ``lidar-registration bench``); each writes
 ``bench/results/<name>.json`` and prints a table. Timing is never asserted in tests."""
+
+import time as _time
+
+
+def best_of(fn, repeat: int) -> tuple[float, float]:
+    """(min wall ms, min process-CPU ms) of ``fn()`` over ``repeat`` runs: the machine is
+    shared, the CPU figure is steadier."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = _time.perf_counter(), _time.process_time()
+        fn()
+        wall.append((_time.perf_counter() - t0) * 1e3)
+        cpu.append((_time.process_time() - c0) * 1e3)
+    return float(min(wall)), float(min(cpu))

@@ -22,18 +22,11 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bench import best_of as _best
+
 T0 = 1_700_000_000_000_000_000
 
 
-def _best(fn, repeat: int) -> tuple[float, float]:
-    """(min wall ms, min process-CPU ms): the machine is shared, the CPU figure is steadier."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
-    return float(np.min(wall)), float(np.min(cpu))
 
 
 def _drive(duration_s: float, rng):

@@ -14,20 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import time
 
 import numpy as np
 
-
-def _best(fn, repeat: int) -> tuple[float, float]:
-    """(min wall ms, min process-CPU ms): the machine is shared, the CPU figure is steadier."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
-    return float(np.min(wall)), float(np.min(cpu))
+from bench import best_of as _best
 
 
 def main(argv=None) -> int:

@@ -18,21 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import time
 
 import numpy as np
+
+from bench import best_of as _best
 
 TARGETS_MS = {"4layer_x6": 10.0, "vlp16": 10.0, "cloud_130k": 20.0}
 
 
-def _best(fn, repeat: int) -> tuple[float, float]:
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.process_time() - c0) * 1e3)
-    return float(np.min(wall)), float(np.min(cpu))
 
 
 def _scene(seed: int):
