@@ -145,6 +145,9 @@ class GeoreferenceConfig:
     max_waiting_clouds: int = 10
     max_wait_s: float = 2.0                # bag time a cloud may wait for the trajectory
     odometry_rate_hz: float = 50.0         # 0: every IMU sample
+    #: the published position covariance is never below the last fix's covariance (the
+    #: filter's own covariance assumes white GNSS noise; real errors are correlated)
+    fix_covariance_floor: bool = True
     publish_tf: bool = True
     offline_smoothing: bool = False        # finalize(): RTS-smoothed trajectory products
     output_dir: str = ""

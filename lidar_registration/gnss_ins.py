@@ -330,6 +330,9 @@ class GnssInsFusion:
         self.last_submit_pending = False
         self.resolved: list[tuple[str, Rejection | None]] = []
         self.last_fix_residual: np.ndarray | None = None
+        #: ENU covariance of the last accepted fix (3x3): GNSS errors are correlated in
+        #: time, so averaging fixes cannot make the position better known than one fix
+        self.last_fix_cov: np.ndarray | None = None
         #: (stamp_ns, east, north, up) innovation of every applied fix (pre-update residual)
         self.fix_residuals: list[tuple[int, float, float, float]] = []
 
@@ -788,6 +791,9 @@ class GnssInsFusion:
         self._inject(dx)
         if m.kind == "fix":
             self.last_fix_residual = y
+            Cf = np.zeros((3, 3))
+            Cf[:len(y), :len(y)] = C
+            self.last_fix_cov = Cf
             r3 = (m.z - h) if len(y) == 3 else np.array([y[0], y[1], np.nan])
             self.fix_residuals.append((int(m.stamp_ns), float(r3[0]), float(r3[1]),
                                        float(r3[2])))

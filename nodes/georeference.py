@@ -347,7 +347,7 @@ class GeoreferenceNode(Node):
             T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ f.R
         P = f.covariance
         idx = [0, 1, 2, 6, 7, 8]
-        cov = P[np.ix_(idx, idx)]
+        cov = self._floor_covariance(P[np.ix_(idx, idx)])
         w = (f._last_imu[2] - f.bg) if f._last_imu is not None else np.zeros(3)
         tw_cov = np.zeros((6, 6))
         tw_cov[:3, :3] = f.R.T @ P[3:6, 3:6] @ f.R
@@ -358,6 +358,17 @@ class GeoreferenceNode(Node):
         pr["p"].append(T[:3, 3].copy())
         pr["R"].append(T[:3, :3].copy())
         pr["sig"].append(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+
+    def _floor_covariance(self, cov6: np.ndarray) -> np.ndarray:
+        """The published pose covariance, its position block not below the last fix's
+        covariance: correlated GNSS errors do not average out, so consumers (map_building's
+        gate) must not be told the position is better known than one fix."""
+        cov = np.array(cov6, dtype=float)
+        last = self.fusion.last_fix_cov
+        if self.cfg.fix_covariance_floor and last is not None:
+            d = np.diag(cov)[:3]
+            cov[:3, :3] += np.diag(np.maximum(np.diag(last) - d, 0.0))
+        return cov
 
     def _emit_odometry(self, t: int, T: np.ndarray, cov: np.ndarray, lin: np.ndarray,
                        ang: np.ndarray, tw_cov: np.ndarray) -> None:
@@ -382,9 +393,9 @@ class GeoreferenceNode(Node):
                 T[:3, :3] = R
                 T[:3, 3] = self._to_output(nav.positions[i])
                 if nav.cov_pose is not None:
-                    cov = nav.cov_pose[i]
+                    cov = self._floor_covariance(nav.cov_pose[i])
                 else:
-                    cov = np.diag(np.asarray(nav.sigmas[i], float) ** 2)
+                    cov = self._floor_covariance(np.diag(np.asarray(nav.sigmas[i], float) ** 2))
                 self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
                                     np.zeros((6, 6)))
             i += 1
