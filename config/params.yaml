@@ -31,6 +31,7 @@ georeference:
     max_waiting_clouds: 40
     max_wait_s: 5.0
     odometry_rate_hz: 50.0
+    fix_covariance_floor: true   # published position covariance >= the last fix's (GNSS errors are correlated)
     publish_tf: true
     offline_smoothing: false     # true: RTS-smoothed trajectory, clouds published at the end
     output_dir: ""
