@@ -143,8 +143,9 @@ def run_node(node_cls: type, argv: list[str] | None = None, node_name: str | Non
     from lidar_registration.params import ParameterError, load_params_sections
 
     args = parse_node_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="[%(levelname)s] [%(name)s]: %(message)s")
+    level = getattr(logging, args.log_level.upper(), logging.INFO)
+    logging.basicConfig(level=level, format="[%(levelname)s] [%(name)s]: %(message)s")
+    logging.getLogger().setLevel(level)  # also when a caller (the CLI) configured logging
     name = args.node_name or node_name or getattr(node_cls, "NODE_NAME", node_cls.__name__)
     overrides: dict[str, Any] = {}
     shared: dict[str, Any] = {}
