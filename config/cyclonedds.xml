@@ -6,7 +6,7 @@
   multicast is disabled and discovery uses unicast peers on 127.0.0.1 (one port pair per
   participant index; each process is one participant, 32 indices are probed).
 
-  For a robot, copy this file and set its own network interface, multicast and peers;
+  For a robot, copy this file and set its own interfaces and discovery settings;
   keep the socket receive buffer: 130,000-point clouds (2.9 MB per message) collapse with
   Cyclone's default buffer. The kernel caps the buffer at net.core.rmem_max, so set
   `sysctl -w net.core.rmem_max=8388608` (or more) on the robot (docs/LIVE.md).
