@@ -91,24 +91,25 @@ def _o3d_cloud(points: np.ndarray, intensity: np.ndarray | None):
     return pc
 
 
-def save_pcd(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> Path:
-    """Write a binary PCD (open3d tensor API, float64 xyz)."""
+def _save_o3d(path: Path, points: np.ndarray, intensity: np.ndarray | None) -> Path:
+    """Write finite points (+ intensity) with open3d's tensor API; the format follows the
+    file extension (binary PCD / PLY, float64 xyz)."""
     path = Path(path)
     pts = np.asarray(points, float).reshape(-1, 3)
     ok = np.isfinite(pts).all(axis=1)
     o3d.t.io.write_point_cloud(str(path), _o3d_cloud(
         pts[ok], None if intensity is None else np.asarray(intensity)[ok]))
     return path
+
+
+def save_pcd(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> Path:
+    """Write a binary PCD (open3d tensor API, float64 xyz)."""
+    return _save_o3d(path, points, intensity)
 
 
 def save_ply(path: Path, points: np.ndarray, intensity: np.ndarray | None = None) -> Path:
     """Write a binary PLY (open3d tensor API, float64 xyz)."""
-    path = Path(path)
-    pts = np.asarray(points, float).reshape(-1, 3)
-    ok = np.isfinite(pts).all(axis=1)
-    o3d.t.io.write_point_cloud(str(path), _o3d_cloud(
-        pts[ok], None if intensity is None else np.asarray(intensity)[ok]))
-    return path
+    return _save_o3d(path, points, intensity)
 
 
 def read_cloud(path: Path) -> np.ndarray:
