@@ -14,3 +14,16 @@ def best_of(fn, repeat: int) -> tuple[float, float]:
         wall.append((_time.perf_counter() - t0) * 1e3)
         cpu.append((_time.process_time() - c0) * 1e3)
     return float(min(wall)), float(min(cpu))
+
+
+def write_flat_results(name: str, result: dict) -> None:
+    """Write ``bench/results/<name>.json`` and print the flat ``result`` as a table."""
+    import json
+    import pathlib
+
+    out = pathlib.Path(__file__).resolve().parent / "results" / f"{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    width = max(len(k) for k in result)
+    for k, v in result.items():
+        print(f"{k:<{width}}  {v}")

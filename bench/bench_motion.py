@@ -12,12 +12,11 @@ Writes bench/results/bench_motion.json. Run: ``python -m bench.bench_motion [--r
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 
 import numpy as np
 
 from bench import best_of as _best
+from bench import write_flat_results
 
 
 def main(argv=None) -> int:
@@ -49,10 +48,10 @@ def main(argv=None) -> int:
     truth = drive.truth_at(pts, st, res.target_ns)
     err = float(np.sqrt(np.mean(np.sum((res.points - truth) ** 2, 1))))
     raw = float(np.sqrt(np.mean(np.sum((pts - truth) ** 2, 1))))
-    d_min, d_med = _best(lambda: mc.correct(pts, st, valid, start, "field:time",
+    d_min, d_cpu = _best(lambda: mc.correct(pts, st, valid, start, "field:time",
                                             drive.T_base_lidar), args.repeat)
     traj, _ = mc.ego.trajectory(int(st.min()), int(st.max()))
-    core_min, core_med = _best(lambda: motion.deskew_points(pts, st, res.target_ns, traj,
+    core_min, core_cpu = _best(lambda: motion.deskew_points(pts, st, res.target_ns, traj,
                                                             drive.T_base_lidar), args.repeat)
     # full node path: message in, message out
     from lidar_registration import msgs
@@ -76,7 +75,7 @@ def main(argv=None) -> int:
                                       r.target_ns)
         return pc2.create_cloud_from_array(msgs.make_header(r.target_ns, "lidar"), a)
 
-    n_min, n_med = _best(node_path, args.repeat)
+    n_min, n_cpu = _best(node_path, args.repeat)
     # fusion 6 x 30k
     tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=6))
     clouds = []
@@ -97,33 +96,28 @@ def main(argv=None) -> int:
         tf.add(stamp, "lidar", a, T, "time", "relative", s)
         return tf.fuse()
 
-    f_min, f_med = _best(fuse_step, args.repeat)
+    f_min, f_cpu = _best(fuse_step, args.repeat)
     fused_n = len(tf.fuse().points)
     # interpolation on 130k query times
     traj2 = se3.PoseTrajectory.from_matrices(
         t0 + np.arange(200) * 5_000_000, drive.T_world_base(t0 + np.arange(200) * 5_000_000))
     q = rng.integers(traj2.start_ns, traj2.end_ns, n)
-    i_min, i_med = _best(lambda: traj2.interpolate(q), args.repeat)
-    iq_min, iq_med = _best(lambda: traj2.interpolate_quat(q), args.repeat)
+    i_min, i_cpu = _best(lambda: traj2.interpolate(q), args.repeat)
+    iq_min, iq_cpu = _best(lambda: traj2.interpolate_quat(q), args.repeat)
     result = {
-        "deskew_points": n, "deskew_ms_min": round(d_min, 2), "deskew_cpu_ms_min": round(d_med, 2),
+        "deskew_points": n, "deskew_ms_min": round(d_min, 2), "deskew_cpu_ms_min": round(d_cpu, 2),
         "deskew_target_ms": 10.0,
-        "deskew_core_ms_min": round(core_min, 2), "deskew_core_cpu_ms_min": round(core_med, 2),
+        "deskew_core_ms_min": round(core_min, 2), "deskew_core_cpu_ms_min": round(core_cpu, 2),
         "deskew_node_path_ms_min": round(n_min, 2),
-        "deskew_node_path_cpu_ms_min": round(n_med, 2),
+        "deskew_node_path_cpu_ms_min": round(n_cpu, 2),
         "deskew_rmse_m": round(err, 6), "raw_rmse_m": round(raw, 4),
         "fusion_points": fused_n, "fusion_ms_min": round(f_min, 2),
-        "fusion_cpu_ms_min": round(f_med, 2), "fusion_target_ms": 5.0,
-        "interpolate_130k_ms_min": round(i_min, 2), "interpolate_130k_cpu_ms_min": round(i_med, 2),
+        "fusion_cpu_ms_min": round(f_cpu, 2), "fusion_target_ms": 5.0,
+        "interpolate_130k_ms_min": round(i_min, 2), "interpolate_130k_cpu_ms_min": round(i_cpu, 2),
         "interpolate_quat_130k_ms_min": round(iq_min, 2),
-        "interpolate_quat_130k_cpu_ms_min": round(iq_med, 2),
+        "interpolate_quat_130k_cpu_ms_min": round(iq_cpu, 2),
     }
-    out = pathlib.Path(__file__).resolve().parent / "results" / "bench_motion.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
-    width = max(len(k) for k in result)
-    for k, v in result.items():
-        print(f"{k:<{width}}  {v}")
+    write_flat_results("bench_motion", result)
     return 0
 
 

@@ -7,10 +7,11 @@ Run: ``python -m bench.bench_sim [--duration 10] [--sensor vlp16]``.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import tempfile
 import time
+
+from bench import write_flat_results
 
 
 def main(argv=None) -> int:
@@ -40,12 +41,7 @@ def main(argv=None) -> int:
               "points": n_pts, "simulate_s": round(t_sim, 3), "write_s": round(t_write, 3),
               "total_s": round(t_sim + t_write, 3), "target_total_s": 30.0,
               "rays_per_s": round(n_rays / t_sim), "output_mb": round(size / 1e6, 2)}
-    out = pathlib.Path(__file__).resolve().parent / "results" / "bench_sim.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
-    width = max(len(k) for k in result)
-    for k, v in result.items():
-        print(f"{k:<{width}}  {v}")
+    write_flat_results("bench_sim", result)
     return 0
 
 
