@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import time
 
 log = logging.getLogger("lidar_registration.commands.play")
@@ -159,15 +158,11 @@ def play(args: argparse.Namespace, ctx=None, stop=None) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    stopped = {"flag": False}
+    from lidar_registration.commands import stop_flag_on_signals
 
-    def _on_signal(_s: int, _f: object) -> None:
-        stopped["flag"] = True
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stopped = stop_flag_on_signals()
     try:
-        result = play(args, stop=lambda: stopped["flag"])
+        result = play(args, stop=stopped)
     except (FileNotFoundError, ValueError) as exc:
         log.error("%s", exc)
         return 2

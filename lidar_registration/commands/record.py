@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import time
 
 log = logging.getLogger("lidar_registration.commands.record")
@@ -143,15 +142,11 @@ def record(args: argparse.Namespace, stop=None) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    stopped = {"flag": False}
+    from lidar_registration.commands import stop_flag_on_signals
 
-    def _on_signal(_s: int, _f: object) -> None:
-        stopped["flag"] = True
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stopped = stop_flag_on_signals()
     try:
-        result = record(args, stop=lambda: stopped["flag"])
+        result = record(args, stop=stopped)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
