@@ -240,9 +240,10 @@ class TfBuffer:
         self._static: dict[tuple[str, str], np.ndarray] = {}
         self._dynamic: dict[tuple[str, str], deque] = {}
         self._cache_ns = int(cache_s * 1e9)
-        node.create_subscription("tf2_msgs/msg/TFMessage", "/tf", self._on_tf, QoS.default(100))
+        node.create_subscription("tf2_msgs/msg/TFMessage", "/tf", self._on_tf, QoS.default(100),
+                                 accounted=False)
         node.create_subscription("tf2_msgs/msg/TFMessage", "/tf_static", self._on_static,
-                                 QoS.transient_local(100))
+                                 QoS.transient_local(100), accounted=False)
 
     def _on_tf(self, msg: Any) -> None:
         for tf in msg.transforms:
@@ -510,12 +511,13 @@ class Node:
         return pub
 
     def create_subscription(self, msg_type: str, topic: str, callback: Callable[[Any], None],
-                            qos: QoS | int = 10) -> Any:
+                            qos: QoS | int = 10, *, accounted: bool = True) -> Any:
+        """``accounted=False``: the runtime's own subscriptions (the TF buffer), which are not
+        the node's inputs and stay out of its accounting and timings."""
         qos = QoS.default(qos) if isinstance(qos, int) else qos
         resolved = self.resolve_topic_name(topic)
         label = topic
-        internal = resolved in ("/tf", "/tf_static") and getattr(
-            callback, "__qualname__", "").startswith("TfBuffer.")
+        internal = not accounted
 
         def wrapped(msg: Any) -> None:
             if internal:
