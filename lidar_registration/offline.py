@@ -156,14 +156,8 @@ def _calibration_params(cls: type, calibration: dict[str, Any] | None) -> dict[s
     if not calibration:
         return {}
     from lidar_registration.params import config_fields
-    from lidar_registration.runtime.replay import ReplayContext
 
-    probe = cls(context=ReplayContext())
-    cfg = getattr(probe, "_config", None)
-    probe.destroy_node()
-    if cfg is None:
-        return {}
-    names = {n for n, _, _ in config_fields(type(cfg))}
+    names = {n for n, _, _ in config_fields(cls.CONFIG_CLASS)}
     out = {}
     for key, value in calibration.items():
         for name in (f"calibration.{key}", key):

@@ -2,7 +2,9 @@
 
 One thin module per node (parameters, pubs/subs, conversion, calling the library,
 publishing). Each module defines one :class:`lidar_registration.runtime.Node`
-subclass and a ``main()`` entry point (``ros2 run lidar_registration <node>``).
+subclass, whose ``CONFIG_CLASS`` is its config dataclass (declared with
+``declare_config``; ``process`` and ``lidar-registration config`` read it without
+building the node), and a ``main()`` entry point (``ros2 run lidar_registration <node>``).
 """
 
 from __future__ import annotations

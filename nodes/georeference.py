@@ -49,9 +49,11 @@ MAX_SWEEP_S = 1.0
 class GeoreferenceNode(Node):
     """GNSS/INS fusion + georeferencing of every point at its own time."""
 
+    CONFIG_CLASS = GeoreferenceConfig
+
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("georeference", **kwargs)
-        cfg = self.declare_config(GeoreferenceConfig)
+        cfg = self.declare_config(self.CONFIG_CLASS)
         self.cfg = cfg
         self.calib = cfg.effective_calibration()
         self._calib_from_config = self.calib != CalibrationConfig(

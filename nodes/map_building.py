@@ -42,6 +42,8 @@ MAX_PENDING = 8
 class MapBuildingNode(Node):
     """Builds the map from georeferenced clouds and publishes it."""
 
+    CONFIG_CLASS = MapBuildingConfig
+
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs: Any) -> None:
@@ -49,7 +51,7 @@ class MapBuildingNode(Node):
         # atomic checkpoints of the map (lidar_registration.map_checkpoint, RELIABILITY.md)
         self.declare_parameter("checkpoint_path", "")
         self.declare_parameter("checkpoint_interval_s", 0.0)
-        self.config: MapBuildingConfig = self.declare_config(MapBuildingConfig)
+        self.config: MapBuildingConfig = self.declare_config(self.CONFIG_CLASS)
         cfg = self.config
         self.mapper = Mapper(cfg)
         self.pub_map = self.create_publisher("sensor_msgs/msg/PointCloud2", "map",

@@ -47,11 +47,13 @@ class _Pending:
 class MotionCorrectionNode(Node):
     """Deskews ``points`` into ``points/deskewed``."""
 
+    CONFIG_CLASS = MotionCorrectionConfig
+
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self.config: MotionCorrectionConfig = self.declare_config(MotionCorrectionConfig)
+        self.config: MotionCorrectionConfig = self.declare_config(self.CONFIG_CLASS)
         self.corrector = MotionCorrector(self.config)
         self.pub = self.create_publisher("sensor_msgs/msg/PointCloud2", "points/deskewed",
                                          QoS.default())

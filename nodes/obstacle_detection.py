@@ -37,9 +37,11 @@ MAX_RECORDS = 200_000
 class ObstacleDetectionNode(Node):
     """The six-step sparse-LiDAR obstacle pipeline (steps 3-6) plus tracking."""
 
+    CONFIG_CLASS = ObstacleDetectionConfig
+
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("obstacle_detection", **kwargs)
-        self.config: ObstacleDetectionConfig = self.declare_config(ObstacleDetectionConfig)
+        self.config: ObstacleDetectionConfig = self.declare_config(self.CONFIG_CLASS)
         self.pub_markers = self.create_publisher("visualization_msgs/msg/MarkerArray",
                                                  "obstacles/markers", QoS.default())
         self.pub_ground = self.create_publisher("sensor_msgs/msg/PointCloud2",

@@ -29,11 +29,13 @@ MAX_PENDING = 8
 class TemporalFusionNode(Node):
     """Fuses ``points/deskewed`` into ``points/fused``."""
 
+    CONFIG_CLASS = TemporalFusionConfig
+
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self.config: TemporalFusionConfig = self.declare_config(TemporalFusionConfig)
+        self.config: TemporalFusionConfig = self.declare_config(self.CONFIG_CLASS)
         self.fusion = TemporalFusion(self.config)
         self.poses = PoseBuffer(self.config.buffer_s, self.config.max_extrapolation_s,
                                 self.config.odom_scale)

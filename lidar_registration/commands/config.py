@@ -14,9 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def default_configs() -> dict:
-    """``{node_name: default config}`` of every available node."""
-    import importlib
-
+    """``{node_name: default config}`` of every available node (its ``CONFIG_CLASS``)."""
     from lidar_registration.nodes import NODE_MODULES, node_class
 
     configs = {}
@@ -25,20 +23,7 @@ def default_configs() -> dict:
             cls = node_class(name)
         except ImportError:
             continue
-        cfg_cls = getattr(cls, "CONFIG_CLASS", None)
-        if cfg_cls is None:
-            module = importlib.import_module(cls.__module__)
-            cfg_cls = getattr(module, "CONFIG_CLASS", None)
-        if cfg_cls is not None:
-            configs[name] = cfg_cls()
-            continue
-        # otherwise: what the node declares, on a throw-away in-process context
-        from lidar_registration.runtime.replay import ReplayContext
-
-        node = cls(context=ReplayContext())
-        if getattr(node, "_config", None) is not None:
-            configs[name] = node._config
-        node.destroy_node()
+        configs[name] = cls.CONFIG_CLASS()
     return configs
 
 

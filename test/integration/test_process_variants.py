@@ -92,3 +92,17 @@ def test_lidar_only(variants: dict[str, Path], tmp_path: Path) -> None:
     assert (tmp_path / "map.ply").exists()
     for node in s["nodes"].values():
         assert node["accounting_balanced"]
+
+
+def test_calibration_goes_to_every_node_that_declares_it(short_drive: Path,
+                                                          tmp_path: Path) -> None:
+    import yaml
+
+    cal = yaml.safe_load((short_drive / "truth" / "calibration_true.yaml").read_text())
+    process_bag(short_drive, tmp_path, progress=False, report=False, calibration=cal,
+                nodes=["georeference", "motion_correction", "temporal_fusion"])
+    eff = json.loads((tmp_path / "summary.json").read_text())["effective_parameters"]
+    off = cal["lidar_clock_offset_s"]
+    assert eff["georeference"]["calibration.lidar_clock_offset_s"] == pytest.approx(off)
+    assert eff["motion_correction"]["lidar_clock_offset_s"] == pytest.approx(off)
+    assert eff["temporal_fusion"]["odom_scale"] == pytest.approx(cal["odom_scale"])
