@@ -43,12 +43,17 @@ def vector3(v: np.ndarray) -> Any:
     return msgs.Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
+def _matrix(q: Any, p: Any) -> np.ndarray:
+    """4x4 from a geometry_msgs quaternion and a point/vector with x, y, z."""
+    T = np.eye(4)
+    T[:3, :3] = quat_to_rotation(q).as_matrix()
+    T[:3, 3] = [p.x, p.y, p.z]
+    return T
+
+
 def transform_to_matrix(tf: Any) -> np.ndarray:
     """geometry_msgs/Transform -> 4x4 ``T_parent_child``."""
-    T = np.eye(4)
-    T[:3, :3] = quat_to_rotation(tf.rotation).as_matrix()
-    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-    return T
+    return _matrix(tf.rotation, tf.translation)
 
 
 def matrix_to_transform(T: np.ndarray) -> Any:
@@ -59,10 +64,7 @@ def matrix_to_transform(T: np.ndarray) -> Any:
 
 def pose_to_matrix(pose: Any) -> np.ndarray:
     """geometry_msgs/Pose -> 4x4."""
-    T = np.eye(4)
-    T[:3, :3] = quat_to_rotation(pose.orientation).as_matrix()
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return T
+    return _matrix(pose.orientation, pose.position)
 
 
 def matrix_to_pose(T: np.ndarray) -> Any:
