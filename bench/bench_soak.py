@@ -87,6 +87,93 @@ class World:
         return pts + self.rng.normal(0, 0.01, pts.shape)
 
 
+class Stream:
+    """The soak's sensor messages at data time ``t_s`` (stamps ``T0 + t_s``): IMU (no
+    orientation), GNSS fix (RTK sigma) and velocity, wheel odometry, the LiDAR cloud."""
+
+    DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
+                      "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+                      "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
+
+    def __init__(self, world: World, T0_ns: int, points: int = 130_000,
+                 sweep_s: float = 0.05) -> None:
+        from lidar_registration.geodesy import Datum, LocalFrame
+
+        self.world, self.T0_ns = world, T0_ns
+        self.frame = LocalFrame(Datum(LAT0, LON0, H0))
+        self.w = SPEED_MPS / RADIUS_M
+        self.arr = np.zeros(points, self.DTYPE)
+        self.arr["ring"] = np.arange(points) % 16
+        self.arr["intensity"] = 50.0
+        self.arr["time"] = np.linspace(0.0, sweep_s, points, endpoint=False)
+
+    def _header(self, t_s: float, frame_id: str):
+        from lidar_registration import msgs
+
+        return msgs.make_header(self.T0_ns + round(t_s * 1e9), frame_id)
+
+    def imu(self, t_s: float):
+        from lidar_registration import msgs
+
+        no = np.zeros(9)
+        no[0] = -1.0
+        return msgs.Imu(header=self._header(t_s, "base_link"),
+                        orientation=msgs.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+                        orientation_covariance=no,
+                        angular_velocity=msgs.Vector3(x=0.0, y=0.0, z=self.w),
+                        angular_velocity_covariance=np.zeros(9),
+                        linear_acceleration=msgs.Vector3(x=0.0, y=SPEED_MPS * self.w, z=G0),
+                        linear_acceleration_covariance=np.zeros(9))
+
+    def fix(self, t_s: float):
+        from lidar_registration import msgs
+
+        p, _ = self.world.pose(t_s)
+        lat, lon, h = self.frame.from_map(p[None])
+        Status = msgs.get_type("sensor_msgs/msg/NavSatStatus")
+        return msgs.NavSatFix(header=self._header(t_s, "gnss"),
+                              status=Status(status=2, service=1), latitude=float(lat[0]),
+                              longitude=float(lon[0]), altitude=float(h[0]),
+                              position_covariance=np.diag([0.02 ** 2] * 3).reshape(9),
+                              position_covariance_type=2)
+
+    def vel(self, t_s: float):
+        from lidar_registration import msgs
+
+        _, yaw = self.world.pose(t_s)
+        twist = msgs.get_type("geometry_msgs/msg/Twist")(
+            linear=msgs.Vector3(x=SPEED_MPS * math.cos(yaw), y=SPEED_MPS * math.sin(yaw),
+                                z=0.0),
+            angular=msgs.Vector3(x=0.0, y=0.0, z=0.0))
+        return msgs.get_type("geometry_msgs/msg/TwistWithCovarianceStamped")(
+            header=self._header(t_s, "gnss"),
+            twist=msgs.get_type("geometry_msgs/msg/TwistWithCovariance")(
+                twist=twist, covariance=np.diag([0.05 ** 2] * 3 + [1.0] * 3).reshape(36)))
+
+    def odom(self, t_s: float):
+        """Wheel odometry in ``odom`` (= the circle's frame here): pose and body twist."""
+        from scipy.spatial.transform import Rotation
+
+        from lidar_registration.msgs.convert import make_odometry
+
+        p, yaw = self.world.pose(t_s)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+        T[:3, 3] = p
+        return make_odometry(T, self.T0_ns + round(t_s * 1e9), "odom", "base_link",
+                             pose_cov6=np.diag([0.01] * 6), twist_linear=[SPEED_MPS, 0, 0],
+                             twist_angular=[0, 0, self.w],
+                             twist_cov6=np.diag([0.01 ** 2] * 6))
+
+    def cloud(self, t_s: float):
+        """The 130,000-point cloud of the sweep starting at ``t_s`` (lidar = base_link)."""
+        from lidar_registration.msgs import pointcloud2 as pc2
+
+        pts = self.world.cloud_lidar(t_s, len(self.arr))
+        self.arr["x"], self.arr["y"], self.arr["z"] = pts.T
+        return pc2.create_cloud_from_array(self._header(t_s, "lidar"), self.arr)
+
+
 def main(argv: list[str] | None = None) -> int:
     global RADIUS_M
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -104,63 +191,20 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR)
     logging.getLogger("lidar_registration").setLevel(logging.ERROR)
 
-    from lidar_registration import msgs
-    from lidar_registration.geodesy import Datum, LocalFrame
-    from lidar_registration.msgs import pointcloud2 as pc2
     from lidar_registration.nodes import node_class
     from lidar_registration.runtime.replay import ReplayContext
 
     world = World()
-    frame = LocalFrame(Datum(LAT0, LON0, H0))
     ctx = ReplayContext()
     geo = node_class("georeference")(context=ctx, parameter_overrides={
         "use_sim_time": True, "offline_smoothing": False})
     mapper = node_class("map_building")(context=ctx, parameter_overrides={
         "use_sim_time": True})
-    dtype = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
-                      "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
-                      "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22})
-    arr = np.zeros(args.points, dtype)
-    arr["ring"] = np.arange(args.points) % 16
-    arr["intensity"] = 50.0
     sweep = 1.0 / args.rate_hz
-    arr["time"] = np.linspace(0.0, sweep, args.points, endpoint=False)
     T0 = 1_700_000_000_000_000_000
     imu_dt, fix_dt, cloud_dt = 0.005, 0.1, sweep
-    w = SPEED_MPS / RADIUS_M
-    no = np.zeros(9)
-    no[0] = -1.0
-    Status = msgs.get_type("sensor_msgs/msg/NavSatStatus")
-    Twist = msgs.get_type("geometry_msgs/msg/TwistWithCovarianceStamped")
-
-    def imu(t_s):
-        return msgs.Imu(header=msgs.make_header(T0 + round(t_s * 1e9), "base_link"),
-                        orientation=msgs.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
-                        orientation_covariance=no,
-                        angular_velocity=msgs.Vector3(x=0.0, y=0.0, z=w),
-                        angular_velocity_covariance=np.zeros(9),
-                        linear_acceleration=msgs.Vector3(x=0.0, y=SPEED_MPS * w, z=G0),
-                        linear_acceleration_covariance=np.zeros(9))
-
-    def fix(t_s):
-        p, _ = world.pose(t_s)
-        lat, lon, h = frame.from_map(p[None])
-        return msgs.NavSatFix(header=msgs.make_header(T0 + round(t_s * 1e9), "gnss"),
-                              status=Status(status=2, service=1), latitude=float(lat[0]),
-                              longitude=float(lon[0]), altitude=float(h[0]),
-                              position_covariance=np.diag([0.02 ** 2] * 3).reshape(9),
-                              position_covariance_type=2)
-
-    def vel(t_s):
-        _, yaw = world.pose(t_s)
-        twist = msgs.get_type("geometry_msgs/msg/Twist")(
-            linear=msgs.Vector3(x=SPEED_MPS * math.cos(yaw), y=SPEED_MPS * math.sin(yaw),
-                                z=0.0),
-            angular=msgs.Vector3(x=0.0, y=0.0, z=0.0))
-        return Twist(header=msgs.make_header(T0 + round(t_s * 1e9), "gnss"),
-                     twist=msgs.get_type("geometry_msgs/msg/TwistWithCovariance")(
-                         twist=twist,
-                         covariance=np.diag([0.05 ** 2] * 3 + [1.0] * 3).reshape(36)))
+    stream = Stream(world, T0, args.points, sweep)
+    imu, fix, vel = stream.imu, stream.fix, stream.vel
 
     duration_s = args.minutes * 60.0
     wall_limit = args.max_wall_minutes * 60.0 if args.max_wall_minutes else math.inf
@@ -204,10 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                            vel(t_fix), tt)
                 t_fix += fix_dt
         g0 = time.perf_counter()
-        pts = world.cloud_lidar(t_cloud, args.points)
-        arr["x"], arr["y"], arr["z"] = pts.T
-        cloud = pc2.create_cloud_from_array(
-            msgs.make_header(T0 + round(t_cloud * 1e9), "lidar"), arr)
+        cloud = stream.cloud(t_cloud)
         gen_s += time.perf_counter() - g0
         ctx.inject("/points", "sensor_msgs/msg/PointCloud2", cloud, T0 + round(t_log * 1e9))
         n_clouds += 1

@@ -132,7 +132,16 @@ def hostile_clouds(stamp_ns: int, topic: str = "/points") -> list[HostileMessage
                 "header stamp 0"))
     out.append(("empty_frame_id", _with(good, header=msgs.make_header(stamp_ns, "")),
                 "empty frame_id"))
+    out.append(("stamp_nanosec_overflow", _with(good, header=_overflowed_header(good.header)),
+                "header stamp with nanosec >= 1e9 (sec one less)"))
     return [HostileMessage(n, topic, T, m, w) for n, m, w in out]
+
+
+def _overflowed_header(header: Any) -> Any:
+    """The same instant written malformed: ``sec - 1`` and ``nanosec + 1e9``."""
+    stamp = msgs.TYPESTORE.types["builtin_interfaces/msg/Time"](
+        sec=int(header.stamp.sec) - 1, nanosec=int(header.stamp.nanosec) + 1_000_000_000)
+    return msgs.TYPESTORE.types["std_msgs/msg/Header"](stamp=stamp, frame_id=header.frame_id)
 
 
 def _imu(stamp_ns: int, frame: str = "base_link") -> Any:
@@ -167,6 +176,9 @@ def hostile_imu(stamp_ns: int, topic: str = "/imu/data") -> list[HostileMessage]
     m = _imu(stamp_ns)
     m.angular_velocity_covariance = np.array([-1.0] + [0.0] * 8)
     items.append(("imu_gyro_cov_unknown", m, "angular velocity covariance -1 (no data)"))
+    m = _imu(stamp_ns)
+    m.header = _overflowed_header(m.header)
+    items.append(("imu_stamp_nanosec_overflow", m, "header stamp with nanosec >= 1e9"))
     return [HostileMessage(n, topic, T, msg, w) for n, msg, w in items]
 
 

@@ -221,6 +221,31 @@ class Diagnostics:
                 "values": {k: v for k, v in self.values.items()}}
 
 
+RECENT_STAMPS = 8
+
+
+def _header_problem(msg: Any, recent: deque) -> tuple[str, str] | None:
+    """The runtime's own checks of a stamped input, before the node sees it.
+
+    ``bad_stamp``: ``nanosec`` outside [0, 1e9) (a malformed Time, never normalised
+    silently). ``duplicate_stamp``: the same (frame_id, stamp) as one of the last
+    ``RECENT_STAMPS`` messages received on this topic (a re-sent message is processed
+    once, by every node). Messages without a header pass.
+    """
+    header = getattr(msg, "header", None)
+    stamp = getattr(header, "stamp", None)
+    if stamp is None:
+        return None
+    nanosec = int(stamp.nanosec)
+    if not 0 <= nanosec < 1_000_000_000:
+        return "bad_stamp", f"header.stamp.nanosec = {nanosec} outside [0, 1e9)"
+    key = (str(header.frame_id), int(stamp.sec) * 1_000_000_000 + nanosec)
+    if key in recent:
+        return "duplicate_stamp", f"'{key[0]}' at {key[1]} ns received twice"
+    recent.append(key)
+    return None
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
@@ -519,6 +544,8 @@ class Node:
         label = topic
         internal = not accounted
 
+        recent: deque[tuple[str, int]] = deque(maxlen=RECENT_STAMPS)
+
         def wrapped(msg: Any) -> None:
             if internal:
                 callback(msg)
@@ -527,6 +554,10 @@ class Node:
             t0 = time.perf_counter()
             exc: BaseException | None = None
             try:
+                problem = _header_problem(msg, recent)
+                if problem is not None:
+                    self.inputs.rejected(label, *problem)
+                    return
                 callback(msg)
             except Exception as e:  # a node keeps running whatever one message does
                 exc = e

@@ -232,8 +232,9 @@ def test_out_of_order_and_duplicate_stamps(short_drive, tmp_path, clean_error):
 
 
 def test_duplicate_cloud_not_mapped_twice(short_drive, tmp_path):
-    """A cloud received twice (same header stamp) is registered once; the copy is
-    rejected 'duplicate_stamp' by map_building (fixed F8)."""
+    """A cloud received twice (same header stamp) is registered once: the copy is
+    rejected 'duplicate_stamp' by the first node that receives it (the runtime's check,
+    fixed F8/F8b), so nothing downstream sees it."""
     bag, counts = _faulty_bag(tmp_path, short_drive, "dup",
                               lambda b, o: fb.reorder(b, o, ("/points",), every=10**9,
                                                       duplicate_every=4))
@@ -243,8 +244,19 @@ def test_duplicate_cloud_not_mapped_twice(short_drive, tmp_path):
     stamps = [s["stamp_ns"] for s in scans]
     assert len(stamps) == len(set(stamps))
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    c = summary["nodes"]["map_building"]["inputs"]["points/georeferenced"]
-    assert c["rejected_by_reason"].get("duplicate_stamp", 0) >= 1, c
+    c = summary["nodes"]["georeference"]["inputs"]["points"]
+    n_dup = c["rejected_by_reason"].get("duplicate_stamp", 0)
+    assert n_dup == counts["/points"] - len(set(_cloud_stamps(bag))) >= 1, c
+    m = summary["nodes"]["map_building"]["inputs"]["points/georeferenced"]
+    assert m["rejected_by_reason"].get("duplicate_stamp", 0) == 0 and \
+        m["received"] <= c["used"], (c, m)
+
+
+def _cloud_stamps(bag: Path) -> list[int]:
+    from lidar_registration import msgs
+
+    return [msgs.stamp_to_ns(m.message().header.stamp)
+            for m in BagReader(bag).messages(["/points"])]
 
 
 def test_lidar_stop_and_restart(short_drive, tmp_path, clean_error):

@@ -40,6 +40,7 @@ DEFAULT.update({
     "imu_nan_accel": "reject", "imu_inf_gyro": "reject", "imu_zero_quaternion": "either",
     "imu_time_backwards": "reject", "imu_absurd_accel": "reject",
     "imu_gyro_cov_unknown": "either",
+    "stamp_nanosec_overflow": "reject", "imu_stamp_nanosec_overflow": "reject",
     "fix_no_fix": "reject", "fix_nan": "reject", "fix_cov_unknown": "either",
     "fix_out_of_range": "reject", "fix_time_backwards": "reject",
     "fix_negative_cov": "either",  # georeference: status-default covariance, counted
@@ -188,6 +189,30 @@ def test_map_not_corrupted_by_the_corpus():
     d, _ = cKDTree(path[:, :2]).query(xyz[:, :2])
     # the synthetic clouds are 10 m cylinders around the vehicle: nothing beyond ~15 m
     assert d.max() < 15.0, f"map point {d.max():.1f} m from the path"
+
+
+@pytest.mark.parametrize("node", ["georeference", "motion_correction", "temporal_fusion",
+                                  "obstacle_detection", "map_building"])
+def test_malformed_stamp_rejected_with_its_reason(node):
+    """A header stamp with nanosec >= 1e9 is refused as ``bad_stamp`` by the runtime,
+    before the node sees it, on every node (fixed F6: it used to count as +1 s)."""
+    _h, outcomes, _ = corpus_run(node)
+    assert outcomes["stamp_nanosec_overflow"].reason == "bad_stamp"
+
+
+@pytest.mark.parametrize("node", ["georeference", "motion_correction", "temporal_fusion",
+                                  "obstacle_detection", "map_building"])
+def test_duplicate_cloud_processed_once_by_every_node(node):
+    """The same cloud delivered twice: the copy is rejected ``duplicate_stamp`` and no
+    further work is done for it (fixed F8b), and the stream goes on."""
+    h = hh.Harness(node)
+    h.warm_up()
+    topic, typename, msg, t_log = h.hostile("some_nan_inf")  # a usable cloud
+    first = h.deliver(topic, typename, msg, t_log=t_log)
+    assert first.result == "used", first
+    again = h.deliver(topic, typename, msg, t_log=t_log + 1_000_000)
+    assert again.result == "rejected" and again.reason == "duplicate_stamp", again
+    assert again.clean, again
 
 
 # ---------------------------------------------------------------------------- size caps
