@@ -172,7 +172,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
                 overrides: dict[str, dict[str, Any]] | None = None,
                 progress: bool = True, report: bool = True,
                 calibration: dict[str, Any] | None = None,
-                record_all: bool = False) -> dict[str, Any]:
+                record_all: bool = False, compression: str = "lz4") -> dict[str, Any]:
     """Run the graph over ``bag`` into ``out_dir``; returns the summary dict.
 
     ``calibration`` (the calibration YAML as a dict) goes to every node whose schema has
@@ -197,7 +197,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         raise ValueError(f"unknown node(s) {unknown}; known: {list(NODE_MODULES)}")
 
     record_every = {} if record_all else dict(RECORD_EVERY_DEFAULT)
-    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every)
+    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
+                        record_compression=compression)
     # no GNSS in the bag: map_building becomes pure LiDAR odometry on the deskewed clouds
     lidar_only = "/gnss/fix" in plan.missing
     auto: dict[str, Any] = {}
@@ -287,7 +288,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
                   "remappings": remaps},
         "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
                     "ignored_topics": plan.ignored},
-        "replay": {"recorded_one_in": record_every, "not_recorded": dict(ctx.record_skipped),
+        "replay": {"recorded_one_in": record_every, "compression": compression,
+                   "not_recorded": dict(ctx.record_skipped),
                    "bag_messages": stats.bag_messages, "delivered": stats.delivered,
                    "published": stats.published, "timers_fired": stats.timers_fired,
                    "by_topic": stats.by_topic, "bag_duration_s": bag_duration_s,

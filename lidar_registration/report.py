@@ -65,23 +65,43 @@ def load_run_series(run_dir: Path) -> dict[str, Any]:
 
 
 def _fig_to_png(fig: Any, path: Path) -> Path:
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    fig.tight_layout()  # cheaper than bbox_inches="tight", which draws the figure twice
+    fig.savefig(path, dpi=110)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
     return path
 
 
-def _map_points(run_dir: Path, max_points: int = 400_000) -> np.ndarray | None:
+def _map_points(run_dir: Path) -> np.ndarray | None:
     ply = run_dir / "map.ply"
     if not ply.exists():
         return None
     import open3d as o3d
 
-    pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
-    if len(pts) > max_points:
-        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
-    return pts
+    return np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+
+
+def height_raster(points_map: np.ndarray, max_cells: int = 700
+                  ) -> tuple[np.ndarray, tuple[float, float, float, float], float]:
+    """Top-down raster of the highest point per cell (NaN where empty), over all points.
+
+    The cell is the larger of 0.2 m and the map's larger side / ``max_cells``. Returns the
+    (rows = north, cols = east) grid, its extent (west, east, south, north) and the cell.
+    """
+    xy = points_map[:, :2]
+    lo = xy.min(axis=0)
+    span = np.maximum(xy.max(axis=0) - lo, 1e-6)
+    cell = max(0.2, float(span.max()) / max_cells)
+    shape = (int(span[1] // cell) + 1, int(span[0] // cell) + 1)
+    ij = ((xy - lo) // cell).astype(np.int64)
+    flat = ij[:, 1] * shape[1] + ij[:, 0]
+    order = np.argsort(points_map[:, 2], kind="stable")
+    grid = np.full(shape[0] * shape[1], np.nan)
+    grid[flat[order]] = points_map[order, 2]  # the last write per cell is its highest point
+    extent = (float(lo[0]), float(lo[0] + shape[1] * cell), float(lo[1]),
+              float(lo[1] + shape[0] * cell))
+    return grid.reshape(shape), extent, cell
 
 
 def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
@@ -91,10 +111,12 @@ def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(8, 7))
     drew = False
     if pts is not None and len(pts):
-        lo, hi = np.percentile(pts[:, 2], [2, 98])
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=0.3, cmap="viridis", vmin=lo,
-                        vmax=hi, linewidths=0, rasterized=True)
-        fig.colorbar(sc, ax=ax, label="height (m)", shrink=0.8)
+        grid, extent, cell = height_raster(pts)
+        lo, hi = np.nanpercentile(grid, [2, 98])
+        im = ax.imshow(grid, origin="lower", extent=extent, cmap="viridis", vmin=lo, vmax=hi,
+                       interpolation="nearest")
+        fig.colorbar(im, ax=ax, label=f"highest point per {cell:.2g} m cell: height (m)",
+                     shrink=0.8)
         drew = True
     for topic, style in (("/odometry/georeferenced", "r-"), ("/odometry/mapped", "k--")):
         tr = series.get(topic)
@@ -108,7 +130,7 @@ def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title("Map (top-down, coloured by height) and trajectory")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)  # "best" costs seconds on a big map
     return _fig_to_png(fig, out)
 
 
@@ -240,7 +262,7 @@ def _plot_timing(summary: dict[str, Any], out: Path) -> Path | None:
     ax.set_yticks(y, labels, fontsize=7)
     ax.set_xlabel("callback time (ms)")
     ax.set_title("Per-stage timing")
-    ax.legend()
+    ax.legend(loc="lower right")
     ax.grid(alpha=0.3, axis="x")
     return _fig_to_png(fig, out)
 

@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record-all", action="store_true",
                         help="record every message of every topic (default: the bulky "
                              "points/fused is recorded 1 in 10)")
+    parser.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4",
+                        help="chunk compression of output.mcap (lz4: fastest to write; "
+                             "zstd: ~25 %% smaller)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-report", action="store_true")
 
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                               nodes=args.nodes.split(",") if args.nodes else None,
                               overrides=overrides, progress=not args.no_progress,
                               report=not args.no_report, calibration=calibration,
-                              record_all=args.record_all)
+                              record_all=args.record_all, compression=args.compression)
     except (ValueError, FileNotFoundError, ParameterError) as exc:
         print(f"lidar-registration process: {exc}", file=sys.stderr)
         return 2

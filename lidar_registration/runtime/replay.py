@@ -117,7 +117,9 @@ class ReplayStats:
 class ReplayContext(Context):
     """Deterministic in-process executor driven by bag time.
 
-    ``record_path``: write every topic (bag inputs and node outputs) to this MCAP;
+    ``record_path``: write every topic (bag inputs and node outputs) to this MCAP
+    (``record_compression``: lz4 by default, ~4x faster to write than zstd for ~30 %
+    more bytes on point clouds; "zstd" or "none");
     ``record_topics``: restrict recording to these topics.
     """
 
@@ -125,7 +127,8 @@ class ReplayContext(Context):
 
     def __init__(self, record_path: str | Path | None = None,
                  record_topics: Iterable[str] | None = None, start_ns: int = 0,
-                 record_every: dict[str, int] | None = None) -> None:
+                 record_every: dict[str, int] | None = None,
+                 record_compression: str = "lz4") -> None:
         super().__init__()
         self.use_sim_time = True
         self._now_ns = int(start_ns)
@@ -146,7 +149,7 @@ class ReplayContext(Context):
         if record_path is not None:
             from lidar_registration.io.bags import McapWriter
 
-            self._recorder = McapWriter(record_path)
+            self._recorder = McapWriter(record_path, compression=record_compression)
 
     # -- Context interface -------------------------------------------------------
     def now_ns(self) -> int:
