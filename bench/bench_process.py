@@ -38,12 +38,40 @@ def make_drive(sensor: str, duration: float, seed: int = 11) -> Path:
     return out
 
 
-def run_process(bag: Path, out: Path) -> dict:
+def _tree_rss_mb(pid: int) -> float:
+    """RSS of a process and its descendants (MB), from /proc."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, float] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            fields = stat[stat.rindex(")") + 2:].split()
+            children.setdefault(int(fields[1]), []).append(int(d.name))
+            rss[int(d.name)] = int(fields[21]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        except (OSError, ValueError, IndexError):
+            continue
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0.0)
+        todo.extend(children.get(p, []))
+    return total
+
+
+def run_process(bag: Path, out: Path, jobs: int | None = None) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "lidar_registration.cli", "process",
-                           str(bag), "--out", str(out), "--no-progress"],
-                          capture_output=True, text=True)
+    cmd = [sys.executable, "-m", "lidar_registration.cli", "process", str(bag), "--out",
+           str(out), "--no-progress"] + ([] if jobs is None else ["--jobs", str(jobs)])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    tree_peak = 0.0
+    while proc.poll() is None:
+        tree_peak = max(tree_peak, _tree_rss_mb(proc.pid))
+        time.sleep(0.2)
+    _, stderr = proc.communicate()
+    proc.stderr = stderr
     wall = time.perf_counter() - t0
     peak_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     if proc.returncode != 0:
@@ -61,7 +89,9 @@ def run_process(bag: Path, out: Path) -> dict:
         "wall_s_including_startup": wall,
         "speed_x_realtime_including_startup": rep["bag_duration_s"] / wall,
         "replay_speed_x_realtime": rep["speed_x_realtime"],
-        "peak_rss_mb": max(peak_kb, before) / 1024.0,
+        "peak_rss_mb": max(peak_kb, before) / 1024.0,  # the largest single process
+        "peak_rss_all_processes_mb": tree_peak,  # sampled every 0.2 s, summed over the tree
+        "processes": rep.get("processes", 1),
         "per_node": per_node,
     }
 
@@ -70,17 +100,19 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--sensors", default="vlp16,hdl64")
+    ap.add_argument("--jobs", type=int, default=None, help="process --jobs (default: its own)")
     args = ap.parse_args()
     results = {"duration_s": args.duration, "cpu": os.cpu_count(), "runs": {}}
     for sensor in args.sensors.split(","):
         bag = make_drive(sensor, args.duration)
         out = CACHE / f"run_{bag.name}"
-        results["runs"][sensor] = run_process(bag, out)
+        results["runs"][sensor] = run_process(bag, out, args.jobs)
         r = results["runs"][sensor]
         print(f"{sensor}: {r['bag_duration_s']:.1f} s drive in {r['wall_s_including_startup']:.1f}"
               f" s wall = {r['speed_x_realtime_including_startup']:.2f}x real time "
-              f"(replay only {r['replay_speed_x_realtime']:.2f}x), peak RSS "
-              f"{r['peak_rss_mb']:.0f} MB")
+              f"(replay only {r['replay_speed_x_realtime']:.2f}x), {r['processes']} "
+              f"process(es), peak RSS {r['peak_rss_mb']:.0f} MB (all processes "
+              f"{r['peak_rss_all_processes_mb']:.0f} MB)")
         for name, topics in r["per_node"].items():
             for topic, t in topics.items():
                 if isinstance(t, dict):

@@ -10,11 +10,15 @@ and output topic to ``output.mcap``, lets each node write its products
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import os
+import pickle
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,19 +171,212 @@ def _calibration_params(cls: type, calibration: dict[str, Any] | None) -> dict[s
     return out
 
 
+def _live_tf(node: Any) -> bool:
+    """Does ``node`` broadcast /tf while the bag plays? The georeference node in offline
+    mode (``offline_smoothing``) publishes its smoothed TF in finalize only, after every
+    other node has seen its last cloud, so its /tf ties no one to it during the replay."""
+    return not getattr(getattr(node, "_config", None), "offline_smoothing", False)
+
+
+def graph_components(ctx: Any, built: dict[str, Any]) -> list[list[str]]:
+    """The nodes of ``ctx`` grouped into independent parts: two nodes are in one part when
+    one publishes a topic the other subscribes to (/tf from a node that broadcasts it
+    during the replay included; /diagnostics is nobody's input). Parts keep the order of
+    ``built``; the part holding the first node comes first."""
+    key = {node.get_name(): k for k, node in built.items()}
+    pubs, subs = ({t: {key[n] for n in names if n in key} for t, names in g.items()}
+                  for g in ctx.graph())
+    parent = {n: n for n in built}
+
+    def find(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for topic, writers in pubs.items():
+        if topic in ("/tf", "/tf_static"):
+            writers = {w for w in writers if w in built and _live_tf(built[w])}
+        for w in writers & set(built):
+            for r in subs.get(topic, set()) & set(built):
+                if w != r:
+                    parent[find(w)] = find(r)
+    parts: dict[str, list[str]] = {}
+    for n in built:
+        parts.setdefault(find(n), []).append(n)
+    return list(parts.values())
+
+
+@dataclass
+class _Setup:
+    """What every part of the graph needs to build its nodes the same way."""
+
+    params_file: str | Path | None
+    auto: dict[str, Any]
+    remaps: dict[str, dict[str, str]]
+    calibration: dict[str, Any] | None
+    overrides: dict[str, dict[str, Any]] | None
+
+
+def _build_nodes(names: list[str], ctx: Any, setup: _Setup
+                 ) -> tuple[dict[str, Any], dict[str, str]]:
+    from lidar_registration.nodes import node_class
+
+    built: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
+    for name in names:
+        try:
+            cls = node_class(name)
+        except ImportError as exc:
+            skipped[name] = f"not available: {exc}"
+            log.warning("node %s not available: %s", name, exc)
+            continue
+        shared, own = _node_overrides(setup.params_file, name)
+        params = dict(PROCESS_DEFAULTS.get(name, {}))
+        params.update(setup.auto.get(name, {}))
+        params.update(own)
+        params.update(_calibration_params(cls, setup.calibration))
+        params.update((setup.overrides or {}).get(name, {}))
+        params["use_sim_time"] = True
+        params.pop("output_dir", None)  # products go to out_dir, through finalize()
+        built[name] = cls(context=ctx, parameter_overrides=params, shared_overrides=shared,
+                          remappings=setup.remaps.get(name))
+    return built, skipped
+
+
+def _run_part(built: dict[str, Any], ctx: Any, bag: str | Path, plan: TopicPlan,
+              out_dir: Path, progress: Callable[[Any], None] | None = None) -> dict[str, Any]:
+    """Replay the bag through one part of the graph, finalize its nodes; a picklable
+    result (what summary.json needs of these nodes)."""
+    from lidar_registration.io.bags import BagReader
+
+    t_replay = time.perf_counter()
+    stats = ctx.play(BagReader(bag).messages(topics=list(plan.remap)), remap=plan.remap,
+                     progress=progress)
+    replay_s = time.perf_counter() - t_replay
+    # let the last timers (diagnostics, throttled publications) run once more
+    if stats.end_ns is not None:
+        ctx.spin_until(stats.end_ns + 1_000_000_000)
+    products: dict[str, dict[str, str]] = {}
+    node_summaries: dict[str, Any] = {}
+    for name, node in built.items():
+        t0 = time.perf_counter()
+        try:
+            products[name] = node.finalize(out_dir) or {}
+        except Exception as exc:  # one node's failure must not lose the others' products
+            log.error("finalize of %s failed: %s\n%s", name, exc, traceback.format_exc())
+            products[name] = {"error": f"finalize failed: {exc}"}
+        try:
+            node_summary = node.summary()
+        except Exception as exc:
+            node_summary = {"error": f"summary failed: {exc}"}
+        node_summaries[name] = _jsonable({
+            "inputs": node.inputs.as_dict(),
+            "accounting_balanced": node.inputs.balanced(),
+            "timing": node.timing_summary(),
+            "finalize_s": time.perf_counter() - t0,
+            "diagnostics": node.diagnostics.as_dict(),
+            "summary": node_summary,
+        })
+    # a last /diagnostics after finalize, so what was settled there is on the record too
+    for node in built.values():
+        try:
+            node.publish_diagnostics()
+        except Exception as exc:  # noqa: BLE001 - diagnostics must not lose the products
+            log.error("final diagnostics of %s failed: %s", node.get_name(), exc)
+    return {"stats": dataclasses.asdict(stats), "replay_s": replay_s, "products": products,
+            "nodes": node_summaries, "record_skipped": dict(ctx.record_skipped),
+            "configs": {name: node._config for name, node in built.items()
+                        if getattr(node, "_config", None) is not None},
+            "effective_parameters": {name: _jsonable(node.effective_parameters())
+                                     for name, node in built.items()}}
+
+
+def _part_in_child(names: list[str], setup: _Setup, bag: str | Path, plan: TopicPlan,
+                   out_dir: Path, record_topics: set[str], record_every: dict[str, int],
+                   compression: str, tag: str) -> int:
+    """Fork: run ``names`` in a child process recording to ``out_dir/.<tag>.mcap`` and
+    leaving its result in ``out_dir/.<tag>.pkl``. Returns the child's pid."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    parent_pid = os.getpid()
+    pid = os.fork()
+    if pid:
+        return pid
+    code = 1
+    try:
+        _die_with_parent(parent_pid)
+        from lidar_registration.runtime.replay import ReplayContext
+
+        ctx = ReplayContext(record_path=out_dir / f".{tag}.mcap", record_every=record_every,
+                            record_topics=record_topics, record_compression=compression)
+        built, skipped = _build_nodes(names, ctx, setup)
+        result = _run_part(built, ctx, bag, plan, out_dir)
+        result["skipped"] = skipped
+        ctx.close()
+        tmp = out_dir / f".{tag}.pkl.tmp"
+        tmp.write_bytes(pickle.dumps(result))
+        os.replace(tmp, out_dir / f".{tag}.pkl")
+        code = 0
+    except BaseException:  # noqa: BLE001 - the parent reruns the part in-process
+        traceback.print_exc()
+    finally:
+        os._exit(code)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: SIGKILL this process when its parent dies (a killed ``process`` leaves no
+    orphan part running)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _collect_child(pid: int, out_dir: Path, tag: str, ctx: Any) -> dict[str, Any] | None:
+    """Wait for a part's child, merge its recording into ``ctx``'s; its result or None."""
+    from lidar_registration.io.bags import BagReader
+
+    _, status = os.waitpid(pid, 0)
+    pkl, part = out_dir / f".{tag}.pkl", out_dir / f".{tag}.mcap"
+    result = None
+    if os.waitstatus_to_exitcode(status) == 0 and pkl.exists():
+        result = pickle.loads(pkl.read_bytes())
+        for bm in BagReader(part).messages():
+            ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
+    else:
+        log.error("the part of the graph in process %d failed (status %s): running it here",
+                  pid, status)
+    for f in (pkl, part):
+        f.unlink(missing_ok=True)
+    return result
+
+
 def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
                 topics: dict[str, str] | None = None, nodes: list[str] | None = None,
                 overrides: dict[str, dict[str, Any]] | None = None,
                 progress: bool = True, report: bool = True,
                 calibration: dict[str, Any] | None = None,
-                record_all: bool = False, compression: str = "lz4") -> dict[str, Any]:
+                record_all: bool = False, compression: str = "lz4",
+                jobs: int | None = None) -> dict[str, Any]:
     """Run the graph over ``bag`` into ``out_dir``; returns the summary dict.
 
     ``calibration`` (the calibration YAML as a dict) goes to every node whose schema has
     the key, as ``calibration.<key>`` or ``<key>``; explicit ``overrides`` win.
+    ``jobs``: processes (default: up to 2, as CPUs allow). The graph splits into parts
+    that share no topic (by default georeference -> map_building, and motion_correction
+    -> temporal_fusion -> obstacle_detection); with ``jobs >= 2`` the second part runs in
+    a forked process on its own replay of the bag and its recording is merged into
+    output.mcap. Each part is deterministic on its own, so the outputs are the same as
+    with ``jobs=1`` (tested).
     """
     from lidar_registration.io.bags import BagReader
-    from lidar_registration.nodes import NODE_MODULES, node_class
+    from lidar_registration.nodes import NODE_MODULES
     from lidar_registration.params import dump_yaml
     from lidar_registration.runtime.replay import ReplayContext
 
@@ -195,10 +392,9 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     unknown = [n for n in wanted if n not in NODE_MODULES]
     if unknown:
         raise ValueError(f"unknown node(s) {unknown}; known: {list(NODE_MODULES)}")
+    jobs = max(1, min(2, os.cpu_count() or 1) if jobs is None else int(jobs))
 
     record_every = {} if record_all else dict(RECORD_EVERY_DEFAULT)
-    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
-                        record_compression=compression)
     # no GNSS in the bag: map_building becomes pure LiDAR odometry on the deskewed clouds
     lidar_only = "/gnss/fix" in plan.missing
     auto: dict[str, Any] = {}
@@ -208,25 +404,28 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         auto["map_building"] = {"input_mode": "sensor"}
         remaps["map_building"] = {"points/georeferenced": source}
         log.warning("no GNSS in the bag: map_building runs as LiDAR odometry on %s", source)
-    built: dict[str, Any] = {}
-    skipped_nodes: dict[str, str] = {}
-    for name in wanted:
-        try:
-            cls = node_class(name)
-        except ImportError as exc:
-            skipped_nodes[name] = f"not available: {exc}"
-            log.warning("node %s not available: %s", name, exc)
-            continue
-        shared, own = _node_overrides(params_file, name)
-        params = dict(PROCESS_DEFAULTS.get(name, {}))
-        params.update(auto.get(name, {}))
-        params.update(own)
-        params.update(_calibration_params(cls, calibration))
-        params.update((overrides or {}).get(name, {}))
-        params["use_sim_time"] = True
-        params.pop("output_dir", None)  # products go to out_dir, through finalize()
-        built[name] = cls(context=ctx, parameter_overrides=params, shared_overrides=shared,
-                          remappings=remaps.get(name))
+    setup = _Setup(params_file, auto, remaps, calibration, overrides)
+
+    # the graph's parts: from the nodes built once on a context that records nothing
+    probe = ReplayContext()
+    probe_built, skipped_nodes = _build_nodes(wanted, probe, setup)
+    parts = graph_components(probe, probe_built) if jobs > 1 else [list(probe_built)]
+    pubs, _ = probe.graph()
+    for node in probe_built.values():
+        node.destroy_node()
+    del probe, probe_built
+    here = parts[0]
+    elsewhere = [n for part in parts[1:] for n in part]
+
+    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
+                        record_compression=compression)
+    child = None
+    processes = 1
+    if elsewhere:
+        record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
+        child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
+                               record_every, compression, "part1")
+    built, _ = _build_nodes(here, ctx, setup)
 
     points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
     n_scans = reader.topics()[points_topic].count if points_topic else 0
@@ -236,47 +435,36 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         if bm.topic == points_topic:
             bar.step()
 
-    t_replay = time.perf_counter()
-    stats = ctx.play(reader.messages(topics=list(plan.remap)), remap=plan.remap,
-                     progress=on_message)
-    replay_s = time.perf_counter() - t_replay
-    # let the last timers (diagnostics, throttled publications) run once more
-    if stats.end_ns is not None:
-        ctx.spin_until(stats.end_ns + 1_000_000_000)
-
-    products: dict[str, dict[str, str]] = {}
-    node_summaries: dict[str, Any] = {}
-    for name, node in built.items():
-        t0 = time.perf_counter()
-        try:
-            products[name] = node.finalize(out_dir) or {}
-        except Exception as exc:  # one node's failure must not lose the others' products
-            log.error("finalize of %s failed: %s\n%s", name, exc, traceback.format_exc())
-            products[name] = {"error": f"finalize failed: {exc}"}
-        try:
-            node_summary = node.summary()
-        except Exception as exc:
-            node_summary = {"error": f"summary failed: {exc}"}
-        node_summaries[name] = {
-            "inputs": node.inputs.as_dict(),
-            "accounting_balanced": node.inputs.balanced(),
-            "timing": node.timing_summary(),
-            "finalize_s": time.perf_counter() - t0,
-            "diagnostics": node.diagnostics.as_dict(),
-            "summary": node_summary,
-        }
-    # a last /diagnostics after finalize, so what was settled there is on the record too
-    for node in built.values():
-        try:
-            node.publish_diagnostics()
-        except Exception as exc:  # noqa: BLE001 - diagnostics must not lose the products
-            log.error("final diagnostics of %s failed: %s", node.get_name(), exc)
+    results = [_run_part(built, ctx, bag, plan, out_dir, on_message)]
+    if child is not None:
+        other = _collect_child(child, out_dir, "part1", ctx)
+        processes = 2 if other is not None else 1
+        if other is None:  # the child failed: the same part, here, after ours
+            sub = ReplayContext(record_path=out_dir / ".part1.mcap",
+                                record_every=record_every, record_topics=record_topics,
+                                record_compression=compression)
+            b2, _ = _build_nodes(elsewhere, sub, setup)
+            other = _run_part(b2, sub, bag, plan, out_dir)
+            sub.close()
+            for bm in BagReader(out_dir / ".part1.mcap").messages():
+                ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
+            (out_dir / ".part1.mcap").unlink(missing_ok=True)
+        results.append(other)
     ctx.close()
 
-    configs = {name: node._config for name, node in built.items()
-               if getattr(node, "_config", None) is not None}
+    order = {n: i for i, n in enumerate(wanted)}
+
+    def merged(key: str) -> dict[str, Any]:
+        out = {k: v for r in results for k, v in r[key].items()}
+        return dict(sorted(out.items(), key=lambda kv: order.get(kv[0], len(order))))
+
+    node_summaries, products = merged("nodes"), merged("products")
+    configs, effective = merged("configs"), merged("effective_parameters")
+    stats = results[0]["stats"]  # the part here played every message of the bag
+    replay_s = max(r["replay_s"] for r in results)
+    record_skipped = {t: n for r in results for t, n in r["record_skipped"].items()}
     (out_dir / "params_effective.yaml").write_text(dump_yaml(configs))
-    span = (stats.start_ns, stats.end_ns)
+    span = (stats["start_ns"], stats["end_ns"])
     bag_duration_s = (span[1] - span[0]) * 1e-9 if span[0] is not None else 0.0
     wall_s = time.perf_counter() - wall0
     summary = {
@@ -289,17 +477,19 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
                     "ignored_topics": plan.ignored},
         "replay": {"recorded_one_in": record_every, "compression": compression,
-                   "not_recorded": dict(ctx.record_skipped),
-                   "bag_messages": stats.bag_messages, "delivered": stats.delivered,
-                   "published": stats.published, "timers_fired": stats.timers_fired,
-                   "by_topic": stats.by_topic, "bag_duration_s": bag_duration_s,
+                   "not_recorded": record_skipped, "processes": processes,
+                   "parts": [here] + ([elsewhere] if elsewhere else []),
+                   "bag_messages": stats["bag_messages"],
+                   "delivered": sum(r["stats"]["delivered"] for r in results),
+                   "published": sum(r["stats"]["published"] for r in results),
+                   "timers_fired": sum(r["stats"]["timers_fired"] for r in results),
+                   "by_topic": stats["by_topic"], "bag_duration_s": bag_duration_s,
                    "replay_wall_s": replay_s, "total_wall_s": wall_s,
                    "speed_x_realtime": bag_duration_s / replay_s if replay_s > 0 else None},
         "nodes": node_summaries,
         "products": products,
         "effective_config": "params_effective.yaml",
-        "effective_parameters": {name: _jsonable(node.effective_parameters())
-                                 for name, node in built.items()},
+        "effective_parameters": effective,
     }
     (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
     if report:

@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4",
                         help="chunk compression of output.mcap (lz4: fastest to write; "
                              "zstd: ~25 %% smaller)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="processes (default: up to 2 as CPUs allow): the graph's "
+                             "independent parts run side by side, same outputs")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-report", action="store_true")
 
@@ -81,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
                               nodes=args.nodes.split(",") if args.nodes else None,
                               overrides=overrides, progress=not args.no_progress,
                               report=not args.no_report, calibration=calibration,
-                              record_all=args.record_all, compression=args.compression)
+                              record_all=args.record_all, compression=args.compression,
+                              jobs=args.jobs)
     except (ValueError, FileNotFoundError, ParameterError) as exc:
         print(f"lidar-registration process: {exc}", file=sys.stderr)
         return 2

@@ -298,6 +298,21 @@ class ReplayContext(Context):
                 self._queue.append((sub, msg))
         self._drain()
 
+    def graph(self) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+        """``(topic -> names of the nodes publishing it, topic -> names subscribing)``."""
+        pubs = {t: {p.node.get_name() for p in ps if p.node is not None}
+                for t, ps in self._pubs.items()}
+        subs = {t: {s.node.get_name() for s in ss if s.node is not None}
+                for t, ss in self._subs.items()}
+        return pubs, subs
+
+    def record_raw(self, topic: str, typename: str, data: bytes | memoryview,
+                   log_time_ns: int) -> None:
+        """Write one serialised message to the recording as it is (no decimation): how a
+        recording made elsewhere (another process's part of the graph) is merged in."""
+        if self._recorder is not None:
+            self._recorder.write_raw(topic, typename, data, log_time_ns)
+
     def wants(self, topic: str) -> bool:
         return bool(self._subs.get(topic))
 

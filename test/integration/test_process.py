@@ -99,6 +99,70 @@ def test_rerun_with_effective_config_reproduces(processed_run: Path, short_drive
         np.testing.assert_allclose(nx, ny, rtol=1e-9, atol=1e-9, err_msg=x.topic)
 
 
+def test_parts_in_two_processes_give_the_same_outputs(processed_run: Path, short_drive: Path,
+                                                      tmp_path: Path) -> None:
+    """jobs=2 (the default on two CPUs: the georeference -> map_building part here, the
+    motion_correction -> temporal_fusion -> obstacle_detection part in a forked process)
+    gives, topic by topic, the messages of jobs=1, and the same accounting."""
+    from lidar_registration.offline import process_bag
+
+    summary2 = json.loads((processed_run / "summary.json").read_text())
+    one = process_bag(short_drive, tmp_path, progress=False, report=False, jobs=1)
+    assert one["replay"]["processes"] == 1
+    if len(_available_nodes()) == len(NODE_MODULES):
+        assert summary2["replay"]["processes"] == 2
+        assert summary2["replay"]["parts"] == [
+            ["georeference", "map_building"],
+            ["motion_correction", "temporal_fusion", "obstacle_detection"]]
+    for name, node in one["nodes"].items():
+        assert node["inputs"] == summary2["nodes"][name]["inputs"], name
+
+    def by_topic(path: Path) -> dict[str, list]:
+        out: dict[str, list] = {}
+        for m in BagReader(path).messages():
+            out.setdefault(m.topic, []).append(m)
+        return out
+
+    a, b = by_topic(tmp_path / "output.mcap"), by_topic(processed_run / "output.mcap")
+    assert sorted(a) == sorted(b)
+    for topic in a:
+        assert [m.log_time_ns for m in a[topic]] == [m.log_time_ns for m in b[topic]], topic
+        if topic == "/diagnostics":
+            continue
+        for x, y in zip(a[topic], b[topic]):
+            if bytes(x.data) != bytes(y.data):
+                assert topic in _ROUNDOFF_TOPICS, f"{topic} differs between jobs=1 and 2"
+                nx, ny = [], []
+                _numbers(x.message(), nx)
+                _numbers(y.message(), ny)
+                np.testing.assert_allclose(nx, ny, rtol=1e-9, atol=1e-9, err_msg=topic)
+    assert not list(processed_run.glob(".part*")), "part files left behind"
+
+
+def test_graph_components_follow_topics() -> None:
+    """Nodes linked by a topic stay together; LiDAR-only mapping (map_building fed by
+    /points/deskewed) or an online georeference (live /tf) makes one part."""
+    from lidar_registration.offline import _build_nodes, _Setup, graph_components
+    from lidar_registration.runtime.replay import ReplayContext
+
+    names = _available_nodes()
+    if len(names) < len(NODE_MODULES):
+        pytest.skip("not every node available")
+
+    def parts(auto=None, remaps=None, overrides=None):
+        ctx = ReplayContext()
+        built, _ = _build_nodes(names, ctx, _Setup(None, auto or {}, remaps or {}, None,
+                                                   overrides))
+        return graph_components(ctx, built)
+
+    assert parts() == [["georeference", "map_building"],
+                       ["motion_correction", "temporal_fusion", "obstacle_detection"]]
+    lidar_only = parts(auto={"map_building": {"input_mode": "sensor"}},
+                       remaps={"map_building": {"points/georeferenced": "/points/deskewed"}})
+    assert len(lidar_only) == 1
+    online = parts(overrides={"georeference": {"offline_smoothing": False}})
+    assert len(online) == 1  # its live /tf reaches every node's TF buffer
+
 
 def test_report_has_pictures(processed_run: Path) -> None:
     from PIL import Image

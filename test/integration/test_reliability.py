@@ -27,6 +27,21 @@ from lidar_registration.paths import confined_path  # noqa: E402
 # ------------------------------------------------------------------- crash of process
 
 
+def _processes_running_with(arg: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+            state = (d / "stat").read_text().split()[2]
+        except OSError:
+            continue
+        if arg.encode() in cmd and state != "Z":
+            pids.append(int(d.name))
+    return pids
+
+
 def test_process_killed_mid_run_leaves_readable_mcap(short_drive: Path, tmp_path: Path):
     out = tmp_path / "run"
     exe = [sys.executable, "-m", "lidar_registration.cli"]
@@ -50,6 +65,11 @@ def test_process_killed_mid_run_leaves_readable_mcap(short_drive: Path, tmp_path
     assert alive, "process finished before it could be killed: make the drive longer"
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "summary.json").exists()  # really killed mid-run
+    # the graph's second part (a forked child with the same command line) died with it
+    deadline = time.monotonic() + 10
+    while _processes_running_with(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _processes_running_with(str(out)), "an orphaned part is still running"
     size = mcap.stat().st_size
     got = list(read_mcap_stream(mcap))  # no exception on the cut file
     assert len(got) > 100, f"{len(got)} messages back from {size} bytes"
