@@ -16,10 +16,30 @@ from lidar_registration.io.bags import BagReader
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.sim import SimConfig, simulate_drive, write_drive
 
-#: sha256 of the arrays of SimConfig(duration_s=1.0, seed=42, horizontal_resolution_deg=1.0)
-#: (regenerate with ``digest(simulate_drive(cfg))`` only when
-#: the simulator's physics deliberately change, and say so in the commit).
-DIGEST_SEED42 = "86fce460f5c876a8861d0f4a3739ed327fdf5d5ebc182b0b5f4aa67fb8b0d2d4"
+#: fingerprint of SimConfig(duration_s=1.0, seed=42, horizontal_resolution_deg=1.0):
+#: regenerate with ``fingerprint(simulate_drive(cfg))`` only when the simulator's physics
+#: deliberately change, and say so in the commit. Compared with tolerances, not bit for
+#: bit: numpy's SIMD transcendental functions (SVML on AVX-512 machines) and the ray
+#: caster differ in the last bits between CPUs; the exact digest is checked within a run.
+FINGERPRINT_SEED42 = {
+    "scans": 9, "points": 34296, "points_mean": [0.202265, 0.690064, 0.006406],
+    "range_mean": 12.550703, "intensity_mean": 52.062544,
+    "gyro_mean": [1.06e-06, -3.9079e-05, -1.9222e-05],
+    "accel_mean": [0.304910605, 0.075291502, 9.811627262],
+    "llh_mean": [48.135085267, 11.582330015, 522.651896127], "odom_mean": [0.0, 0.0]}
+
+
+def fingerprint(drive) -> dict:
+    pts = np.concatenate([s.points_lidar for s in drive.scans]).astype(float)
+    return {"scans": len(drive.scans), "points": int(len(pts)),
+            "points_mean": pts.mean(0).tolist(),
+            "range_mean": float(np.concatenate([s.true_range_m for s in drive.scans]).mean()),
+            "intensity_mean": float(np.concatenate([s.intensity for s in drive.scans])
+                                    .astype(float).mean()),
+            "gyro_mean": drive.imu.gyro.mean(0).tolist(),
+            "accel_mean": drive.imu.accel.mean(0).tolist(),
+            "llh_mean": np.nanmean(drive.gnss.llh, 0).tolist(),
+            "odom_mean": drive.odom.xy.mean(0).tolist()}
 
 
 def digest(drive) -> str:
@@ -230,7 +250,13 @@ def test_determinism_digest():
     d1 = digest(simulate_drive(cfg))
     assert d1 == digest(simulate_drive(cfg))
     assert d1 != digest(simulate_drive(cfg.replace(seed=43)))
-    assert d1 == DIGEST_SEED42
+    fp, ref = fingerprint(simulate_drive(cfg)), FINGERPRINT_SEED42
+    assert fp["scans"] == ref["scans"]
+    assert abs(fp["points"] - ref["points"]) <= 0.002 * ref["points"]
+    tolerances = {"points_mean": 2e-3, "range_mean": 1e-3, "intensity_mean": 0.05,
+                  "gyro_mean": 1e-8, "accel_mean": 1e-7, "llh_mean": 1e-8, "odom_mean": 1e-6}
+    for key, atol in tolerances.items():
+        np.testing.assert_allclose(fp[key], ref[key], rtol=0, atol=atol, err_msg=key)
 
 
 def test_published_ranges_equal_mesh_distances_from_truth_files(drive_dir):
