@@ -2,8 +2,10 @@
 
 Pipeline of :func:`align_clouds` (no initial guess needed):
 
-1. Coarse alignment from point descriptors: open3d FPFH features + RANSAC on a coarse voxel
-   grid (``coarse_align``) -- only to bootstrap the feature correspondences.
+1. Coarse alignment with no guess: the conjugate-plane closed form
+   (:func:`plane_initialiser`: plane triples, then the weighted closed form), or, when its
+   inlier fraction is low, open3d FPFH features + RANSAC (``coarse_align``) if better --
+   only to bootstrap the feature correspondences.
 2. Planar features of each dataset from the online-EM planar map
    (:class:`lidar_registration.planes.OnlinePlanarMap`, fed tile by tile), each with its
    support points and an uncertainty (normal angle and offset sigmas).
@@ -46,11 +48,16 @@ __all__ = [
     "AlignConfig",
     "AlignResult",
     "PlaneFeature",
+    "PlaneInitConfig",
+    "PointGroup",
     "align_clouds",
     "coarse_align",
     "conjugate_features",
     "extract_planes",
+    "extract_point_groups",
     "match_planes",
+    "match_point_groups",
+    "plane_initialiser",
 ]
 
 
@@ -78,6 +85,13 @@ class AlignConfig:
     corner_max_distance_m: float = 3.0
     fix_scale: bool = False
     seed: int = 0
+    use_groups: bool = True           # point groups (poles, objects) as conjugate features
+    group_eps_m: float = 0.6          # DBSCAN radius of the off-plane points
+    group_min_points: int = 15
+    group_max_size_m: float = 12.0    # larger clusters are not one object
+    group_linear_ratio: float = 10.0  # lambda_1 / lambda_2 above: linear (pole)
+    group_match_m: tuple[float, ...] = (1.5, 0.3, 0.15)   # per round, as match_offset_m
+    plane_init_accept: float = 0.6    # plane closed-form inlier fraction enough (no FPFH)
 
 
 @dataclasses.dataclass
@@ -114,6 +128,8 @@ class AlignResult:
     n_points: int
     T_coarse: np.ndarray
     coarse_fitness: float
+    n_groups: int = 0          # matched point groups (their lines / points are counted above)
+    coarse_method: str = "fpfh"  # "planes" (conjugate-plane closed form) or "fpfh"
 
     def as_dict(self) -> dict:
         """JSON-ready dict."""
@@ -373,6 +389,334 @@ def conjugate_features(src: list[PlaneFeature], tgt: list[PlaneFeature],
     return ConjugateFeatures(**kw), [src[i].points for i, _, _ in matches]
 
 
+@dataclasses.dataclass
+class PointGroup:
+    """A compact non-planar cluster (pole, object) and the eigen-analysis of its tensor.
+
+    ``axes`` columns: eigenvectors of the scatter (major first), ``eigenvalues``
+    descending; a *linear* group (pole, trunk, post) has ``eigenvalues[0] >= ratio *
+    eigenvalues[1]``: its major eigenvector is its conjugate direction (a conjugate line
+    through the centroid); a compact one gives its centroid as a conjugate point.
+    """
+
+    centroid: np.ndarray
+    axes: np.ndarray
+    eigenvalues: np.ndarray
+    n_points: int
+    linear: bool
+
+
+def extract_point_groups(points: np.ndarray, planes: list[PlaneFeature],
+                         config: AlignConfig | None = None) -> list[PointGroup]:
+    """Point groups of a cloud: clusters (open3d DBSCAN) of the points on no plane."""
+    c = config or AlignConfig()
+    pts = voxel_downsample(np.asarray(points, float), c.plane_voxel_m)
+    on = np.zeros(len(pts), bool)
+    for p in planes:
+        rel = pts - p.center
+        on |= (np.abs(rel @ p.normal) < 0.15) \
+            & (np.abs(rel @ p.axis_u) <= 0.5 * p.extent[0] + 0.3) \
+            & (np.abs(rel @ p.axis_v) <= 0.5 * p.extent[1] + 0.3)
+    rest = pts[~on]
+    if len(rest) < c.group_min_points:
+        return []
+    labels = np.asarray(_o3d_cloud(rest).cluster_dbscan(c.group_eps_m, c.group_min_points))
+    if labels.max(initial=-1) < 0:
+        return []
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+    out = []
+    for k in range(labels.max() + 1):
+        q = rest[order[bounds[k]:bounds[k + 1]]]
+        if len(q) < c.group_min_points or np.ptp(q, axis=0).max() > c.group_max_size_m:
+            continue
+        mu = q.mean(axis=0)
+        vals, vecs = np.linalg.eigh(np.cov((q - mu).T))
+        vals, vecs = vals[::-1], vecs[:, ::-1]
+        out.append(PointGroup(centroid=mu, axes=vecs, eigenvalues=np.maximum(vals, 0.0),
+                              n_points=len(q),
+                              linear=bool(vals[0] >= c.group_linear_ratio * max(vals[1],
+                                                                                1e-9))))
+    return out
+
+
+def match_point_groups(src: list[PointGroup], tgt: list[PointGroup],
+                       T_target_source: np.ndarray, max_distance_m: float,
+                       max_angle_deg: float = 10.0) -> list[tuple[int, int]]:
+    """One-to-one matches (i_source, j_target) of point groups under a transform: same
+    kind (linear / compact), mapped centroid within ``max_distance_m`` (for linear groups
+    measured across the axis), axes of linear groups within ``max_angle_deg``, sizes
+    (sqrt of the eigenvalues) within a factor 2."""
+    if not src or not tgt:
+        return []
+    sR = T_target_source[:3, :3]
+    R = sR / np.cbrt(np.linalg.det(sR))
+    cs = apply_similarity(T_target_source, np.array([g.centroid for g in src]))
+    ct = np.array([g.centroid for g in tgt])
+    a_s = np.array([g.axes[:, 0] for g in src]) @ R.T
+    a_t = np.array([g.axes[:, 0] for g in tgt])
+    lin_s = np.array([g.linear for g in src])
+    lin_t = np.array([g.linear for g in tgt])
+    size_s = np.sqrt(np.array([g.eigenvalues for g in src]))
+    size_t = np.sqrt(np.array([g.eigenvalues for g in tgt]))
+    d = cs[:, None, :] - ct[None, :, :]
+    cosang = np.abs(a_s @ a_t.T)
+    across = np.linalg.norm(d - np.einsum("ijc,jc->ij", d, a_t)[:, :, None] * a_t[None], axis=2)
+    dist = np.where(lin_s[:, None], across, np.linalg.norm(d, axis=2))
+    ratio = np.maximum(size_s[:, None, :], 1e-3) / np.maximum(size_t[None, :, :], 1e-3)
+    ok = (lin_s[:, None] == lin_t[None, :]) & (dist <= max_distance_m) \
+        & np.all((ratio < 2.0) & (ratio > 0.5), axis=2)
+    ok &= ~lin_s[:, None] | (cosang >= np.cos(np.radians(max_angle_deg)))
+    score = np.where(ok, dist, np.inf)
+    out, used_s, used_t = [], set(), set()
+    for flat in np.argsort(score, axis=None):
+        i, j = np.unravel_index(flat, score.shape)
+        if not np.isfinite(score[i, j]):
+            break
+        if i in used_s or j in used_t:
+            continue
+        used_s.add(i)
+        used_t.add(j)
+        out.append((int(i), int(j)))
+    return out
+
+
+def group_features(src: list[PointGroup], tgt: list[PointGroup],
+                   matches: list[tuple[int, int]], T_target_source: np.ndarray,
+                   config: AlignConfig | None = None) -> dict:
+    """ConjugateFeatures keyword arrays of matched point groups: linear groups give a
+    conjugate line (centroid, major eigenvector; direction weight from the eigenvalue
+    ratio), compact ones a conjugate point (weight from the centroid's spread)."""
+    c = config or AlignConfig()
+    sR = T_target_source[:3, :3]
+    R = sR / np.cbrt(np.linalg.det(sR))
+    lines_s, lines_t, w_dir, w_pt, pts_s, pts_t, w_p = [], [], [], [], [], [], []
+    for i, j in matches:
+        gs, gt = src[i], tgt[j]
+        if gs.linear:
+            a_s, a_t = gs.axes[:, 0], gt.axes[:, 0]
+            if (R @ a_s) @ a_t < 0:
+                a_t = -a_t
+            lines_s.append(np.r_[gs.centroid, a_s])
+            lines_t.append(np.r_[gt.centroid, a_t])
+            # direction: sigma ~ sqrt(lambda_2 / (n lambda_1)); across the axis: the
+            # centroid's spread; both with floors
+            s_a = np.hypot(np.sqrt(gs.eigenvalues[1] / (gs.n_points * gs.eigenvalues[0])),
+                           np.sqrt(gt.eigenvalues[1] / (gt.n_points * gt.eigenvalues[0])))
+            s_p = np.hypot(np.sqrt(gs.eigenvalues[1] / gs.n_points),
+                           np.sqrt(gt.eigenvalues[1] / gt.n_points))
+            w_dir.append(1.0 / max(s_a, c.normal_sigma_floor_rad * 10) ** 2)
+            w_pt.append(1.0 / max(s_p, c.offset_sigma_floor_m * 4) ** 2)
+        else:
+            pts_s.append(gs.centroid)
+            pts_t.append(gt.centroid)
+            s_p = np.sqrt(gs.eigenvalues.sum() / gs.n_points + gt.eigenvalues.sum()
+                          / gt.n_points)
+            w_p.append(1.0 / max(s_p, c.offset_sigma_floor_m * 4) ** 2)
+    out = {}
+    if lines_s:
+        out.update(lines_source=np.array(lines_s), lines_target=np.array(lines_t),
+                   line_direction_weights=np.array(w_dir), line_point_weights=np.array(w_pt))
+    if pts_s:
+        out.update(points_source=np.array(pts_s), points_target=np.array(pts_t),
+                   point_weights=np.array(w_p))
+    return out
+
+
+def _with_groups(f: ConjugateFeatures, extra: dict) -> ConjugateFeatures:
+    """``f`` with the point-group features appended."""
+    if not extra:
+        return f
+    kw = {name: getattr(f, name) for name in (
+        "points_source", "points_target", "point_weights", "vectors_source", "vectors_target",
+        "vector_weights", "planes_source", "planes_target", "plane_normal_weights",
+        "plane_offset_weights", "lines_source", "lines_target", "line_direction_weights",
+        "line_point_weights")}
+    for name, value in extra.items():
+        kw[name] = np.concatenate([kw[name], value]) if len(kw[name]) else value
+    return ConjugateFeatures(**kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaneInitConfig:
+    """Parameters of :func:`plane_initialiser` (closed-form initial pose from plane triples)."""
+
+    max_planes: int = 12              # largest planes of each cloud used for hypotheses
+    min_singular: float = 0.3         # a triple's normals must span 3-D (smallest sing. value)
+    angle_tol_deg: float = 4.0        # pairwise normal angles of conjugate triples agree
+    score_points: int = 300           # source points scoring each hypothesis ...
+    score_distance_m: float = 0.5     # ... inliers within this of the target
+    max_triples: int = 120            # best-supported well-conditioned triples per cloud
+    max_hypotheses: int = 40000       # triple pairs (each with its sign choices)
+    max_scored: int = 200             # best pre-scored hypotheses scored on the points
+    max_prior_angle_deg: float | None = None   # with a prior: hypotheses within these of it
+    max_prior_offset_m: float | None = None
+    refine_angle_deg: float = 2.0     # plane matching gates of the weighted closed form
+    refine_offset_m: float = 0.3
+
+
+def _triples(planes: list[PlaneFeature], min_singular: float) -> np.ndarray:
+    """(M, 3) index triples of planes whose normals span 3-D."""
+    from itertools import combinations
+
+    if len(planes) < 3:
+        return np.zeros((0, 3), np.int64)
+    tri = np.array(list(combinations(range(len(planes)), 3)), np.int64)
+    N = np.array([p.normal for p in planes])[tri]                        # (M, 3, 3)
+    smin = np.linalg.svd(N, compute_uv=False)[:, -1]
+    tri = tri[smin >= min_singular]
+    # best supported first (their planes are the likeliest to be in both clouds)
+    support = np.array([len(p.points) for p in planes], float)
+    return tri[np.argsort(-np.log(support[tri]).sum(axis=1), kind="stable")]
+
+
+def plane_initialiser(points_source: np.ndarray, points_target: np.ndarray,
+                      T_prior: np.ndarray | None = None, config: PlaneInitConfig | None = None,
+                      align_config: AlignConfig | None = None,
+                      planes: tuple[list, list] | None = None) -> tuple[np.ndarray, float, int]:
+    """Initial ``T_target_source`` with no (or a poor) pose prior from conjugate planes.
+
+    Planes of both clouds (online EM map, :func:`extract_planes`); hypotheses from
+    conjugate plane triples (normals spanning 3-D; pairwise normal angles agree; each sign
+    choice): rotation by the closed form on the three normals, translation from the three
+    offsets; each hypothesis is scored by the fraction of source points within
+    ``score_distance_m`` of the target; the best one is refined by the weighted closed form
+    (:func:`estimate_similarity`, rigid) on all planes it matches. With ``T_prior`` and
+    ``max_prior_*`` set, only hypotheses near the prior are considered.
+
+    Returns ``(T_target_source, inlier fraction, planes matched)``; the identity / prior
+    and 0.0 when fewer than three well-conditioned planes exist in either cloud.
+    """
+    c = config or PlaneInitConfig()
+    ac = align_config or AlignConfig(min_plane_support=60, min_plane_extent_m=1.5)
+    src = np.asarray(points_source, float).reshape(-1, 3)
+    tgt = np.asarray(points_target, float).reshape(-1, 3)
+    fallback = (np.eye(4) if T_prior is None else np.asarray(T_prior, float).copy(), 0.0, 0)
+    if len(src) < 50 or len(tgt) < 50:
+        return fallback
+    ps, pt = planes if planes is not None else (extract_planes(src, ac), extract_planes(tgt, ac))
+    ps = sorted(ps, key=lambda p: -len(p.points))[:c.max_planes]
+    pt = sorted(pt, key=lambda p: -len(p.points))[:c.max_planes]
+    tri_s = _triples(ps, c.min_singular)[:c.max_triples]
+    tri_t = _triples(pt, c.min_singular)[:c.max_triples]
+    if len(tri_s) == 0 or len(tri_t) == 0:
+        return fallback
+    perms = np.array([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+    tri_t = tri_t[:, perms].reshape(-1, 3)                       # ordered target triples
+    Ns, Ds = np.array([p.normal for p in ps]), np.array([p.offset for p in ps])
+    Nt, Dt = np.array([p.normal for p in pt]), np.array([p.offset for p in pt])
+    pairs = [(0, 1), (0, 2), (1, 2)]
+
+    def cosines(N, tri):
+        return np.stack([np.abs(np.einsum("mc,mc->m", N[tri[:, a]], N[tri[:, b]]))
+                         for a, b in pairs], axis=1)
+
+    cs, ct = cosines(Ns, tri_s), cosines(Nt, tri_t)
+    ang_s, ang_t = np.degrees(np.arccos(np.clip(cs, 0, 1))), np.degrees(np.arccos(np.clip(ct, 0,
+                                                                                         1)))
+    ii, jj = np.nonzero(np.all(np.abs(ang_s[:, None, :] - ang_t[None, :, :])
+                               <= c.angle_tol_deg, axis=2))
+    if len(ii) == 0:
+        return fallback
+    if len(ii) > c.max_hypotheses:                 # best supported triple pairs first
+        keep = np.argsort(ii + jj // len(perms), kind="stable")[:c.max_hypotheses]
+        ii, jj = ii[keep], jj[keep]
+    signs = np.array([[1, a, b] for a in (1, -1) for b in (1, -1)], float)
+    signs = np.vstack([signs, -signs])                            # (8, 3)
+    A = Ns[tri_s[ii]]                                             # (H, 3, 3) source normals
+    B = Nt[tri_t[jj]]
+    H, S = len(ii), len(signs)
+    Bs = B[:, None, :, :] * signs[None, :, :, None]               # (H, 8, 3, 3)
+    M = np.einsum("hkc,hskd->hscd", A, Bs)                        # sum_k a_k b_k^T
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(np.einsum("hsij,hsjk->hsik", U, Vt)))
+    D = np.ones((H, S, 3))
+    D[..., 2] = d
+    R = np.einsum("hsji,hsj,hskj->hsik", Vt, D, U)                # R = V diag(1,1,d) U^T
+    res = np.linalg.norm(np.einsum("hsij,hkj->hski", R, A) - Bs, axis=3).max(axis=2)
+    ok = res <= 2.0 * np.sin(np.radians(c.angle_tol_deg))
+    hh, ss = np.nonzero(ok)
+    if len(hh) == 0:
+        return fallback
+    R = R[hh, ss]
+    Bn = Bs[hh, ss]                                               # signed target normals
+    b = Dt[tri_t[jj[hh]]] * signs[ss] - Ds[tri_s[ii[hh]]]         # (n_t . t) = d_t - d_s
+    try:
+        t = np.linalg.solve(Bn, b[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        return fallback
+    if T_prior is not None:
+        Tp = np.asarray(T_prior, float)
+        near = np.ones(len(R), bool)
+        if c.max_prior_angle_deg is not None:
+            cosang = (np.einsum("hij,ij->h", R, Tp[:3, :3]) - 1.0) / 2.0
+            near &= np.degrees(np.arccos(np.clip(cosang, -1, 1))) <= c.max_prior_angle_deg
+        if c.max_prior_offset_m is not None:
+            near &= np.linalg.norm(t - Tp[:3, 3], axis=1) <= c.max_prior_offset_m
+        R, t = R[near], t[near]
+        if len(R) == 0:
+            return fallback
+    # pre-score (cheap, all hypotheses): support of the source planes that land on a target
+    # plane (normal, offset, centre inside its rectangle grown by the source's half size)
+    sup = np.array([len(p.points) for p in ps], float)
+    Cs = np.array([p.center for p in ps])
+    Ct = np.array([p.center for p in pt])
+    Ut = np.array([p.axis_u for p in pt])
+    Vt_ = np.array([p.axis_v for p in pt])
+    Ht = 0.5 * np.array([p.extent for p in pt])
+    reach = 0.5 * np.array([np.hypot(*p.extent) for p in ps])
+    cos_gate = np.cos(np.radians(2.0 * c.angle_tol_deg))
+    pre = np.zeros(len(R))
+    for a in range(0, len(R), 2000):
+        Ra, ta = R[a:a + 2000], t[a:a + 2000]
+        n_m = np.einsum("hij,kj->hki", Ra, Ns)                    # (h, Ks, 3)
+        c_m = np.einsum("hij,kj->hki", Ra, Cs) + ta[:, None, :]
+        ok_n = np.abs(np.einsum("hkc,lc->hkl", n_m, Nt)) >= cos_gate
+        ok_d = np.abs(np.einsum("hkc,lc->hkl", c_m, Nt) - Dt) <= 3.0 * c.refine_offset_m
+        rel = c_m[:, :, None, :] - Ct[None, None, :, :]           # (h, Ks, Kt, 3)
+        ok_r = (np.abs(np.einsum("hklc,lc->hkl", rel, Ut)) <= Ht[:, 0] + reach[:, None]) \
+            & (np.abs(np.einsum("hklc,lc->hkl", rel, Vt_)) <= Ht[:, 1] + reach[:, None])
+        pre[a:a + 2000] = ((ok_n & ok_d & ok_r).any(axis=2) * sup).sum(axis=1)
+    top = np.argsort(-pre, kind="stable")[:c.max_scored]
+    R, t = R[top], t[top]
+    # score: source points near the target
+    tree = cKDTree(voxel_downsample(tgt, 0.5 * c.score_distance_m))
+    rng = np.random.default_rng(ac.seed)
+    sample = src[rng.choice(len(src), min(c.score_points, len(src)), replace=False)]
+    score = np.zeros(len(R))
+    for a in range(0, len(R), 500):                               # bounded memory
+        moved = np.einsum("hij,nj->hni", R[a:a + 500], sample) + t[a:a + 500, None, :]
+        dist, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=c.score_distance_m)
+        score[a:a + 500] = (dist.reshape(len(moved), -1) < c.score_distance_m).mean(axis=1)
+    best = int(np.argmax(score))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R[best], t[best]
+    matches = match_planes(ps, pt, T, c.refine_angle_deg, c.refine_offset_m, ac.overlap_slack_m)
+    f, _ = conjugate_features(ps, pt, matches, ac)
+    try:
+        T_ref = estimate_similarity(f, fix_scale=True).T_target_source
+    except SimilarityError as err:
+        LOG.info("plane initialiser: closed-form refinement failed (%s), triple kept", err)
+        return T, float(score[best]), len(matches)
+    dist, _ = tree.query(sample @ T_ref[:3, :3].T + T_ref[:3, 3],
+                         distance_upper_bound=c.score_distance_m)
+    refined = float(np.mean(dist < c.score_distance_m))
+    if refined < score[best]:    # e.g. a direction left free by the matched planes
+        return T, float(score[best]), len(matches)
+    return T_ref, refined, len(matches)
+
+
+def _inlier_fraction(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, c: AlignConfig,
+                     n: int = 300, distance_m: float = 0.5) -> float:
+    """Fraction of ``n`` source points within ``distance_m`` of the target under ``T``
+    (the score of :func:`plane_initialiser`)."""
+    tree = cKDTree(voxel_downsample(tgt, 0.5 * distance_m))
+    rng = np.random.default_rng(c.seed)
+    sample = src[rng.choice(len(src), min(n, len(src)), replace=False)]
+    d, _ = tree.query(sample @ T[:3, :3].T + T[:3, 3], distance_upper_bound=distance_m)
+    return float(np.mean(d < distance_m))
+
+
 def align_clouds(points_source: np.ndarray, points_target: np.ndarray,
                  config: AlignConfig | None = None,
                  thresholds: QualityThresholds | None = None) -> AlignResult:
@@ -390,19 +734,35 @@ def align_clouds(points_source: np.ndarray, points_target: np.ndarray,
     # work near the origin (UTM-sized coordinates): one common offset for both clouds
     o = np.round(src.mean(axis=0), 0)
     src, tgt = src - o, tgt - o
-    T_coarse, fitness = coarse_align(src, tgt, c)
-    LOG.info("coarse alignment fitness %.3f", fitness)
     planes_s = extract_planes(src, c)
     planes_t = extract_planes(tgt, c)
-    LOG.info("planes: %d source, %d target", len(planes_s), len(planes_t))
+    # coarse: the conjugate-plane closed form first (planes are at hand); FPFH + RANSAC only
+    # when its inlier fraction is low, then the better of the two
+    T_coarse, fitness, _ = plane_initialiser(src, tgt, planes=(planes_s, planes_t),
+                                             align_config=c)
+    coarse_method = "planes"
+    if fitness < c.plane_init_accept:
+        T_f, _ = coarse_align(src, tgt, c)
+        f_f = _inlier_fraction(src, tgt, T_f, c)
+        if f_f > fitness:
+            T_coarse, fitness, coarse_method = T_f, f_f, "fpfh"
+    LOG.info("coarse alignment (%s): inlier fraction %.3f", coarse_method, fitness)
+    groups_s = extract_point_groups(src, planes_s, c) if c.use_groups else []
+    groups_t = extract_point_groups(tgt, planes_t, c) if c.use_groups else []
+    LOG.info("planes: %d source, %d target; point groups: %d, %d", len(planes_s),
+             len(planes_t), len(groups_s), len(groups_t))
     T = T_coarse
     feats, plane_pts, res = None, None, None
-    for ang, off in zip(c.match_angle_deg, c.match_offset_m):
+    n_groups = 0
+    for ang, off, g_off in zip(c.match_angle_deg, c.match_offset_m, c.group_match_m):
         matches = match_planes(planes_s, planes_t, T, ang, off, c.overlap_slack_m)
         if res is not None:  # a good transform: conjugate patches, not whole planes
             f, pp = conjugate_features(*overlap_planes(planes_s, planes_t, matches, T, c), c)
         else:
             f, pp = conjugate_features(planes_s, planes_t, matches, c)
+        gm = match_point_groups(groups_s, groups_t, T, g_off)
+        f = _with_groups(f, group_features(groups_s, groups_t, gm, T, c))
+        n_groups = len(gm)
         try:
             r = estimate_similarity(f, fix_scale=c.fix_scale)
         except SimilarityError as err:
@@ -423,4 +783,5 @@ def align_clouds(points_source: np.ndarray, points_target: np.ndarray,
         T_target_source=shift @ T @ unshift, scale=res.scale, q_a=q.q_a, q_r=q.q_r,
         regime=q.regime, regime_text=q.text, n_planes=len(feats.planes_source),
         n_lines=len(feats.lines_source), n_points=len(feats.points_source),
-        T_coarse=shift @ T_coarse @ unshift, coarse_fitness=fitness)
+        T_coarse=shift @ T_coarse @ unshift, coarse_fitness=fitness, n_groups=n_groups,
+        coarse_method=coarse_method)

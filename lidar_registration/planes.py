@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 LOG = logging.getLogger(__name__)
@@ -79,22 +79,32 @@ class PlanarMapConfig:
     seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
     seed_max_rms_factor: float = 0.7  # a seed's rms distance to its plane <= this * sigma
     seed_ransac_iterations: int = 100
+    seed_min_incidence: float = 0.015  # median |cos| of the ray-normal angle of a seed's
+    #                                    points (grazing below ~0.9 deg: scan-line artefacts)
     seed_radius_m: float = 10.0      # seeds are fitted in a neighbourhood of this radius
     seed_max_per_step: int = 8
-    max_rms_factor: float = 1.0      # surfaces thicker than this * sigma are removed
+    max_rms_factor: float = 1.25     # surfaces thicker than this * sigma are removed
+    close_rms_factor: float = 0.8    # thicker than this * sigma: the surface stops growing
     min_support_points: int = 40     # surfaces below this support are removed ...
     remove_after_steps: int = 3      # ... once they are this many steps old
     merge_angle_deg: float = 6.0
     merge_offset_m: float = 0.15
     merge_gap_m: float = 2.0
     merge_max_rms_factor: float = 1.0  # merge only if the joint fit stays this flat (* sigma)
+    merge_max_var_ratio: float = 2.0  # ... and its variance <= this * the parts' pooled one
     seed: int = 0                    # RNG seed of the RANSAC (deterministic runs)
+    keyframe_distance_m: float = 0.0  # update only when the sensor moved this far since the
+    #                                    last applied update (0: every update is applied) ...
+    keyframe_max_skip: int = 0       # ... or after this many skipped calls, if it moved a
+    #                                    quarter of that (slow platforms; 0: off)
 
     def __post_init__(self) -> None:
         positive = ("sigma_m", "z_max_m", "voxel_m", "seed_cell_m", "merge_offset_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"planes.{name} must be > 0, got {getattr(self, name)}")
+        if self.keyframe_max_skip < 0:
+            raise ValueError("planes.keyframe_max_skip must be >= 0")
         for name in ("em_iterations", "freeze_after", "max_point_age", "seed_min_points",
                      "seed_ransac_iterations", "max_active_points"):
             if getattr(self, name) < 1:
@@ -103,7 +113,8 @@ class PlanarMapConfig:
             raise ValueError("planes.settled_probability must be in [0.5, 1)")
         if self.z_max_m ** 2 <= 2 * np.pi * self.sigma_m ** 2:
             raise ValueError("planes.z_max_m must exceed sqrt(2 pi) sigma_m")
-        for name in ("extent_margin_m", "merge_gap_m", "seed_min_width_m", "merge_angle_deg"):
+        for name in ("extent_margin_m", "merge_gap_m", "seed_min_width_m", "merge_angle_deg",
+                     "keyframe_distance_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"planes.{name} must be >= 0")
 
@@ -170,10 +181,15 @@ def _fit_scatter(W, S1, S2):
     return mu, np.maximum(vals, 0.0), vecs
 
 
-def _outer_sums(weights: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) sum_i w_ik p_i p_i^T for weights (N, K)."""
+def _outer_sums(weights, P: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) sum_i w_ik p_i p_i^T for weights (N, K) (dense or scipy.sparse)."""
     pp = (P[:, :, None] * P[:, None, :]).reshape(len(P), 9)
-    return (weights.T @ pp).reshape(-1, 3, 3)
+    return np.asarray(weights.T @ pp).reshape(-1, 3, 3)
+
+
+def _sums(R, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-column (W (K,), S1 (K, 3), S2 (K, 3, 3)) of responsibilities R (N, K), sparse."""
+    return (np.asarray(R.sum(axis=0)).ravel(), np.asarray(R.T @ P), _outer_sums(R, P))
 
 
 class OnlinePlanarMap:
@@ -185,6 +201,8 @@ class OnlinePlanarMap:
         self._rng = np.random.default_rng(c.seed)
         self._log_star = np.log(np.sqrt(2 * np.pi) * c.sigma_m / c.z_max_m)
         self._origin: np.ndarray | None = None
+        self._last_key: np.ndarray | None = None   # sensor origin of the last applied update
+        self._skipped = 0                            # calls skipped since then
         self._step = 0
         self._next_id = 0
         self._seen = 0
@@ -206,6 +224,7 @@ class OnlinePlanarMap:
         self._tS2 = np.zeros((0, 3, 3))
         self._hull = np.zeros((0, 8, 3))   # extreme support points
         self._fcount = np.zeros(0, np.int64)
+        self._closed = np.zeros(0, bool)    # stopped growing (thick: curved beyond it)
         self._born = np.zeros(0, np.int64)
         # active points
         self._P = np.zeros((0, 3))
@@ -271,17 +290,30 @@ class OnlinePlanarMap:
             "planes": [p.as_dict() for p in self.planes],
         }
 
-    def update(self, points_map: np.ndarray, origin_map: np.ndarray) -> None:
-        """One online EM step with new points (N, 3) seen from the sensor at ``origin_map``."""
+    def update(self, points_map: np.ndarray, origin_map: np.ndarray) -> bool:
+        """One online EM step with new points (N, 3) seen from the sensor at ``origin_map``.
+
+        Returns False when the update was skipped: bad input, or (keyframe policy) the
+        sensor moved less than ``keyframe_distance_m`` since the last applied update.
+        """
         t0 = time.perf_counter()
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin_map, dtype=np.float64).reshape(3)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
         if not np.all(np.isfinite(origin)):
             LOG.warning("planar map: non-finite sensor origin, update skipped")
-            return
+            return False
+        kd = self.config.keyframe_distance_m
+        if self._last_key is not None and kd > 0:
+            moved = float(np.linalg.norm(origin - self._last_key))
+            skip_ok = 0 < self.config.keyframe_max_skip <= self._skipped and moved >= 0.25 * kd
+            if moved < kd and not skip_ok:
+                self._skipped += 1
+                return False
+        self._skipped = 0
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts) == 0 and len(self._P) == 0:
-            return
+            return False
+        self._last_key = origin.copy()
         if self._origin is None:
             self._origin = origin.copy()
         viewpoint = origin - self._origin
@@ -299,11 +331,9 @@ class OnlinePlanarMap:
             self._m_step(cand, R, ml_idx, changed)
             prev_ml = self._ids_of(ml_idx)
         t2 = time.perf_counter()
-        structural = False
-        if self._seed(viewpoint, ml_idx):
-            cand, R, ml_idx = self._e_step()
-            self._m_step(cand, R, ml_idx, np.ones(len(self._ids), bool))
-            structural = True
+        # new seeds carry their own fit (statistics, geometry): merging and removal need no
+        # E/M pass first; the E-step after the structural changes serves the retirement
+        structural = self._seed(viewpoint, ml_idx)
         structural |= self._merge()
         structural |= self._remove_unsupported()
         t3 = time.perf_counter()
@@ -317,6 +347,7 @@ class OnlinePlanarMap:
             "retire_s": t4 - t3, "total_s": t4 - t0, "active": len(self._P),
             "planes": len(self._ids),
         }
+        return True
 
     # ------------------------------------------------------------------ internals
     def _support(self) -> np.ndarray:
@@ -363,16 +394,14 @@ class OnlinePlanarMap:
         xs = P[order, 0]
         start = np.searchsorted(xs, lo[:, 0], side="left")
         stop = np.searchsorted(xs, hi[:, 0], side="right")
-        ii, kk = [], []
-        for k in range(len(cand)):  # per surface (few), vectorised over its points
-            idx = order[start[k]:stop[k]]
-            q = P[idx, 1:]
-            inside = np.all((q >= lo[k, 1:]) & (q <= hi[k, 1:]), axis=1)
-            ii.append(idx[inside])
-            kk.append(np.full(int(inside.sum()), k, np.int64))
-        if not ii:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(ii), np.concatenate(kk)
+        # all (point, surface) pairs of the x-slabs at once, then the y / z test
+        lengths = np.maximum(stop - start, 0)
+        kk = np.repeat(np.arange(len(cand)), lengths)
+        first = np.repeat(start - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        ii = order[first + np.arange(len(kk))]
+        q = P[ii, 1:]
+        inside = np.all((q >= lo[kk, 1:]) & (q <= hi[kk, 1:]), axis=1)
+        return ii[inside], kk[inside]
 
     def _e_step(self):
         """Soft correspondences of the active points: (candidates, R (N, K), ML index)."""
@@ -389,8 +418,9 @@ class OnlinePlanarMap:
         h = np.einsum("mc,mc->m", rel, self._n[j])
         a = np.abs(np.einsum("mc,mc->m", rel, self._u[j]))
         b = np.abs(np.einsum("mc,mc->m", rel, self._v[j]))
-        du = np.maximum(a - self._half[j, 0] - c.extent_margin_m, 0.0)
-        dv = np.maximum(b - self._half[j, 1] - c.extent_margin_m, 0.0)
+        margin = np.where(self._closed[j], 0.0, c.extent_margin_m)
+        du = np.maximum(a - self._half[j, 0] - margin, 0.0)
+        dv = np.maximum(b - self._half[j, 1] - margin, 0.0)
         logl = -0.5 * (h * h + du * du + dv * dv) / c.sigma_m ** 2
         top = np.full(N, self._log_star)
         np.maximum.at(top, ii, logl)
@@ -398,8 +428,7 @@ class OnlinePlanarMap:
         L_star = np.exp(self._log_star - top)
         denom = L_star + np.bincount(ii, weights=L, minlength=N)
         r = L / denom[ii]
-        R = np.zeros((N, len(cand)))
-        R[ii, kk] = r
+        R = csr_matrix((r, (ii, kk)), shape=(N, len(cand)))   # sparse: few pairs per point
         pbest = np.zeros(N)
         np.maximum.at(pbest, ii, r)
         best = np.full(N, -1, np.int64)
@@ -428,10 +457,8 @@ class OnlinePlanarMap:
         if not np.any(sel):
             return
         k = cand[sel]
-        Rk = R[:, sel]
-        W = self._fW[k] + Rk.sum(axis=0)
-        S1 = self._fS1[k] + Rk.T @ self._P
-        S2 = self._fS2[k] + _outer_sums(Rk, self._P)
+        W, S1, S2 = _sums(R[:, np.flatnonzero(sel)] if not np.all(sel) else R, self._P)
+        W, S1, S2 = self._fW[k] + W, self._fS1[k] + S1, self._fS2[k] + S2
         ok = W > 3.0
         k, W, S1, S2 = k[ok], W[ok], S1[ok], S2[ok]
         if len(k) == 0:
@@ -504,13 +531,15 @@ class OnlinePlanarMap:
             arr = getattr(self, name)
             setattr(self, name, np.concatenate([arr, np.zeros((count, *shape))]))
         self._fcount = np.concatenate([self._fcount, np.zeros(count, np.int64)])
+        self._closed = np.concatenate([self._closed, np.zeros(count, bool)])
         self._born = np.concatenate([self._born, np.full(count, self._step, np.int64)])
         return np.arange(J, J + count)
 
     def _keep_planes(self, keep: np.ndarray, remap_to: np.ndarray | None = None) -> None:
         """Keep surfaces by mask; points of dropped ones go to ``remap_to`` ids or non-flat."""
         for name in ("_ids", "_n", "_u", "_v", "_mu", "_center", "_half", "_rms", "_fW",
-                     "_fS1", "_fS2", "_tW", "_tS1", "_tS2", "_fcount", "_born", "_hull"):
+                     "_fS1", "_fS2", "_tW", "_tS1", "_tS2", "_fcount", "_born", "_hull",
+                     "_closed"):
             setattr(self, name, getattr(self, name)[keep])
         if remap_to is None:
             lost = self._index_of(self._ml_id) < 0
@@ -571,22 +600,30 @@ class OnlinePlanarMap:
         return lab == best
 
     def _seed(self, viewpoint: np.ndarray, ml_idx: np.ndarray) -> bool:
-        """Seed new surfaces from the unexplained active points. True if any was added."""
+        """Seed new surfaces from the unexplained active points. True if any was added.
+
+        A seed is fitted in a ``seed_radius_m`` neighbourhood of a random unexplained
+        point; when that fit is too thick (a curved surface: a façade along a bend), once
+        more in half the radius around the same point.
+        """
         c = self.config
         pool = np.flatnonzero(ml_idx < 0)
         added = False
         thresh = 2.5 * c.sigma_m
         failures = 0
-        for _ in range(c.seed_max_per_step):
+        centre, radius = None, c.seed_radius_m
+        for _ in range(2 * c.seed_max_per_step):
             if len(pool) < c.seed_min_points or failures >= 2:
                 break
             # a local neighbourhood of a random unexplained point: surfaces seed as tiles
-            centre = self._P[pool[self._rng.integers(len(pool))]]
-            near = np.sum((self._P[pool] - centre) ** 2, axis=1) <= c.seed_radius_m ** 2
+            if centre is None:
+                centre, radius = self._P[pool[self._rng.integers(len(pool))]], c.seed_radius_m
+            near = np.sum((self._P[pool] - centre) ** 2, axis=1) <= radius ** 2
             found = self._ransac(self._P[pool[near]], thresh)
             if found is None:
                 failures += 1
                 pool = pool[~near] if near.sum() < c.seed_min_points else pool
+                centre = None
                 continue
             n, d, inl_near = found
             inl = np.zeros(len(pool), bool)
@@ -598,14 +635,26 @@ class OnlinePlanarMap:
                 # not enough connected support: drop these hypothesis inliers from the pool
                 pool = pool[~inl]
                 failures += 1
+                centre = None
                 continue
             Q = self._P[members]
             W = np.full(1, float(len(Q)))
             mu, vals, vecs = _fit_scatter(W, Q.sum(axis=0)[None], (Q.T @ Q)[None])
+            if np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m \
+                    and radius == c.seed_radius_m:
+                radius = 0.5 * c.seed_radius_m      # curved? try a smaller tile here
+                continue
+            centre = None
             pool = np.setdiff1d(pool, members, assume_unique=True)
+            ray = Q - viewpoint
+            incidence = np.abs(ray @ vecs[0, :, 0]) / np.maximum(np.linalg.norm(ray, axis=1),
+                                                                  1e-9)
             if np.sqrt(vals[0, 1]) < c.seed_min_width_m \
-                    or np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m:
-                failures += 1  # a line-like group (pole, edge) or a thick slab of clutter
+                    or np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m \
+                    or np.median(incidence) < c.seed_min_incidence:
+                # a line-like group (pole, edge), a thick slab of clutter, or scan lines of
+                # far surfaces seen edge-on (one ring across several walls)
+                failures += 1
                 continue
             failures = 0
             k = self._append_planes(1)
@@ -653,7 +702,12 @@ class OnlinePlanarMap:
         _, vals, _ = _fit_scatter(self._tW[cand[ii]] + self._tW[cand[jj]],
                                   self._tS1[cand[ii]] + self._tS1[cand[jj]],
                                   self._tS2[cand[ii]] + self._tS2[cand[jj]])
-        flat = np.sqrt(vals[:, 0]) <= c.merge_max_rms_factor * c.sigma_m
+        # ... and about as flat as its parts (a step such as a curb between two parallel
+        # surfaces makes the joint fit much thicker than the pooled fits of the parts)
+        wi, wj = self._tW[cand[ii]], self._tW[cand[jj]]
+        pooled = (wi * self._rms[cand[ii]] ** 2 + wj * self._rms[cand[jj]] ** 2) / (wi + wj)
+        flat = (np.sqrt(vals[:, 0]) <= c.merge_max_rms_factor * c.sigma_m) \
+            & (vals[:, 0] <= c.merge_max_var_ratio * np.maximum(pooled, (c.sigma_m / 3) ** 2))
         ii, jj = ii[flat], jj[flat]
         if len(ii) == 0:
             return False
@@ -695,6 +749,10 @@ class OnlinePlanarMap:
         old = (self._step - self._born) >= c.remove_after_steps
         weak = self._support() < c.min_support_points
         thick = self._rms > c.max_rms_factor * c.sigma_m
+        # a surface getting thick has grown onto a curved part (terrain undulation): it
+        # keeps what it has and stops growing; unexplained points beyond it seed anew
+        # (only established surfaces: a young seed's rms is not yet meaningful)
+        self._closed = old & (self._rms > c.close_rms_factor * c.sigma_m)
         drop = (old & weak) | thick
         if np.any(drop):
             self._keep_planes(~drop)
@@ -718,11 +776,10 @@ class OnlinePlanarMap:
             oldest = keep_idx[np.argsort(-self._age[keep_idx], kind="stable")]
             retire[oldest[: n_keep - c.max_active_points]] = True
         if np.any(retire) and len(cand):
-            Rr = R[retire]
-            Pr = self._P[retire]
-            self._fW[cand] += Rr.sum(axis=0)
-            self._fS1[cand] += Rr.T @ Pr
-            self._fS2[cand] += _outer_sums(Rr, Pr)
+            W, S1, S2 = _sums(R[np.flatnonzero(retire)], self._P[retire])
+            self._fW[cand] += W
+            self._fS1[cand] += S1
+            self._fS2[cand] += S2
             m = ml_idx[retire]
             self._fcount += np.bincount(m[m >= 0], minlength=len(self._ids))
         self._retired_nonflat += int(np.count_nonzero(retire & (ml_idx < 0)))

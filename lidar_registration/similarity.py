@@ -55,6 +55,11 @@ class SimilarityError(ValueError):
         self.detail = detail
 
 
+#: smallest / largest eigenvalue of the translation normal equations below which the
+#: translation counts as undetermined (an angle spread of ~0.5 deg)
+TRANSLATION_MIN_EIG_RATIO = 1e-4
+
+
 def _arr(x, cols: int) -> np.ndarray:
     a = np.asarray(x if x is not None else np.zeros((0, cols)), dtype=np.float64)
     if a.size == 0:
@@ -285,7 +290,10 @@ def estimate_similarity(features: ConjugateFeatures, fix_scale: bool = False) ->
         A += np.einsum("l,lij->ij", wl, P)
         b += np.einsum("l,lij,lj->i", wl, P, r)
     ev = np.linalg.eigvalsh(A) if np.any(A) else np.zeros(3)
-    if ev[0] <= 1e-12 * max(ev[-1], 1e-300):
+    # a direction constrained only through tiny normal tilts (all normals and lines within
+    # ~0.5 deg of a plane, e.g. ground + parallel facades: along-street translation) is
+    # unconstrained in practice: the solve would amplify offset noise into metres
+    if ev[0] <= TRANSLATION_MIN_EIG_RATIO * max(ev[-1], 1e-300):
         raise SimilarityError(
             "translation_degenerate", f"translation constraints rank-deficient (eig {ev})"
         )

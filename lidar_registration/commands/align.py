@@ -1,8 +1,10 @@
 """``lidar-registration align SOURCE TARGET``: register two maps/clouds by conjugate features.
 
 Reads PLY/PCD (open3d) or LAS/LAZ (laspy) or ``.npy`` (N, 3); no initial guess is needed
-(FPFH + RANSAC bootstraps the feature correspondences; the weighted closed form gives the
-result). Prints ``T_target_source`` (4x4, ``p_target = T p_source``), the scale, q_a and q_r
+(FPFH + RANSAC bootstraps the feature correspondences; conjugate planes, lines, corner
+points and point groups -- poles as lines along their major eigenvector, compact objects as
+centroids -- enter the weighted closed form, which gives the result). Prints
+``T_target_source`` (4x4, ``p_target = T p_source``), the scale, q_a and q_r
 with the regime; ``--json`` prints one JSON object instead.
 """
 
@@ -87,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"scale = {res.scale:.8f}")
     print(f"q_a = {res.q_a:.4f} m   q_r = {res.q_r:.3e} rad   regime: {res.regime}"
           f" ({res.regime_text})")
-    print(f"features: {res.n_planes} planes, {res.n_lines} lines, {res.n_points} points;"
-          f" coarse fitness {res.coarse_fitness:.3f}")
+    print(f"features: {res.n_planes} planes, {res.n_lines} lines, {res.n_points} points"
+          f" ({res.n_groups} point groups); coarse ({res.coarse_method}) fitness"
+          f" {res.coarse_fitness:.3f}")
     return 0

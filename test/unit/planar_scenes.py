@@ -83,3 +83,13 @@ def drive(planes, start, end, step_m, z=1.5, **kw):
         o = np.r_[o[:2], z]
         out.append((cast(planes, o, **kw), o))
     return out
+
+
+def pole(x, y, height=6.0, half=0.1):
+    """A thin vertical post (four 2*half-wide faces): a linear point group, no plane."""
+    ex, ey, ez = np.eye(3)
+    c = np.array([x, y, height / 2])
+    return [rect(c + half * ex, ey, ez, half, height / 2),
+            rect(c - half * ex, -ey, ez, half, height / 2),
+            rect(c + half * ey, -ex, ez, half, height / 2),
+            rect(c - half * ey, ex, ez, half, height / 2)]

@@ -97,3 +97,85 @@ def test_cli_align_ply_las_json(tmp_path, two_passes):
         [sys.executable, "-m", "lidar_registration.cli", "align", str(tmp_path / "nope.ply"),
          str(tmp_path / "target.las")], capture_output=True, text=True, timeout=60, check=False)
     assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+def test_plane_closed_form_initialises_icp_under_a_poor_prior():
+    """A scan 10 deg / 3 m off its true pose in a street with end walls: ICP from that prior
+    converges to a wrong pose; the conjugate-plane closed form (plane triples + weighted
+    closed form, no guess) lands close enough that ICP converges to the truth, and
+    ``coarse_register`` uses it."""
+    from lidar_registration.features import plane_initialiser
+    from lidar_registration.registration import (
+        RegistrationConfig,
+        RegistrationTarget,
+        coarse_register,
+        downsample,
+        icp,
+    )
+
+    scene = ps.urban(length=100.0, end_walls=True)
+    rng = np.random.default_rng(3)
+    centre = np.array([35.0, -2.0, 0.0])
+    local_map = np.vstack([p for p, _ in ps.drive(scene, [10, -2, 0], [60, -2, 0], 2.0,
+                                                  rng=rng)]) - centre
+    sensor = np.array([36.0, -2.0, 1.5])
+    scan = ps.cast(scene, sensor, rng=rng) - sensor                   # sensor frame
+    T_true = np.eye(4)
+    T_true[:3, 3] = sensor - centre                                   # local-map frame
+    T_prior = T_true @ _rigid([0.0, 0.0, 10.0], [2.5, -1.5, 0.3])
+    cfg = RegistrationConfig()
+    target = RegistrationTarget(downsample(local_map, 0.6), cfg)
+    from_prior = icp(scan, target, T_prior, cfg)
+    dt, dr = _errors(from_prior.T, T_true)
+    assert dt > 1.0 or dr > 3.0, (dt, dr)                             # ICP alone fails
+    T0, inliers, n_planes = plane_initialiser(scan, local_map)
+    dt0, dr0 = _errors(T0, T_true)
+    assert dt0 < 0.5 and dr0 < 1.0 and n_planes >= 4, (dt0, dr0, n_planes)
+    refined = icp(scan, target, T0, cfg)
+    dt1, dr1 = _errors(refined.T, T_true)
+    assert dt1 < 0.05 and dr1 < 0.1, (dt1, dr1)
+    coarse = coarse_register(scan, local_map, cfg)
+    dtc, drc = _errors(coarse.T, T_true)
+    assert dtc < 0.05 and drc < 0.1, (dtc, drc)
+
+
+def test_plane_initialiser_without_planes_returns_the_prior():
+    from lidar_registration.features import plane_initialiser
+
+    rng = np.random.default_rng(0)
+    blob = rng.normal(size=(2000, 3))
+    T_prior = _rigid([0, 0, 5], [1, 2, 3])
+    T, score, n = plane_initialiser(blob, blob + 0.1, T_prior=T_prior)
+    assert np.allclose(T, T_prior) and score == 0.0 and n == 0
+
+
+@pytest.fixture(scope="module")
+def street_with_poles():
+    """Ground + parallel façades only (planes leave the along-street offset free) plus
+    posts along the kerbs: only the point groups fix the translation along the street."""
+    scene = ps.urban(length=100.0, end_walls=False)
+    for k, x in enumerate(np.arange(8.0, 95.0, 13.0)):
+        scene += ps.pole(x + 3 * (k % 2), 6.5 if k % 2 else -6.5, 4.0 + k % 3)
+    a = ps.drive(scene, [5, -2, 0], [95, -2, 0], 3.0, rng=np.random.default_rng(1))
+    b = ps.drive(scene, [6, 2, 0], [94, 2, 0], 3.0, rng=np.random.default_rng(2))
+    A = np.vstack([p for p, _ in a])
+    B = np.vstack([p for p, _ in b])
+    T = _rigid([0.4, -0.3, 3.0], [2.0, -1.2, 0.25])
+    return A, (B - T[:3, 3]) @ T[:3, :3], T
+
+
+def test_point_groups_fix_what_planes_leave_free(street_with_poles):
+    from lidar_registration.features import extract_planes, extract_point_groups
+    from lidar_registration.similarity import SimilarityError
+
+    A, B_src, T = street_with_poles
+    groups = extract_point_groups(A, extract_planes(A))
+    assert sum(g.linear for g in groups) >= 5
+    for g in groups:
+        if g.linear:                      # the posts are vertical: major eigenvector ~ z
+            assert abs(g.axes[2, 0]) > 0.99
+    res = align_clouds(B_src, A, AlignConfig(fix_scale=True))
+    dt, dr = _errors(res.T_target_source, T)
+    assert res.n_groups >= 4 and dt <= 0.03 and dr <= 0.05, (res.n_groups, dt, dr)
+    with pytest.raises(SimilarityError):  # planes alone: the along-street offset is free
+        align_clouds(B_src, A, AlignConfig(fix_scale=True, use_groups=False))

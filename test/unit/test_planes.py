@@ -192,3 +192,150 @@ def test_evaluation_planes_metrics(tmp_path, corridor_map):
     assert out["map.planes.true_found"] == len(scene)
     assert out["map.planes.normal_error_deg"] < 0.5
     assert abs(out["map.planes.explained_fraction"] - m.explained_fraction) < 1e-12
+    assert out["map.planes.truth_has_kinds"] == 0          # old truth: every surface counts
+    assert out["map.planes.unmatched_count"] == 0
+    assert out["map.planes.matched_count"] == len(m.planes)
+
+
+def _truth_rect(pid, center, u, v, lu, lv, counted=True, kind="wall"):
+    center, u, v = (np.asarray(x, float) for x in (center, u, v))
+    n = np.cross(u, v)
+    corners = [center + a * 0.5 * lu * u + b * 0.5 * lv * v
+               for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    return {"id": pid, "kind": kind, "normal": n.tolist(), "offset": float(n @ center),
+            "corners_enu": [c.tolist() for c in corners], "counted": counted}
+
+
+def _est(pid, center, normal, extent, u=(1, 0, 0)):
+    from lidar_registration.planes import rectangle_corners
+
+    n = np.asarray(normal, float)
+    u = np.asarray(u, float)
+    v = np.cross(n, u)
+    return {"id": pid, "normal": n.tolist(), "center": list(center), "offset": float(
+        n @ np.asarray(center, float)), "extent_m": list(extent),
+        "corners": rectangle_corners(np.asarray(center, float), u, v, np.asarray(extent))
+        .tolist()}
+
+
+def test_evaluation_matches_normal_offset_and_overlap():
+    """Matching needs normal, offset AND overlap; splits, misses and false surfaces show."""
+    from lidar_registration.evaluation.planes import score
+
+    ex, ey, ez = np.eye(3)
+    truth = [_truth_rect(1, [10, 0, 0], ex, ey, 20, 10, kind="road"),
+             _truth_rect(2, [10, 5, 2], ex, ez, 20, 4, kind="facade"),
+             _truth_rect(3, [40, 5, 2], ex, ez, 20, 4, kind="facade"),
+             _truth_rect(4, [70, 5, 2], ex, ez, 20, 4, counted=False, kind="back_wall")]
+    est = [_est(0, [5, 0, 0.01], ez, [9, 9]), _est(1, [15, 0, 0.0], ez, [9, 9]),  # road split
+           _est(2, [10, 5.02, 2], -ey, [19, 4]),                       # facade 2
+           _est(3, [40, 5.5, 2], -ey, [19, 4]),                        # 0.5 m off: no match
+           _est(4, [100, 5, 2], -ey, [10, 4]),                         # coplanar, elsewhere
+           _est(5, [70, 5, 2], -ey, [19, 4])]                          # an uncounted truth
+    out = score(est, truth)
+    assert out["map.planes.count"] == 6 and out["map.planes.true_count"] == 3
+    assert out["map.planes.matched_count"] == 3
+    assert out["map.planes.matched_uncounted"] == 1
+    assert out["map.planes.unmatched_count"] == 2
+    assert out["map.planes.true_found"] == 2 and out["map.planes.true_missed"] == 1
+    assert out["map.planes.split_count"] == 1
+    assert out["map.planes.true_count.facade"] == 2
+    assert out["map.planes.true_found.facade"] == 1
+    assert out["map.planes.true_found.road"] == 1
+
+
+def test_sim_truth_lists_every_planar_surface_with_kinds():
+    """The simulator lists façades, end walls, ground pieces, the underpass... each planar
+    within the tolerance (checked on its own tagged mesh triangles)."""
+    from lidar_registration.sim.world import PLANAR_TOLERANCE_M, build_world
+
+    w = build_world("urban", 120.0, 1)
+    kinds = {p["kind"] for p in w.planes}
+    assert {"facade", "end_wall", "back_wall", "road", "sidewalk", "curb", "underpass_slab",
+            "underpass_wall", "underpass_face"} <= kinds
+    assert set(w.plane_triangles) == {p["id"] for p in w.planes}
+    for p in w.planes:
+        tri = w.plane_triangles[p["id"]]
+        v = w.vertices[w.triangles[tri].ravel()]
+        dev = np.abs(v @ np.asarray(p["normal"]) - p["offset"])
+        assert dev.max() <= PLANAR_TOLERANCE_M + 1e-6, (p["kind"], dev.max())
+    # triangles belong to one surface at most
+    all_tris = np.concatenate(list(w.plane_triangles.values()))
+    assert len(all_tris) == len(np.unique(all_tris))
+    c = build_world("corridor", 100.0, 1)
+    assert sorted(p["kind"] for p in c.planes) == ["ceiling", "floor"] + ["wall"] * 6
+
+
+def test_sim_observation_rule_counts_from_the_hits():
+    from lidar_registration.sim.world import PLANE_OBSERVATION_RULE, observe_planes
+
+    ex, ey, ez = np.eye(3)
+    planes = [_truth_rect(1, [0, 0, 0], ex, ey, 20, 10), _truth_rect(2, [0, 5, 2], ex, ez, 20, 4),
+              _truth_rect(3, [30, 0, 0], ex, ey, 20, 10), _truth_rect(4, [0, 9, 0], ex, ez, 20, 1)]
+    rng = np.random.default_rng(0)
+    big = np.c_[rng.uniform(-10, 10, 5000), rng.uniform(-5, 5, 5000), np.zeros(5000)]
+    few = np.c_[rng.uniform(-10, 10, 50), np.full(50, 5.0), rng.uniform(0, 4, 50)]
+    strip = np.c_[rng.uniform(-10, 10, 3000), np.full(3000, 9.0), rng.uniform(-0.1, 0.1, 3000)]
+    hits = np.vstack([big, few, strip])
+    pid = np.r_[np.full(5000, 1), np.full(50, 2), np.full(3000, 4)]
+    observe_planes(planes, pid, hits)
+    by = {p["id"]: p for p in planes}
+    assert by[1]["counted"] and by[1]["n_returns"] == 5000
+    assert abs(by[1]["observed_area_m2"] - 200) < 10
+    assert abs(by[1]["observed_extent_m"][0] - 20) < 1 and abs(by[1]["observed_extent_m"][1]
+                                                             - 10) < 0.5
+    assert not by[2]["counted"]                                # too few returns
+    assert not by[3]["counted"] and by[3]["n_returns"] == 0    # never seen
+    assert not by[4]["counted"]                                # a 0.2 m strip: too narrow
+    assert by[4]["observed_extent_m"][1] < PLANE_OBSERVATION_RULE["min_width_m"]
+
+
+def test_keyframe_policy_skips_updates_closer_than_the_distance():
+    scene = ps.corridor()
+    rng = np.random.default_rng(0)
+    scans = ps.drive(scene, [2, 0, 0], [12, 0, 0], 0.5, rng=rng)
+    m = OnlinePlanarMap(PlanarMapConfig(keyframe_distance_m=2.0))
+    applied = [m.update(p, o) for p, o in scans]
+    assert applied[0] and sum(applied) == 6                     # 0, 2, 4, ... 10 m
+    assert m.planes and m.explained_fraction > 0.9
+    slow = OnlinePlanarMap(PlanarMapConfig(keyframe_distance_m=2.0, keyframe_max_skip=1))
+    applied = [slow.update(p, o) for p, o in scans[:9]]          # 0.5 m apart
+    assert applied == [True, False, True, False, True, False, True, False, True]
+    with pytest.raises(ValueError):
+        PlanarMapConfig(keyframe_max_skip=-1)
+
+
+def test_curved_ground_is_continued_not_lost():
+    """An undulating ground (sag 9 cm over 40 m, like the urban terrain): thick surfaces
+    stop growing and the rest seeds anew, instead of the whole ground being removed."""
+    rng = np.random.default_rng(2)
+    m = OnlinePlanarMap(PlanarMapConfig())
+    for x in np.arange(0.0, 80.0, 1.0):
+        g = np.c_[rng.uniform(x - 15, x + 15, 6000), rng.uniform(-8, 8, 6000)]
+        z = 0.4 * np.sin(2 * np.pi * g[:, 0] / 160.0) + rng.normal(0, 0.01, len(g))
+        m.update(np.c_[g, z], np.array([x, 0.0, 2.0]))
+    assert m.explained_fraction > 0.9, m.explained_fraction
+    assert all(p.rms_m <= 1.25 * 0.03 for p in m.planes)
+
+
+def test_sim_returns_carry_their_surface_and_the_observation():
+    """Each simulated return knows its truth surface (the hit lies on that plane); the
+    writer's observation marks the corridor's surfaces seen from the drive as counted."""
+    from lidar_registration.sim.config import SimConfig
+    from lidar_registration.sim.drive import simulate_drive
+    from lidar_registration.sim.writer import _observed_planes
+
+    drive = simulate_drive(SimConfig(scenario="corridor", duration_s=0.5, seed=1,
+                                     horizontal_resolution_deg=2.0))
+    pid = np.concatenate([s.plane_id for s in drive.scans])
+    hits = np.concatenate([s.hit_enu for s in drive.scans])
+    by = {p["id"]: p for p in drive.world.planes}
+    on = pid >= 0
+    assert on.mean() > 0.8
+    n = np.array([by[i]["normal"] for i in pid[on]])
+    d = np.array([by[i]["offset"] for i in pid[on]])
+    assert np.abs(np.einsum("ij,ij->i", hits[on], n) - d).max() < 1e-3
+    obs = _observed_planes(drive.world.planes, pid, drive.scans)
+    assert all("counted" in p and "n_returns" in p for p in obs)
+    assert {p["kind"] for p in obs if p["counted"]} >= {"floor", "ceiling", "wall"}
+    assert "counted" not in drive.world.planes[0]            # the world is not modified
