@@ -139,6 +139,24 @@ class AlignResult:
         return d
 
 
+
+def greedy_pairs(score: np.ndarray) -> list[tuple[int, int]]:
+    """One-to-one pairs (row, col) by increasing finite ``score``, each row and column
+    used once (greedy: the best pair first)."""
+    pairs: list[tuple[int, int]] = []
+    used_r: set[int] = set()
+    used_c: set[int] = set()
+    for flat in np.argsort(score, axis=None):
+        i, j = (int(v) for v in np.unravel_index(flat, score.shape))
+        if not np.isfinite(score[i, j]):
+            break
+        if i in used_r or j in used_c:
+            continue
+        used_r.add(i)
+        used_c.add(j)
+        pairs.append((i, j))
+    return pairs
+
 def _o3d_cloud(points):
     import open3d as o3d
 
@@ -261,18 +279,7 @@ def match_planes(src: list[PlaneFeature], tgt: list[PlaneFeature], T_target_sour
         & (b.max(axis=2) >= -ht[None, :, 1] - slack_m)
     ok = (ang <= max_angle_deg) & (off <= max_offset_m) & overlap
     score = np.where(ok, ang / max_angle_deg + off / max_offset_m, np.inf)
-    matches = []
-    used_s, used_t = set(), set()
-    for flat in np.argsort(score, axis=None):
-        i, j = np.unravel_index(flat, score.shape)
-        if not np.isfinite(score[i, j]):
-            break
-        if i in used_s or j in used_t:
-            continue
-        used_s.add(i)
-        used_t.add(j)
-        matches.append((int(i), int(j), 1.0 if dot[i, j] >= 0 else -1.0))
-    return matches
+    return [(i, j, 1.0 if dot[i, j] >= 0 else -1.0) for i, j in greedy_pairs(score)]
 
 
 def _fit_plane(points: np.ndarray, sign_ref: np.ndarray, config: AlignConfig) -> PlaneFeature:
@@ -467,18 +474,7 @@ def match_point_groups(src: list[PointGroup], tgt: list[PointGroup],
     ok = (lin_s[:, None] == lin_t[None, :]) & (dist <= max_distance_m) \
         & np.all((ratio < 2.0) & (ratio > 0.5), axis=2)
     ok &= ~lin_s[:, None] | (cosang >= np.cos(np.radians(max_angle_deg)))
-    score = np.where(ok, dist, np.inf)
-    out, used_s, used_t = [], set(), set()
-    for flat in np.argsort(score, axis=None):
-        i, j = np.unravel_index(flat, score.shape)
-        if not np.isfinite(score[i, j]):
-            break
-        if i in used_s or j in used_t:
-            continue
-        used_s.add(i)
-        used_t.add(j)
-        out.append((int(i), int(j)))
-    return out
+    return greedy_pairs(np.where(ok, dist, np.inf))
 
 
 def group_features(src: list[PointGroup], tgt: list[PointGroup],
