@@ -48,6 +48,8 @@ georeference:
       fix_vertical_factor: 2.0
       fix_min_sigma_m: 0.005
       fix_gate_chi2: 40.0
+      gnss_error_tau_s: 0.0      # > 0: Gauss-Markov GNSS error state (correlation time, s)
+      gnss_error_correlated_fraction: 0.9
       use_gnss_velocity: true
       gnss_velocity_sigma_mps: 0.05
       odometry_mode: outage      # always | outage | never

@@ -14,6 +14,19 @@ only while moving) by ``scipy.optimize.least_squares``. The formal covariance is
 variance factor), from which each parameter's sigma is reported together with the
 residuals. Several static scenes at different headings decorrelate lever arm and
 boresight (Talaya et al.); a single pose cannot separate them from the trajectory error.
+
+Plane observations (:class:`PlaneObservations`, a plate target's returns, each point with
+the surveyed plane of its plate) give one point-to-plane equation per return::
+
+    n_map . (p_map(p_L, t) - c_map) = 0
+
+so every return of every scan counts, with no centroid bias (the rings and columns sample a
+plate at fixed places; its centroid is not its centre). They fix the calibration where the
+plate normals differ in direction (plates tilted up / down and turned left / right of the
+line of sight); the equations of both kinds are weighted by ``1 / sigma``. After a first
+adjustment, plane points with residuals beyond ``reject_k`` times their RMS, or further
+than half the plate diagonal from the plate centre in the plane, are rejected (neighbouring
+bright returns inside the gate) and the adjustment is repeated once.
 """
 
 from __future__ import annotations
@@ -29,7 +42,7 @@ from scipy.spatial.transform import Rotation
 from lidar_registration.georeference import CalibrationConfig
 from lidar_registration.se3 import PoseTrajectory
 
-__all__ = ["CalibrationResult", "ControlObservations", "calibrate"]
+__all__ = ["CalibrationResult", "ControlObservations", "PlaneObservations", "calibrate"]
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +142,78 @@ class ControlObservations:
 
 
 @dataclass
+class PlaneObservations:
+    """Returns on surveyed plane targets: ``stamps_ns`` (P,) LiDAR clock of each point's
+    scan, ``points_lidar`` (P, 3), the plane of its target ``centers_map`` / ``normals_map``
+    (P, 3), ``target_ids`` (P,), ``sigma_m`` (P,) a-priori range sigma of a return (its
+    point-to-plane sigma is ``sigma_m * |cos(incidence)|``, at least 0.3 ``sigma_m``),
+    ``half_extent_m`` (P,) half the plate diagonal (0: no extent check)."""
+
+    stamps_ns: np.ndarray
+    points_lidar: np.ndarray
+    centers_map: np.ndarray
+    normals_map: np.ndarray
+    target_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    sigma_m: np.ndarray | float = 0.015
+    half_extent_m: np.ndarray | float = 0.0
+
+    def __post_init__(self) -> None:
+        self.stamps_ns = np.asarray(self.stamps_ns, np.int64).reshape(-1)
+        m = len(self.stamps_ns)
+        self.points_lidar = np.asarray(self.points_lidar, float).reshape(-1, 3)
+        self.centers_map = np.asarray(self.centers_map, float).reshape(-1, 3)
+        n = np.asarray(self.normals_map, float).reshape(-1, 3)
+        if len(self.points_lidar) != m or len(self.centers_map) != m or len(n) != m:
+            raise ValueError("plane observations: stamps / points / centres / normals sizes")
+        norm = np.linalg.norm(n, axis=1)
+        if m and not (np.isfinite(n).all() and (norm > 0).all()):
+            raise ValueError("plane observations: normals must be finite and non-zero")
+        self.normals_map = n / np.where(norm > 0, norm, 1.0)[:, None]
+        self.target_ids = np.asarray(self.target_ids, int).reshape(-1)
+        if len(self.target_ids) != m:
+            self.target_ids = np.full(m, -1)
+        self.sigma_m = np.broadcast_to(np.asarray(self.sigma_m, float), (m,)).copy()
+        if m and not (np.isfinite(self.sigma_m).all() and (self.sigma_m > 0).all()):
+            raise ValueError("plane observations: sigma_m must be > 0")
+        self.half_extent_m = np.broadcast_to(np.asarray(self.half_extent_m, float),
+                                             (m,)).copy()
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    def subset(self, keep: np.ndarray) -> PlaneObservations:
+        """The observations where ``keep`` is true."""
+        return PlaneObservations(self.stamps_ns[keep], self.points_lidar[keep],
+                                 self.centers_map[keep], self.normals_map[keep],
+                                 self.target_ids[keep], self.sigma_m[keep],
+                                 self.half_extent_m[keep])
+
+    @classmethod
+    def from_json(cls, doc: dict, sigma_m: float = 0.015) -> PlaneObservations:
+        """From ``plane_observations: [{stamp_ns, target_id, points_lidar: [[x, y, z]..]}]``
+        with the surveyed ``targets: [{id, center_enu, normal_enu, size_m}]``."""
+        targets = {int(t["id"]): t for t in doc.get("targets", [])}
+        st, pl, cm, nm, ids, ext = [], [], [], [], [], []
+        for ob in doc.get("plane_observations", []):
+            t = targets.get(int(ob.get("target_id", -1)))
+            pts = np.asarray(ob.get("points_lidar", []), float).reshape(-1, 3)
+            if t is None or "normal_enu" not in t or not len(pts):
+                continue
+            k = len(pts)
+            st.append(np.full(k, int(ob["stamp_ns"]), np.int64))
+            pl.append(pts)
+            cm.append(np.tile(np.asarray(t["center_enu"], float), (k, 1)))
+            nm.append(np.tile(np.asarray(t["normal_enu"], float), (k, 1)))
+            ids.append(np.full(k, int(t["id"])))
+            ext.append(np.full(k, float(t.get("size_m", 0.0)) / math.sqrt(2.0)))
+        if not st:
+            return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)),
+                       np.zeros((0, 3)), np.zeros(0, int), sigma_m, 0.0)
+        return cls(np.concatenate(st), np.concatenate(pl), np.concatenate(cm),
+                   np.concatenate(nm), np.concatenate(ids), sigma_m, np.concatenate(ext))
+
+
+@dataclass
 class CalibrationResult:
     """Adjusted calibration, formal sigmas, residuals and the adjustment statistics."""
 
@@ -143,6 +228,9 @@ class CalibrationResult:
     success: bool
     message: str
     target_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    #: plane observations: per target id, [used points, rejected points, rms residual (m)]
+    plane_residuals: dict = field(default_factory=dict)
+    n_plane_points: int = 0
 
     def as_yaml_dict(self) -> dict:
         """The calibration YAML (DEVELOPING.md keys) plus an ``adjustment`` section."""
@@ -155,70 +243,193 @@ class CalibrationResult:
             "residual_axes": "per observation: [E, N, U] (point targets) or [normal, "
                              "horizontal in-plane, 0 = unused] (plate targets)",
             "residual_max_m": float(np.linalg.norm(res, axis=1).max()) if len(res) else 0.0,
-            "a_posteriori_sigma0_m": float(self.s0),
+            # with plane points the residuals are weighted by 1/sigma: s0 is then the
+            # unit-less a-posteriori factor (1 = the a-priori sigmas were right)
+            ("a_posteriori_sigma0" if self.n_plane_points else "a_posteriori_sigma0_m"):
+                float(self.s0),
             "observations": int(self.n_observations),
+            "plane_points": int(self.n_plane_points),
             "parameters": int(self.n_parameters),
             "converged": bool(self.success),
             "target_ids": [int(i) for i in self.target_ids],
             "residuals_m": [[round(float(x), 5) for x in r] for r in res],
         }
+        if self.plane_residuals:
+            d["adjustment"]["plane_targets"] = {
+                "columns": "target id: [points used, points rejected, rms point-to-plane (m)]",
+                **{int(k): [int(v[0]), int(v[1]), round(float(v[2]), 5)]
+                   for k, v in sorted(self.plane_residuals.items())}}
         return d
 
 
-def _model(params: np.ndarray, obs: ControlObservations, traj: PoseTrajectory,
-           with_clock: bool, clock0: float) -> np.ndarray:
+def _map_points(params: np.ndarray, stamps_ns: np.ndarray, points_lidar: np.ndarray,
+                traj: PoseTrajectory, with_clock: bool, clock0: float) -> np.ndarray:
     lever = params[0:3]
     R_bore = Rotation.from_euler("xyz", params[3:6], degrees=True)
     dt = params[6] if with_clock else clock0
-    t = obs.stamps_ns + np.int64(round(dt * 1e9))
-    rot, trans, _ = traj.interpolate(t)
-    return trans + rot.apply(R_bore.apply(obs.points_lidar) + lever)
+    t = stamps_ns + np.int64(round(dt * 1e9))
+    # one pose per distinct stamp (plane points share their scan's stamp)
+    t_u, inv = np.unique(t, return_inverse=True)
+    rot, trans, _ = traj.interpolate(t_u)
+    q = R_bore.apply(points_lidar) + lever
+    return trans[inv] + rot[inv].apply(q) if len(t_u) < len(t) else trans + rot.apply(q)
 
 
-def calibrate(obs: ControlObservations, trajectory: PoseTrajectory,
+def _plane_sigma(x, planes, traj, with_clock, clock0) -> np.ndarray:
+    """Per-equation sigma: the range noise seen along the plate normal."""
+    ray = _map_points(x, planes.stamps_ns, planes.points_lidar, traj, with_clock, clock0) - \
+        _map_points(x, planes.stamps_ns, np.zeros_like(planes.points_lidar), traj, with_clock,
+                    clock0)
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    cos_i = np.abs(np.einsum("ij,ij->i", ray, planes.normals_map))
+    return planes.sigma_m * np.maximum(cos_i, 0.3)
+
+
+def _plane_residuals(x, planes, traj, with_clock, clock0) -> np.ndarray:
+    p = _map_points(x, planes.stamps_ns, planes.points_lidar, traj, with_clock, clock0)
+    return np.einsum("ij,ij->i", planes.normals_map, p - planes.centers_map)
+
+
+def _scene_of(stamps_ns: np.ndarray, gap_ns: int = 1_000_000_000) -> np.ndarray:
+    """Scene index of each stamp: stamps more than ``gap_ns`` apart start a new scene."""
+    u, inv = np.unique(stamps_ns, return_inverse=True)
+    return np.r_[0, np.cumsum(np.diff(u) > gap_ns)][inv] if len(u) else inv
+
+
+def _pose_jacobian(x, obs, W, planes, traj, with_clock, clock0,
+                   sig_pl) -> tuple[np.ndarray, np.ndarray]:
+    """d(weighted residual) / d(pose error of the observation's scan): (rows, 6) for a
+    map-frame position error and a map-frame attitude error (rad, about east, north, up:
+    ``R -> exp(dtheta) R``), and the rows' stamps (rows ordered as in the adjustment)."""
+    lever = x[0:3]
+    R_bore = Rotation.from_euler("xyz", x[3:6], degrees=True)
+    dt = x[6] if with_clock else clock0
+    rows, stamps = [], []
+    for st, pl, E in ((obs.stamps_ns, obs.points_lidar, W),
+                      (planes.stamps_ns, planes.points_lidar,
+                       (planes.normals_map / sig_pl[:, None])[:, None, :])):
+        if not len(st):
+            continue
+        rot, _, _ = traj.interpolate(st + np.int64(round(dt * 1e9)))
+        Rq = rot.apply(R_bore.apply(pl) + lever)           # lever arm + point, map frame
+        # r = e . (t + exp(dtheta) R q - ...):  dr/dt = e,  dr/dtheta = (R q) x e
+        rows.append(np.hstack([E.reshape(-1, 3), np.cross(Rq[:, None, :], E).reshape(-1, 3)]))
+        stamps.append(np.repeat(st, E.shape[1]))
+    return np.vstack(rows), np.concatenate(stamps)
+
+
+def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
               initial: CalibrationConfig | None = None, estimate_clock_offset: bool = False,
-              loss: str = "linear") -> CalibrationResult:
+              loss: str = "linear", planes: PlaneObservations | None = None,
+              point_sigma_m: float = 1.0, reject_k: float = 4.0,
+              pose_sigma=None) -> CalibrationResult:
     """Least-squares adjustment of lever arm and boresight (and clock offset).
 
+    ``obs``: point / centroid control observations (or None); ``planes``: returns on
+    surveyed plane targets (point-to-plane equations). ``point_sigma_m``: a-priori sigma of
+    a point-observation residual component (only its ratio to the planes' ``sigma_m``
+    matters; with one kind of observation the a-posteriori ``s0`` scales the covariance).
     ``trajectory``: ``T_map_base(t)`` on the true (GNSS) clock; ``initial``: the start
     (nominal) calibration, whose GNSS lever arm and odometer scale are passed through.
+    ``pose_sigma``: the trajectory's own uncertainty at the control scenes, added to the
+    formal covariance: ``(6,)`` [sigma E, N, U (m), attitude about E, N, U (deg)] for every
+    scene, or a callable ``f(stamp_ns) -> (6,)`` evaluated at each scene's mean stamp. A scene (a
+    run of observations less than 1 s apart: one static stop) is given one pose error,
+    independent between scenes; its effect on the solution ``dx = -(J^T J)^-1 J^T J_pose
+    dpose`` is propagated, so the sigmas say how well the calibration is known, not only
+    how well the targets were measured (these errors pass 1:1 into the calibration:
+    averaging needs several scenes).
     Raises ``ValueError`` when there are fewer observation equations than parameters or
     observations fall outside the trajectory.
     """
     initial = initial or CalibrationConfig()
+    if obs is None:
+        obs = ControlObservations(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)))
+    if planes is None:
+        planes = PlaneObservations(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)),
+                                   np.zeros((0, 3)))
+    if not point_sigma_m > 0:
+        raise ValueError("point_sigma_m must be > 0")
     n_par = 7 if estimate_clock_offset else 6
     m = len(obs.stamps_ns)
-    W = obs.residual_basis()
-    n_eq = obs.n_equations
+    W = obs.residual_basis() / point_sigma_m
+    n_eq = obs.n_equations + len(planes)
     if n_eq <= n_par:
-        raise ValueError(f"{m} control observations give {n_eq} equations for {n_par} "
-                         "parameters: need more")
-    t_chk = obs.stamps_ns + int(round(initial.lidar_clock_offset_s * 1e9))
-    if not trajectory.covers(t_chk).all():
+        raise ValueError(f"{m} control observations and {len(planes)} plane points give "
+                         f"{n_eq} equations for {n_par} parameters: need more")
+    off_ns = int(round(initial.lidar_clock_offset_s * 1e9))
+    if not (trajectory.covers(obs.stamps_ns + off_ns).all()
+            and trajectory.covers(planes.stamps_ns + off_ns).all()):
         raise ValueError("control observations outside the trajectory span")
     x0 = np.r_[np.asarray(initial.lever_arm_m, float),
                np.asarray(initial.boresight_rpy_deg, float)]
     if estimate_clock_offset:
         x0 = np.r_[x0, initial.lidar_clock_offset_s]
-
-    def fun(x: np.ndarray) -> np.ndarray:
-        r = _model(x, obs, trajectory, estimate_clock_offset,
-                   initial.lidar_clock_offset_s) - obs.points_map
-        return np.einsum("mij,mj->mi", W, r).ravel()
-
+    clock0 = initial.lidar_clock_offset_s
     scale = np.r_[np.full(3, 0.01), np.full(3, 0.01)]
     if estimate_clock_offset:
         scale = np.r_[scale, 1e-3]
-    sol = least_squares(fun, x0, x_scale=scale, loss=loss, method="trf", xtol=1e-12,
-                        ftol=1e-12, gtol=1e-12, diff_step=1e-7)
-    r = sol.fun.reshape(-1, 3)          # in each observation's residual basis
+
+    def solve(pl: PlaneObservations, x_start: np.ndarray):
+        sig_pl = _plane_sigma(x_start, pl, trajectory, estimate_clock_offset, clock0)
+
+        def fun(x: np.ndarray) -> np.ndarray:
+            parts = []
+            if m:
+                r = _map_points(x, obs.stamps_ns, obs.points_lidar, trajectory,
+                                estimate_clock_offset, clock0) - obs.points_map
+                parts.append(np.einsum("mij,mj->mi", W, r).ravel())
+            if len(pl):
+                parts.append(_plane_residuals(x, pl, trajectory, estimate_clock_offset,
+                                              clock0) / sig_pl)
+            return np.concatenate(parts)
+
+        return sig_pl, least_squares(fun, x_start, x_scale=scale, loss=loss, method="trf",
+                                     xtol=1e-12, ftol=1e-12, gtol=1e-12, diff_step=1e-7)
+
+    sol_sig, sol = solve(planes, x0)
+    n_rej = {}
+    if len(planes):
+        # reject bright returns that are not on the plate (residual / extent), solve again
+        r_pl = _plane_residuals(sol.x, planes, trajectory, estimate_clock_offset, clock0)
+        rms_pl = float(np.sqrt(np.mean(r_pl ** 2)))
+        keep = np.abs(r_pl) <= reject_k * max(rms_pl, 1e-6)
+        if (planes.half_extent_m > 0).any():
+            p = _map_points(sol.x, planes.stamps_ns, planes.points_lidar, trajectory,
+                            estimate_clock_offset, clock0) - planes.centers_map
+            d_in = p - planes.normals_map * np.einsum("ij,ij->i", p, planes.normals_map)[:, None]
+            lim = np.where(planes.half_extent_m > 0, planes.half_extent_m * 1.05, np.inf)
+            keep &= np.linalg.norm(d_in, axis=1) <= lim
+        if not keep.all() and obs.n_equations + int(keep.sum()) > n_par:
+            for tid in np.unique(planes.target_ids[~keep]):
+                n_rej[int(tid)] = int(np.count_nonzero(planes.target_ids[~keep] == tid))
+            planes = planes.subset(keep)
+            n_eq = obs.n_equations + len(planes)
+            sol_sig, sol = solve(planes, sol.x)
+    m_used = obs.n_equations
+    r = sol.fun[:m * 3].reshape(-1, 3) * point_sigma_m  # in each observation's basis (m)
     dof = n_eq - n_par
     s0 = math.sqrt(float(sol.fun @ sol.fun) / dof)
     J = sol.jac
     try:
-        cov = np.linalg.inv(J.T @ J) * s0 ** 2
+        N_inv = np.linalg.inv(J.T @ J)
+        cov = N_inv * s0 ** 2
     except np.linalg.LinAlgError:
+        N_inv = None
         cov = np.full((n_par, n_par), np.inf)
+    cov_meas = cov.copy()
+    if pose_sigma is not None and N_inv is not None:
+        Jp, row_st = _pose_jacobian(sol.x, obs, W, planes, trajectory, estimate_clock_offset,
+                                    clock0, sol_sig)
+        scene = _scene_of(row_st)
+        A = N_inv @ J.T                                              # dx = -A dr
+        for sc in np.unique(scene):
+            sel = scene == sc
+            sd = np.asarray(pose_sigma(int(np.mean(row_st[sel]))) if callable(pose_sigma)
+                            else pose_sigma, float).reshape(6)
+            sd = np.r_[sd[:3], np.radians(sd[3:])]
+            S = A[:, sel] @ Jp[sel]                                  # (n_par, 6)
+            cov = cov + (S * sd ** 2) @ S.T
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sig, sig)
@@ -230,9 +441,26 @@ def calibrate(obs: ControlObservations, trajectory: PoseTrajectory,
         else initial.lidar_clock_offset_s,
         odom_scale=initial.odom_scale)
     sigma = {"lever_arm_m": sig[0:3], "boresight_rpy_deg": sig[3:6]}
+    if pose_sigma is not None:
+        sig_m = np.sqrt(np.maximum(np.diag(cov_meas), 0.0))
+        sigma["targets_only_lever_arm_m"] = sig_m[0:3]
+        sigma["targets_only_boresight_rpy_deg"] = sig_m[3:6]
     if estimate_clock_offset:
         sigma["lidar_clock_offset_s"] = float(sig[6])
-    rms = float(np.sqrt(np.sum(r ** 2) / n_eq)) if m else float("nan")
-    log.info("calibration: %d observations, rms %.4f m, s0 %.4f m", m, rms, s0)
+    plane_res = {}
+    if len(planes):
+        r_pl = _plane_residuals(x, planes, trajectory, estimate_clock_offset, clock0)
+        for tid in np.unique(planes.target_ids):
+            sel = planes.target_ids == tid
+            plane_res[int(tid)] = (int(sel.sum()), n_rej.get(int(tid), 0),
+                                   float(np.sqrt(np.mean(r_pl[sel] ** 2))))
+        for tid, k in n_rej.items():
+            plane_res.setdefault(tid, (0, k, float("nan")))
+        rms_all = np.r_[r.ravel(), r_pl]
+        rms = float(np.sqrt(np.sum(rms_all ** 2) / n_eq))
+    else:
+        rms = float(np.sqrt(np.sum(r ** 2) / max(m_used, 1))) if m else float("nan")
+    log.info("calibration: %d observations, %d plane points, rms %.4f m, s0 %.4f",
+             m, len(planes), rms, s0)
     return CalibrationResult(cal, sigma, -r, rms, s0, m, n_par, corr, bool(sol.success),
-                             str(sol.message), obs.target_ids.copy())
+                             str(sol.message), obs.target_ids.copy(), plane_res, len(planes))

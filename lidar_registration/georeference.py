@@ -11,8 +11,11 @@ rotation rate ``w`` and node spacing ``d``, the blended rotation deviates from t
 by at most ``(w d)^2 / 8`` rad (chord vs arc), and the translation (linear within a
 trajectory interval) by at most ``a_max d^2 / 4`` when a trajectory epoch falls between
 two nodes. Default ``d = 0.2 ms``: with ``w = 2 rad/s`` and a 120 m return, <= 2.4e-6 m;
-with ``a = 10 m/s^2``, <= 1e-7 m. The blended rotation (boresight folded in per node) is
-applied in float32: <= 1e-7 rad, i.e. <= 1.2e-5 m at 120 m; translations stay float64.
+with ``a = 10 m/s^2``, <= 1e-7 m. The blend is evaluated in chunks of points, in float32
+(node tables: the rotation with the boresight folded in, and the translation relative to
+the scan's first node, a few metres, so <= 1e-6 m): rounding of the rotation entries and
+of the float32 sums of ~r-sized terms gives <= ~1.5e-7 r, i.e. <= 2e-5 m at 140 m
+(measured 1.9e-5 m on the benchmark's +-80 m cube); the scan's origin is added in float64.
 ``slice_s = 0`` uses the exact per-point Slerp in float64.
 
 Configuration: :class:`GeoreferenceConfig` (ROS parameters of the ``georeference`` node)
@@ -46,6 +49,9 @@ log = logging.getLogger(__name__)
 
 #: node-spacing cap: a cloud whose time span would need more nodes uses a wider spacing
 MAX_NODES = 200_000
+#: points per chunk of the node blend: its temporaries (<= 0.8 MB) stay cache-resident and
+#: come from the heap (measured: 0 page faults per 130k-point call, 1700 with 16384)
+_CHUNK = 8192
 
 
 @dataclass(frozen=True)
@@ -192,18 +198,18 @@ def georeference_points(trajectory: PoseTrajectory, points_lidar: np.ndarray,
     pts = np.asarray(points_lidar).reshape(-1, 3)
     t_true = np.asarray(stamps_ns, dtype=np.int64).reshape(-1) + int(round(clock_offset_s * 1e9))
     n = len(pts)
-    out = np.full((n, 3), np.nan)
     if n == 0:
-        return out, np.zeros(0, bool)
+        return np.full((0, 3), np.nan), np.zeros(0, bool)
     valid = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2]) & trajectory.covers(t_true)
     if not valid.any():
-        return out, valid
+        return np.full((n, 3), np.nan), valid
     T = np.asarray(T_base_lidar, float)
     R_bore, lever = T[:3, :3], T[:3, 3]
     if slice_s <= 0:
         q = pts[valid]
         q = np.column_stack([q @ R_bore[0], q @ R_bore[1], q @ R_bore[2]]) + lever
         rot, trans, _ = trajectory.interpolate(t_true[valid])
+        out = np.full((n, 3), np.nan)
         out[valid] = rot.apply(q) + trans
         return out, valid
     all_valid = bool(valid.all())
@@ -216,38 +222,55 @@ def georeference_points(trajectory: PoseTrajectory, points_lidar: np.ndarray,
     # nodes exactly spanning [t_lo, t_hi] (spacing <= slice_s unless capped by MAX_NODES)
     node_t = t_lo + np.round(np.arange(k_nodes) * (span / (k_nodes - 1))).astype(np.int64)
     rot, trans, _ = trajectory.interpolate(node_t)
-    # per node: R' = R_nav R_bore, t' = t_nav + R_nav a_lever; per point a linear blend
+    # per node: R' = R_nav R_bore, t' = t_nav + R_nav a_lever (relative to the first node's
+    # t', so that it fits float32); per point a linear blend of the two neighbouring nodes
     R_nav = rot.as_matrix()
     Rp = (R_nav @ R_bore).reshape(k_nodes, 9)
     tp = trans + R_nav @ lever
-    # node tables laid out (rows, nodes) so that per-point gathers give contiguous rows
-    rot_tab = np.zeros((18, k_nodes), np.float32)  # rotation part in float32 (<= 1e-5 m)
-    rot_tab[:9] = Rp.T
-    rot_tab[9:, :-1] = (Rp[1:] - Rp[:-1]).T
-    tr_tab = np.zeros((6, k_nodes))
-    tr_tab[:3] = tp.T
-    tr_tab[3:, :-1] = (tp[1:] - tp[:-1]).T
-    if span > 0:
-        u = (tv - t_lo).astype(np.float64) * ((k_nodes - 1) / span)
-        k = np.minimum(u.astype(np.intp), k_nodes - 2)
-        w = u - k
-    else:
-        k = np.zeros(len(tv), np.intp)
-        w = np.zeros(len(tv))
-    pv = np.asarray(points_lidar, np.float32).reshape(-1, 3)
+    origin = tp[0].copy()
+    # one contiguous float32 row per table entry
+    tab = np.zeros((24, k_nodes), np.float32)
+    tab[0:9] = Rp.T
+    tab[9:12] = (tp - origin).T
+    tab[12:21, :-1] = (Rp[1:] - Rp[:-1]).T
+    tab[21:24, :-1] = (tp[1:] - tp[:-1]).T
+    scale = (k_nodes - 1) / span if span > 0 else 0.0
+    pv = np.asarray(points_lidar).reshape(-1, 3)
     if not all_valid:
         pv = pv[valid]
-    x, y, z = (np.ascontiguousarray(pv[:, i]) for i in range(3))
-    G = np.take(rot_tab, k, axis=1)  # (18, N)
-    a = G[0:9:3] * x + G[1:9:3] * y + G[2:9:3] * z      # R'_k p_L        (3, N)
-    b = G[9:18:3] * x + G[10:18:3] * y + G[11:18:3] * z  # (R'_k+1 - R'_k) p_L
-    a += w.astype(np.float32) * b
-    H = np.take(tr_tab, k, axis=1)  # (6, N)
-    res3 = H[:3] + w * H[3:]
-    res3 += a
-    res = res3.T
+    res = np.empty((len(tv), 3))
+    # in chunks: the per-point temporaries stay in cache and their memory is reused (fresh
+    # 10 MB temporaries cost more in page faults than the arithmetic)
+    for c0 in range(0, len(tv), _CHUNK):
+        c1 = min(c0 + _CHUNK, len(tv))
+        u = (tv[c0:c1] - t_lo).astype(np.float64) * scale
+        k = np.minimum(u.astype(np.intp), k_nodes - 2)
+        w = (u - k).astype(np.float32)
+        if bool(np.all(k[1:] >= k[:-1])):
+            # time-ordered points (a sweep): a run-length repeat of the node columns, a
+            # sequential copy (several times faster than a gather)
+            k_a = int(k[0])
+            cnt = np.bincount(k - k_a, minlength=int(k[-1]) - k_a + 1)
+            G = np.repeat(tab[:, k_a:k_a + len(cnt)], cnt, axis=1)
+        else:
+            G = np.take(tab, k, axis=1)
+        x, y, z = (np.ascontiguousarray(pv[c0:c1, i], dtype=np.float32) for i in range(3))
+        for i in range(3):
+            r = 3 * i
+            a = G[r] * x                        # row i of R'_k p_L + t'_k
+            a += G[r + 1] * y
+            a += G[r + 2] * z
+            a += G[9 + i]
+            d = G[12 + r] * x                   # row i of (R'_k+1 - R'_k) p_L + dt'
+            d += G[13 + r] * y
+            d += G[14 + r] * z
+            d += G[21 + i]
+            d *= w
+            a += d
+            np.add(a, origin[i], out=res[c0:c1, i])
     if all_valid:
         return res, valid
+    out = np.full((n, 3), np.nan)
     out[valid] = res
     return out, valid
 

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from lidar_registration.geodesy import LocalFrame
 
-__all__ = ["read_trajectory_tum", "write_trajectory_products"]
+__all__ = ["read_trajectory_sigmas", "read_trajectory_tum", "write_trajectory_products"]
 
 
 def write_trajectory_products(output_dir: Path, frame: LocalFrame, stamps_ns: np.ndarray,
@@ -73,3 +73,16 @@ def read_trajectory_tum(path: Path) -> tuple[LocalFrame | None, np.ndarray, np.n
     T[:, :3, :3] = Rotation.from_quat(vals[:, 3:7]).as_matrix()
     T[:, :3, 3] = vals[:, :3]
     return frame, stamps, T
+
+
+def read_trajectory_sigmas(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(stamps_ns (N,), sigmas (N, 6))`` from a trajectory.csv: east, north, up [m] and
+    the attitude about east, north, up [deg] (the CSV's roll / pitch / yaw sigma columns)."""
+    stamps, sig = [], []
+    for line in Path(path).read_text().splitlines():
+        if not line or line.startswith("#") or line.startswith("stamp_ns"):
+            continue
+        f = line.split(",")
+        stamps.append(int(f[0]))
+        sig.append([float(v) for v in f[7:13]])
+    return np.asarray(stamps, np.int64), np.asarray(sig, float).reshape(-1, 6)

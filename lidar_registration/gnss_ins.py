@@ -72,6 +72,8 @@ STATUS_GBAS_FIX = 2
 _I3 = np.eye(3)
 NX = 15
 _P, _V, _TH, _BA, _BG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
+#: the GNSS error state (``gnss_error_tau_s > 0``): 18 states instead of 15
+_GB = slice(15, 18)
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,13 @@ class FusionConfig:
     fix_vertical_factor: float = 2.0       # vertical / horizontal sigma when unknown
     fix_min_sigma_m: float = 0.005
     fix_gate_chi2: float = 40.0            # 0 disables the innovation gate
+    #: 0: GNSS fix errors white (15 states). > 0: the fix error is modelled as a first-order
+    #: Gauss-Markov process with this correlation time (s), 3 more states, so that averaging
+    #: many fixes does not shrink the covariance below the receiver's correlated error
+    gnss_error_tau_s: float = 0.0
+    #: with gnss_error_tau_s > 0: the part of each fix's variance that is correlated (the
+    #: rest, floored at fix_min_sigma_m, is white measurement noise)
+    gnss_error_correlated_fraction: float = 0.9
     use_gnss_velocity: bool = True
     gnss_velocity_sigma_mps: float = 0.05  # when the message covariance is unknown
     odometry_mode: str = "outage"          # forward speed used: always | outage | never
@@ -123,6 +132,10 @@ class FusionConfig:
                      "max_measurement_delay_s", "max_pending_s", "heading_init_min_speed_mps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"fusion.{name} must be >= 0")
+        if not self.gnss_error_tau_s >= 0:
+            raise ValueError("fusion.gnss_error_tau_s must be >= 0")
+        if not 0.0 < self.gnss_error_correlated_fraction < 1.0:
+            raise ValueError("fusion.gnss_error_correlated_fraction must be within (0, 1)")
         if self.odometry_mode not in ("always", "outage", "never"):
             raise ValueError("fusion.odometry_mode must be always | outage | never")
         if len(self.imu_rotation_rpy_deg) != 3:
@@ -302,6 +315,10 @@ class GnssInsFusion:
         self.g = np.array([0.0, 0.0, -self.cfg.gravity_mps2])
         self.initialised = False
         self.kf: KalmanFilter | None = None
+        self.gm = self.cfg.gnss_error_tau_s > 0
+        self.nx = 18 if self.gm else NX
+        self.gb = np.zeros(3)              # GNSS error estimate (map frame, m)
+        self._gb_var = np.zeros(3)         # its stationary variance (from the fixes)
         # nominal state
         self.t_ns: int | None = None
         self.p = np.zeros(3)
@@ -412,7 +429,7 @@ class GnssInsFusion:
     @property
     def covariance(self) -> np.ndarray:
         """Current 15x15 error-state covariance (zeros before initialisation)."""
-        return np.zeros((NX, NX)) if self.kf is None else self.kf.P.copy()
+        return np.zeros((self.nx, self.nx)) if self.kf is None else self.kf.P.copy()
 
     def outage_age_s(self, now_ns: int | None = None) -> float:
         """Seconds since the last accepted fix (inf if none yet)."""
@@ -590,10 +607,17 @@ class GnssInsFusion:
         self.ba = np.zeros(3)
         self.bg = np.zeros(3)
         self.t_ns = t0
-        kf = KalmanFilter(dim_x=NX, dim_z=3)
-        kf.x = np.zeros((NX, 1))
-        P = np.zeros((NX, NX))
+        kf = KalmanFilter(dim_x=self.nx, dim_z=3)
+        kf.x = np.zeros((self.nx, 1))
+        P = np.zeros((self.nx, self.nx))
         P[_P, _P] = f0.cov + np.eye(3) * 1e-4
+        if self.gm:
+            # p0 = z0 - R l: its error is -(GNSS error) - white, correlated with the GM state
+            self._gb_var = cfg.gnss_error_correlated_fraction * np.diag(f0.cov).copy()
+            if not np.isfinite(f0.z[2]):
+                self._gb_var[2] = 1e-8
+            P[_GB, _GB] = np.diag(self._gb_var)
+            P[_P, _GB] = P[_GB, _P] = -np.diag(self._gb_var)
         if not np.isfinite(f0.z[2]):
             P[2, 2] = 100.0
         vs = cfg.init_velocity_sigma
@@ -614,7 +638,7 @@ class GnssInsFusion:
                  t0, math.degrees(yaw0), yaw_src, math.degrees(roll), math.degrees(pitch))
         if cfg.store_for_smoothing:
             self._store = {k: [] for k in ("t", "p", "v", "R", "ba", "bg", "P", "Fb", "dt",
-                                           "delta", "Qx")}
+                                           "delta", "Qx", "gbv")}
         self._last_imu = (t0, self._pre_imu[k0][1], self._pre_imu[k0][2])
         self._record(first=True)
         pre_imu = self._pre_imu[k0 + 1:]
@@ -666,13 +690,17 @@ class GnssInsFusion:
         self.R = self.R @ dR
         # error-state transition
         S = _skew(Ra)
-        F = np.eye(NX)
+        F = np.eye(self.nx)
         F[_P, _V] = _I3 * dt
         F[_P, _TH] = -0.5 * dt * dt * S
         F[_V, _TH] = -S * dt
         F[_V, _BA] = -R_mid * dt
         F[_P, _BA] = -0.5 * dt * dt * R_mid
         F[_TH, _BG] = -R_mid * dt
+        if self.gm:
+            phi = math.exp(-dt / self.cfg.gnss_error_tau_s)
+            F[_GB, _GB] = _I3 * phi
+            self.gb = self.gb * phi            # the nominal error decays like the process
         kf = self.kf
         kf.F = F
         kf.Q = self._Q(dt)
@@ -680,16 +708,19 @@ class GnssInsFusion:
         self.t_ns = t
         self._record(Fb=(S, R_mid, dt))
 
-    def _Q(self, dt: float) -> np.ndarray:
+    def _Q(self, dt: float, gb_var: np.ndarray | None = None) -> np.ndarray:
         c = self.cfg
         qa = c.accel_noise ** 2 * dt
         qg = c.gyro_noise ** 2 * dt
-        q = np.zeros(NX)
+        q = np.zeros(self.nx)
         q[0:3] = qa * dt * dt / 3.0
         q[3:6] = qa
         q[6:9] = qg
         q[9:12] = c.accel_bias_rw ** 2 * dt
         q[12:15] = c.gyro_bias_rw ** 2 * dt
+        if self.gm:
+            var = self._gb_var if gb_var is None else gb_var
+            q[15:18] = var * (1.0 - math.exp(-2.0 * dt / c.gnss_error_tau_s))
         Q = np.diag(q)
         Q[_P, _V] = Q[_V, _P] = _I3 * (qa * dt / 2.0)
         return Q
@@ -710,8 +741,9 @@ class GnssInsFusion:
                 s["Fb"].append((np.zeros((3, 3)), np.eye(3), 0.0))
             else:
                 s["Fb"].append(Fb)
-            s["delta"].append(np.zeros(NX))
-            s["Qx"].append(np.zeros((NX, NX)))
+            s["delta"].append(np.zeros(self.nx))
+            s["Qx"].append(np.zeros((self.nx, self.nx)))
+            s["gbv"].append(self._gb_var.copy())
 
     def _check_outage(self) -> None:
         age = self.outage_age_s()
@@ -731,24 +763,34 @@ class GnssInsFusion:
             Rl = R @ m.lever
             h = p_then + R_then @ m.lever
             rows = [0, 1, 2] if np.isfinite(m.z[2]) else [0, 1]
-            H = np.zeros((3, NX))
+            H = np.zeros((3, self.nx))
             H[:, _P] = _I3
             H[:, _TH] = -_skew(Rl)
+            cov = m.cov
+            if self.gm:
+                # z = p + R l + b + white: the GM state b carries the correlated part
+                f = self.cfg.gnss_error_correlated_fraction
+                H[:, _GB] = _I3
+                h = h + self.gb
+                self._gb_var = f * np.diag(m.cov).copy()
+                if not np.isfinite(m.z[2]):
+                    self._gb_var[2] = 1e-8
+                cov = (1.0 - f) * m.cov + np.eye(3) * self.cfg.fix_min_sigma_m ** 2
             y = (m.z - h)
             if len(rows) == 2:
                 self.stats["fix_2d"] += 1
-            H, y, C = H[rows], y[rows], m.cov[np.ix_(rows, rows)]
+            H, y, C = H[rows], y[rows], cov[np.ix_(rows, rows)]
         elif m.kind == "vel":
             w = (self._last_imu[2] - self.bg) if self._last_imu is not None else np.zeros(3)
             r = R @ np.cross(w, m.lever)
-            H = np.zeros((3, NX))
+            H = np.zeros((3, self.nx))
             H[:, _V] = _I3
             H[:, _TH] = -_skew(r)
             y = m.z - (v_then + r)
             C = m.cov
         else:  # odom: body-frame velocity (forward speed per mode, non-holonomic y/z)
             Rt = R.T
-            H = np.zeros((3, NX))
+            H = np.zeros((3, self.nx))
             H[:, _V] = Rt
             H[:, _TH] = Rt @ _skew(self.v)
             y = m.z - R_then.T @ v_then
@@ -815,6 +857,8 @@ class GnssInsFusion:
         self.R = _orthonormalise(_exp_so3(dx[_TH]) @ self.R)
         self.ba = self.ba + dx[_BA]
         self.bg = self.bg + dx[_BG]
+        if self.gm:
+            self.gb = self.gb + dx[_GB]
         self.kf.x[:] = 0.0
         self._hist.append(self.t_ns, self.p, self.v, self.R, self.kf.P)
         if self._store is not None:
@@ -845,8 +889,10 @@ class GnssInsFusion:
         n = len(t)
         P = np.asarray(s["P"])
         delta = np.asarray(s["delta"])
-        Fs = np.repeat(np.eye(NX)[None], n, axis=0)
-        Qs = np.zeros((n, NX, NX))
+        nx = self.nx
+        Fs = np.repeat(np.eye(nx)[None], n, axis=0)
+        Qs = np.zeros((n, nx, nx))
+        gbv = np.asarray(s["gbv"])
         for k in range(1, n):
             S, R_mid, dt = s["Fb"][k]
             F = Fs[k]
@@ -856,12 +902,14 @@ class GnssInsFusion:
             F[_V, _BA] = -R_mid * dt
             F[_P, _BA] = -0.5 * dt * dt * R_mid
             F[_TH, _BG] = -R_mid * dt
-            Qs[k] = self._Q(dt) if dt > 0 else 0.0
+            if self.gm:
+                F[_GB, _GB] = _I3 * math.exp(-dt / self.cfg.gnss_error_tau_s)
+            Qs[k] = self._Q(dt, gbv[k]) if dt > 0 else 0.0
         # batched: P-_{k+1} and the gains
         Fn = Fs[1:]
         Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:] + np.asarray(s["Qx"])[1:]
         C = P[:-1] @ np.swapaxes(Fn, 1, 2) @ np.linalg.inv(Pprior)
-        e = np.zeros((n, NX))
+        e = np.zeros((n, nx))
         Ps = P.copy()
         for k in range(n - 2, -1, -1):
             Ck = C[k]

@@ -3,13 +3,15 @@
 Inputs: control points (``--control-points FILE`` or the simulator's
 ``TRUTH/control_points.json`` via ``--truth``), a trajectory ``T_map_base`` (``--trajectory``
 TUM: a run's ``trajectory.tum`` or the truth's ``poses_base.tum``; default the truth's),
-the starting calibration (``--initial``, e.g. the nominal YAML). With ``--bag`` the LiDAR
-observation of each control point is measured from the bag's clouds (centroid of the
-target's high-intensity returns near its predicted position, averaged per static scene) and
-paired with the surveyed target centre and normal; without it the simulator's exact
-centroids are used (a check of the adjustment only, not what a user has). Writes the
-calibration YAML (DEVELOPING.md keys) with an ``adjustment`` section (formal sigmas,
-residuals).
+the starting calibration (``--initial``, e.g. the nominal YAML). With ``--bag`` the targets
+are measured in the bag's clouds: each plate's high-intensity returns near its predicted
+position, either every return as a point-to-plane equation against the surveyed plate plane
+(``--observations planes``, default) or one centroid per plate and static scene
+(``centroids``); without it the simulator's exact centroids are used (a check of the
+adjustment only, not what a user has). ``--skip-scenes`` drops static scenes, ``--pose-sigma``
+(and the run's ``trajectory.csv``) give the trajectory's own uncertainty, propagated into the
+reported sigmas. Writes the calibration YAML (DEVELOPING.md keys) with an ``adjustment``
+section (formal sigmas, residuals).
 """
 
 from __future__ import annotations
@@ -34,6 +36,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="target returns: intensity threshold (retro-reflective plates)")
     parser.add_argument("--gate", type=float, default=1.0,
                         help="target returns: radius (m) around the predicted target centre")
+    parser.add_argument("--observations", choices=("planes", "centroids"), default="planes",
+                        help="with --bag: every plate return as a point-to-plane equation "
+                             "(planes, default) or one centroid per plate and scene")
+    parser.add_argument("--range-sigma", type=float, default=0.015,
+                        help="planes: a-priori sigma (m) of a return's point-to-plane distance")
+    parser.add_argument("--skip-scenes", default="",
+                        help="with --bag: comma-separated indices of static scenes (0 = the "
+                             "first; scenes are runs of observed scans < 1 s apart) not to use, "
+                             "e.g. one whose trajectory is poor (an outage next to it)")
+    parser.add_argument("--pose-sigma", type=float, nargs=3, default=None,
+                        metavar=("H_M", "V_M", "ATT_DEG"),
+                        help="trajectory uncertainty per scene (horizontal, vertical, "
+                             "attitude 1-sigma), propagated into the reported sigmas; the "
+                             "larger of it and the run's trajectory.csv sigmas is used. "
+                             "Default: trajectory.csv next to --trajectory when present")
     parser.add_argument("--clock-offset", action="store_true",
                         help="also estimate the LiDAR clock offset (needs motion)")
     parser.add_argument("--robust", action="store_true", help="soft-L1 loss (outliers)")
@@ -41,15 +58,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intensity: float,
-                      gate_m: float) -> dict:
-    """Measure each target's centre in the scans (what a user has, not the truth).
+                      gate_m: float, planes: bool = False, skip_scenes=()) -> dict:
+    """Measure each target in the scans (what a user has, not the truth).
 
     For every scan that the control file lists as observing a target, the target's returns
     are segmented like a user would: intensity >= ``min_intensity`` (retro-reflective plate)
     within ``gate_m`` of the target's surveyed centre predicted into the LiDAR frame by the
-    trajectory and the initial calibration. Their centroid (noisy measured points) is
-    averaged over the consecutive static scans of one scene: one observation per target and
-    scene, ``p_lidar`` + the mean stamp.
+    trajectory and the initial calibration. ``planes``: all these returns, per scan
+    (``plane_observations``: stamp, target, points), each later one point-to-plane
+    equation. Else their centroid (noisy measured points) is averaged over the consecutive
+    static scans of one scene: one observation per target and scene, ``p_lidar`` + the
+    mean stamp. Scans of the scenes in ``skip_scenes`` are not used.
     """
     import numpy as np
 
@@ -61,6 +80,13 @@ def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intens
     listed = {}
     for o in doc.get("observations", []):
         listed.setdefault(int(o["stamp_ns"]), set()).add(int(o["target_id"]))
+    # scenes: runs of consecutive observed scans (one static stop each)
+    stamps = sorted(listed)
+    scene_of, scene = {}, 0
+    for i, st in enumerate(stamps):
+        if i and st - stamps[i - 1] > 1_000_000_000:
+            scene += 1
+        scene_of[st] = scene
     R_b = initial.R_base_lidar
     a = np.asarray(initial.lever_arm_m, float)
     off = int(round(initial.lidar_clock_offset_s * 1e9))
@@ -68,7 +94,8 @@ def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intens
     for bm in BagReader(bag).messages(topics=[topic]):
         c = bm.message()
         st = stamp_to_ns(c.header.stamp)
-        if st not in listed or not traj.covers(np.array([st + off])).all():
+        if st not in listed or scene_of[st] in skip_scenes \
+                or not traj.covers(np.array([st + off])).all():
             continue
         arr = pc2.read_points(c)
         xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(float)
@@ -83,17 +110,18 @@ def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intens
             sel = (np.linalg.norm(xyz - c_l, axis=1) <= gate_m) & (inten >= min_intensity)
             sel &= np.isfinite(xyz).all(axis=1)
             if np.count_nonzero(sel) >= 3:
-                per.append((st, tid, xyz[sel].mean(axis=0), int(np.count_nonzero(sel))))
+                per.append((st, tid, xyz[sel], int(np.count_nonzero(sel))))
+    if planes:
+        out = dict(doc)
+        out["observations"] = []
+        out["plane_observations"] = [{"stamp_ns": int(st), "target_id": int(tid),
+                                      "scene": scene_of[st], "points_lidar": pts.tolist()}
+                                     for st, tid, pts, _n in per]
+        return out
     # Average per target over each run of consecutive observed scans (one static scene).
-    stamps = sorted(listed)
-    scene_of, scene = {}, 0
-    for i, st in enumerate(stamps):
-        if i and st - stamps[i - 1] > 1_000_000_000:
-            scene += 1
-        scene_of[st] = scene
     groups = {}
-    for st, tid, cen, n in per:
-        groups.setdefault((scene_of[st], tid), []).append((st, cen, n))
+    for st, tid, pts, n in per:
+        groups.setdefault((scene_of[st], tid), []).append((st, pts.mean(axis=0), n))
     obs = []
     for (sc, tid), items in sorted(groups.items()):
         obs.append({"stamp_ns": int(np.mean([it[0] for it in items])), "target_id": tid,
@@ -105,11 +133,35 @@ def _measure_from_bag(bag: str, topic: str, doc: dict, traj, initial, min_intens
     return out
 
 
+def _pose_sigma(given, csv_path: Path):
+    """The per-scene trajectory sigma for the adjustment: ``f(stamp_ns) -> (6,)`` [E, N, U
+    (m), attitude E, N, U (deg)] from trajectory.csv (nearest epoch) floored by ``given``
+    (horizontal, vertical, attitude), or the given values alone, or None."""
+    import numpy as np
+
+    from lidar_registration.georeference_products import read_trajectory_sigmas
+
+    floor = np.zeros(6) if given is None else np.array([given[0], given[0], given[1],
+                                                        given[2], given[2], given[2]], float)
+    if csv_path.exists():
+        st, sig = read_trajectory_sigmas(csv_path)
+        if len(st):
+            def at(t_ns: int) -> np.ndarray:
+                i = int(np.clip(np.searchsorted(st, t_ns), 0, len(st) - 1))
+                return np.maximum(sig[i], floor)
+            return at
+    return None if given is None else floor
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import yaml
 
-    from lidar_registration.calibration import ControlObservations, calibrate
+    from lidar_registration.calibration import (
+        ControlObservations,
+        PlaneObservations,
+        calibrate,
+    )
     from lidar_registration.georeference import CalibrationConfig, load_calibration_yaml
     from lidar_registration.georeference_products import read_trajectory_tum
     from lidar_registration.se3 import PoseTrajectory
@@ -139,13 +191,26 @@ def run(args: argparse.Namespace) -> int:
     stamps, idx = np.unique(stamps, return_index=True)
     traj = PoseTrajectory.from_matrices(stamps, T[idx])
     initial = load_calibration_yaml(args.initial) if args.initial else CalibrationConfig()
+    try:
+        skip = {int(v) for v in args.skip_scenes.split(",") if v.strip()}
+    except ValueError:
+        print(f"calibrate: --skip-scenes {args.skip_scenes!r}: comma-separated integers",
+              file=sys.stderr)
+        return 2
     if args.bag:
         doc = _measure_from_bag(args.bag, args.points_topic, doc, traj, initial,
-                                args.min_intensity, args.gate)
+                                args.min_intensity, args.gate,
+                                planes=args.observations == "planes", skip_scenes=skip)
+    pose_sigma = _pose_sigma(args.pose_sigma, traj_path.with_name("trajectory.csv"))
+    if not args.range_sigma > 0:
+        print("calibrate: --range-sigma must be > 0", file=sys.stderr)
+        return 2
     obs = ControlObservations.from_json(doc)
+    planes = PlaneObservations.from_json(doc, sigma_m=args.range_sigma)
     try:
         res = calibrate(obs, traj, initial, estimate_clock_offset=args.clock_offset,
-                        loss="soft_l1" if args.robust else "linear")
+                        loss="soft_l1" if args.robust else "linear", planes=planes,
+                        pose_sigma=pose_sigma)
     except ValueError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
         return 2
@@ -153,11 +218,13 @@ def run(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     d = res.as_yaml_dict()
     header = (f"# lidar-registration calibrate: {res.n_observations} observations, "
-              f"residual rms {res.rms_m:.4f} m\n")
+              f"{res.n_plane_points} plane points, residual rms {res.rms_m:.4f} m\n")
     out.write_text(header + yaml.safe_dump(d, sort_keys=False, default_flow_style=None))
     c, s = res.calibration, res.sigma
-    print(f"calibration from {res.n_observations} control observations "
-          f"(residual rms {res.rms_m * 1000:.1f} mm, s0 {res.s0 * 1000:.1f} mm):")
+    s0 = f"s0 {res.s0:.2f} (x a-priori sigma)" if res.n_plane_points else \
+        f"s0 {res.s0 * 1000:.1f} mm"
+    print(f"calibration from {res.n_observations} control observations and "
+          f"{res.n_plane_points} plane points (residual rms {res.rms_m * 1000:.1f} mm, {s0}):")
     for i, ax in enumerate("xyz"):
         print(f"  lever_arm {ax}: {c.lever_arm_m[i]:+.4f} m  +- {s['lever_arm_m'][i]:.4f}")
     for i, ax in enumerate(("roll", "pitch", "yaw")):

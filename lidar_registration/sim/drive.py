@@ -39,6 +39,7 @@ class Scan:
     hit_enu: np.ndarray            # (N, 3) float64 noise-free hit points
     objects: list                  # truth boxes at the sweep mid-time
     stationary: bool
+    plane_id: np.ndarray | None = None  # (N,) int32 truth planar surface (-1: none)
 
     @property
     def point_stamps_ns(self) -> np.ndarray:
@@ -178,6 +179,9 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
     target_of = np.zeros(len(world.triangles), np.int32)
     for tid, tris in world.target_triangles.items():
         target_of[tris] = tid
+    plane_of = np.full(len(world.triangles), -1, np.int32)
+    for pid, tris in world.plane_triangles.items():
+        plane_of[tris] = pid
     static_by_id = {o["id"]: o for o in world.static_objects}
     scans, control = [], []
     n_sweeps = max(n_sweeps, 0)
@@ -224,6 +228,9 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
                                  2.0 * rng.standard_normal(len(idx))), 0, 255)
         hit_enu = origin[idx] + dirs_w[idx] * r_true[:, None]
         lab = label[idx]
+        plane_id = np.full(len(idx), -1, np.int32)
+        on_static = kind[idx] == 0
+        plane_id[on_static] = plane_of[prim[idx][on_static]]
         # Truth boxes at the mid-time.
         objects = []
         ids, counts = np.unique(lab[lab >= LABEL_OBJECT_BASE] - LABEL_OBJECT_BASE,
@@ -249,7 +256,7 @@ def _simulate_lidar(config, world, traj, lidar, calib, caster, rng, v_profile, t
                     intensity=inten.astype(np.float32), ring=ring[idx], laser=laser[idx],
                     column=column[idx],
                     rel_time_ns=rel_ns[idx], true_range_m=r_true, label=lab, hit_enu=hit_enu,
-                    objects=objects, stationary=stationary)
+                    objects=objects, stationary=stationary, plane_id=plane_id)
         scans.append(scan)
         if stationary and world.targets:
             tgt = np.zeros(len(idx), np.int32)

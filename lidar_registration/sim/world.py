@@ -75,14 +75,143 @@ class World:
     moving_objects: list = field(default_factory=list)
     stops: list = field(default_factory=list)     # [(station, None)]: calibration stops
     target_triangles: dict = field(default_factory=dict)  # target id -> triangle indices
+    plane_triangles: dict = field(default_factory=dict)   # truth plane id -> triangle indices
 
 
-def _plane_record(pid, corners):
+#: Largest distance (m) of a surface's mesh vertices to its best-fit plane for the surface
+#: to be listed as one planar surface; longer curved ones (terrain undulation, walls along
+#: a curve) are cut into pieces along the road, each planar within this.
+PLANAR_TOLERANCE_M = 0.05
+
+#: Which listed surfaces a planar map should contain (``counted`` in the truth, the basis
+#: of ``map.planes.true_count``), computed from the simulated returns on each surface: at
+#: least ``min_returns`` returns over the drive, covering >= ``min_area_m2`` (occupied
+#: ``cell_m`` cells in the surface's own coordinates) and >= ``min_width_m`` in both
+#: in-plane principal directions of the hits (width ``sqrt(12 var)``, exact for a uniformly
+#: covered rectangle).
+PLANE_OBSERVATION_RULE = {"min_returns": 200, "min_area_m2": 5.0, "min_width_m": 1.5,
+                          "cell_m": 0.5}
+
+
+def _plane_record(pid, corners, kind="surface", max_dev_m=0.0):
+    """Truth record of a rectangular planar surface; normal = (c1 - c0) x (c2 - c0)."""
     corners = np.asarray(corners, float)
     n = np.cross(corners[1] - corners[0], corners[2] - corners[0])
     n /= np.linalg.norm(n)
-    return {"id": pid, "normal": n.tolist(), "offset": float(n @ corners[0]),
-            "corners_enu": corners.tolist()}
+    return {"id": pid, "kind": kind, "normal": n.tolist(), "offset": float(n @ corners[0]),
+            "corners_enu": corners.tolist(), "planar_max_dev_m": float(max_dev_m)}
+
+
+def _fit_rectangle(points):
+    """(corners (4, 3), max deviation) of the best-fit plane's bounding rectangle of points.
+
+    Axes: the normal is the least-variance direction; u is horizontal for steep surfaces
+    (walls: along the road), else the largest-variance direction; v = n x u.
+    """
+    mu = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - mu, full_matrices=False)
+    n = vt[2]
+    if abs(n[2]) < 0.7:
+        u = np.cross([0.0, 0.0, 1.0], n)
+        u /= np.linalg.norm(u)
+    else:
+        u = vt[0]
+    v = np.cross(n, u)
+    rel = points - mu
+    a, b = rel @ u, rel @ v
+    c = mu + 0.5 * (a.min() + a.max()) * u + 0.5 * (b.min() + b.max()) * v
+    hu, hv = 0.5 * (a.max() - a.min()) * u, 0.5 * (b.max() - b.min()) * v
+    return np.array([c - hu - hv, c + hu - hv, c + hu + hv, c - hu + hv]), \
+        float(np.abs(rel @ n).max())
+
+
+def _add_planar(mb, planes, plane_tris, vertices, triangles, label, refl, kind,
+                sky_blocking=False, grid_cols=None):
+    """Add a mesh piece and list it as planar surface(s) of ``kind``.
+
+    ``grid_cols``: the piece is a ribbon / wall vertex grid (rows = stations, that many
+    columns, triangles as :func:`mesh.grid_triangles`); it is cut greedily along the rows
+    into pieces whose vertices lie within ``PLANAR_TOLERANCE_M`` of their plane. Without
+    it the piece is one surface (a quad). Returns the triangle indices.
+    """
+    tri = mb.add(vertices, triangles, label, refl, sky_blocking=sky_blocking)
+    if grid_cols is None:
+        corners, dev = _fit_rectangle(np.asarray(vertices, float))
+        pid = len(planes) + 1
+        planes.append(_plane_record(pid, corners, kind, dev))
+        plane_tris[pid] = tri
+        return tri
+    V = np.asarray(vertices, float).reshape(-1, grid_cols, 3)
+    n_rows, q = len(V), grid_cols - 1
+    half = (n_rows - 1) * q
+    r0 = 0
+    while r0 < n_rows - 1:
+        # the last row r1 with rows r0..r1 planar: galloping, then bisection
+        def fit(r, r0=r0):
+            return _fit_rectangle(V[r0:r + 1].reshape(-1, 3))
+
+        lo, step = r0 + 1, 1
+        best = fit(lo)
+        while lo + step < n_rows:
+            trial = fit(lo + step)
+            if trial[1] > PLANAR_TOLERANCE_M:
+                break
+            lo, best, step = lo + step, trial, 2 * step
+        hi = min(lo + step, n_rows)            # first row known (or assumed) not to fit
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            trial = fit(mid)
+            if trial[1] > PLANAR_TOLERANCE_M:
+                hi = mid
+            else:
+                lo, best = mid, trial
+        r1 = lo                                # rows r0..r1 (quads r0..r1-1)
+        pid = len(planes) + 1
+        planes.append(_plane_record(pid, best[0], kind, best[1]))
+        quads = (np.arange(r0, r1)[:, None] * q + np.arange(q)).ravel()
+        plane_tris[pid] = tri[np.concatenate([quads, half + quads])]
+        r0 = r1
+    return tri
+
+
+def observe_planes(planes, plane_id, hit_enu, rule=None) -> None:
+    """Add the observation of each truth surface by the drive, in place.
+
+    ``plane_id`` (N,): the truth surface of each return (-1: none), ``hit_enu`` (N, 3) its
+    noise-free hit point. Per surface: ``n_returns``, ``observed_area_m2`` (occupied
+    ``cell_m`` cells in the surface's (u, v) coordinates), ``observed_extent_m`` (principal
+    widths ``sqrt(12 var)`` of the hits, larger first) and ``counted``
+    (``PLANE_OBSERVATION_RULE``).
+    """
+    rule = rule or PLANE_OBSERVATION_RULE
+    plane_id = np.asarray(plane_id)
+    hit_enu = np.asarray(hit_enu, float)
+    sel = plane_id >= 0
+    pid, hits = plane_id[sel], hit_enu[sel]
+    order = np.argsort(pid, kind="stable")
+    pid, hits = pid[order], hits[order]
+    ids, start, counts = np.unique(pid, return_index=True, return_counts=True)
+    where = {int(i): (int(a), int(c)) for i, a, c in zip(ids, start, counts)}
+    for p in planes:
+        a, c = where.get(int(p["id"]), (0, 0))
+        corners = np.asarray(p["corners_enu"], float)
+        e1, e2 = corners[1] - corners[0], corners[3] - corners[0]
+        u = e1 / max(np.linalg.norm(e1), 1e-9)
+        v = e2 / max(np.linalg.norm(e2), 1e-9)
+        area, ext = 0.0, [0.0, 0.0]
+        if c:
+            rel = hits[a:a + c] - corners[0]
+            uv = np.c_[rel @ u, rel @ v]
+            cells = np.unique(np.floor(uv / rule["cell_m"]).astype(np.int64), axis=0)
+            area = len(cells) * rule["cell_m"] ** 2
+            # principal widths of the hits (a uniform strip of width w has variance w^2/12)
+            lam = np.linalg.eigvalsh(np.cov(uv.T)) if c > 2 else np.zeros(2)
+            ext = np.sqrt(12.0 * np.maximum(lam[::-1], 0.0)).tolist()
+        p["n_returns"] = c
+        p["observed_area_m2"] = float(area)
+        p["observed_extent_m"] = [float(x) for x in ext]
+        p["counted"] = bool(c >= rule["min_returns"] and area >= rule["min_area_m2"]
+                            and min(ext) >= rule["min_width_m"])
 
 
 def _segments_urban(total_needed):
@@ -115,11 +244,18 @@ URBAN_STOP_STATIONS = (190.0, 305.0, 475.0)
 #: trajectory decorrelate (Talaya et al.: ~15 signalised points per scene). Fourth value:
 #: extra tilt (deg, up positive) of the plate beyond facing the sensor, so that plate normals
 #: also point up and down (the normal-direction residual then constrains height, roll, pitch).
-CALIBRATION_SCENE_TARGETS = ((-24.0, 7.9, 3.8, 35.0), (-20.0, -8.3, 0.6, -35.0),
-                             (-12.0, 6.4, 0.5, 40.0), (-6.0, -6.3, 4.0, -40.0),
-                             (0.5, 7.3, 2.0, 45.0), (2.0, -8.0, 0.9, 40.0),
-                             (18.0, -6.5, 3.6, -35.0), (21.0, 8.2, 0.7, 40.0),
-                             (26.0, -7.8, 2.4, -30.0))
+#: Fifth value: turn (deg, counter-clockwise seen from above) of the plate away from the
+#: line of sight, so that normals also point left / right of it: a yaw error then moves the
+#: returns along the normal and the point-to-plane equations see it (a plate facing the
+#: sensor squarely does not). Tilt and turn together keep the incidence angle <= ~45 deg
+#: (retro-reflective intensity above 180). The plates are CALIBRATION_PLATE_M square (more
+#: returns per plate and a longer lever inside each plate than the 0.6 m control plates).
+CALIBRATION_SCENE_TARGETS = ((-24.0, 7.9, 3.8, 30.0, 25.0), (-20.0, -8.3, 0.6, -30.0, -25.0),
+                             (-12.0, 6.4, 0.5, 30.0, -30.0), (-6.0, -6.3, 4.0, -30.0, 30.0),
+                             (0.5, 7.3, 2.0, 35.0, 25.0), (2.0, -8.0, 0.9, 30.0, -25.0),
+                             (18.0, -6.5, 3.6, -30.0, 30.0), (21.0, 8.2, 0.7, 30.0, -30.0),
+                             (26.0, -7.8, 2.4, -25.0, 25.0))
+CALIBRATION_PLATE_M = 0.9
 
 
 def build_world(scenario: str, route_length_m: float, seed: int, n_stops: int = 0) -> World:
@@ -163,11 +299,12 @@ def _add_target(mb, targets, target_tris, centerline, terrain, s, lateral, heigh
 
 
 def _add_post_target(mb, targets, target_tris, centerline, terrain, s, lateral, height,
-                     look_at_xy, look_at_z=None, tilt_deg=0.0):
-    """A signalised target on a thin post: a 0.6 m retro-reflective plate at ``height``,
+                     look_at_xy, look_at_z=None, tilt_deg=0.0, turn_deg=0.0, size_m=0.6):
+    """A signalised target on a thin post: a ``size_m`` retro-reflective plate at ``height``,
     facing the point ``look_at_xy`` (horizontal normal), or the 3D point (``look_at_xy``,
     ``look_at_z``) when ``look_at_z`` is given (plate tilted towards the sensor), then
-    tilted ``tilt_deg`` further up (normal elevation + tilt)."""
+    tilted ``tilt_deg`` further up (normal elevation + tilt) and turned ``turn_deg`` about
+    the vertical (normal azimuth + turn)."""
     p = centerline.offset([s], [lateral])[0]
     z0 = terrain.height(p[0], p[1]) + 0.15
     mb.add(*cylinder(0.04, height, [p[0], p[1], z0], resolution=8), LABEL_STATIC, 0.4)
@@ -179,21 +316,25 @@ def _add_post_target(mb, targets, target_tris, centerline, terrain, s, lateral, 
     if look_at_z is not None:
         side /= np.linalg.norm(side)
         h_dir = np.array([nrm[0], nrm[1], 0.0]) / np.linalg.norm(nrm[:2])
+        ct, st = np.cos(np.radians(turn_deg)), np.sin(np.radians(turn_deg))
+        h_dir = np.array([ct * h_dir[0] - st * h_dir[1], st * h_dir[0] + ct * h_dir[1], 0.0])
+        side = np.array([-h_dir[1], h_dir[0], 0.0])
         elev = np.arcsin(np.clip(nrm[2], -1.0, 1.0)) + np.radians(tilt_deg)
         nrm = np.cos(elev) * h_dir + np.array([0.0, 0.0, np.sin(elev)])
         up = np.cross(nrm, side)
     c = np.array([p[0], p[1], z0 + height]) + 0.06 * nrm
-    h = 0.3
+    h = 0.5 * size_m
     corners = [c - h * side - h * up, c + h * side - h * up, c + h * side + h * up,
                c - h * side + h * up]
     tid = len(targets) + 1
     target_tris[tid] = mb.add(*quad(corners), LABEL_STATIC, 0.98)
     targets.append({"id": tid, "center_enu": c.tolist(), "normal_enu": nrm.tolist(),
-                    "size_m": 0.6})
+                    "size_m": float(size_m)})
 
 
-def _buildings(mb, planes, rng, cl, terrain, s0, s1, side, setback, skip):
-    """Buildings along one side between stations s0..s1, skipping [a, b] ranges."""
+def _buildings(mb, planes, plane_tris, rng, cl, terrain, s0, s1, side, setback, skip):
+    """Buildings along one side between stations s0..s1, skipping [a, b] ranges; their
+    façades, end and back walls are listed in ``planes`` (triangles in ``plane_tris``)."""
     s = s0
     while s < s1:
         length = rng.uniform(14, 40)
@@ -210,22 +351,18 @@ def _buildings(mb, planes, rng, cl, terrain, s0, s1, side, setback, skip):
         height = rng.uniform(8, 24)
         refl = rng.uniform(0.3, 0.7)
         front, back = side * sb, side * (sb + depth)
-        mb.add(*wall(cl, terrain, a, b, front, -0.5, height, base_lateral=front), LABEL_STATIC,
-               refl)
+        _add_planar(mb, planes, plane_tris,
+                    *wall(cl, terrain, a, b, front, -0.5, height, base_lateral=front),
+                    LABEL_STATIC, refl, "facade", grid_cols=2)
         for e in (a, b):
             p0, p1 = cl.offset([e, e], [front, back])
             h0 = terrain.height(p0[0], p0[1])
-            mb.add(*quad([[*p0, h0 - 0.5], [*p1, h0 - 0.5], [*p1, h0 + height],
-                          [*p0, h0 + height]]), LABEL_STATIC, refl)
-        mb.add(*wall(cl, terrain, a, b, back, -0.5, height, base_lateral=front), LABEL_STATIC,
-               refl)
-        if np.max(np.abs(kap)) < 1e-4:
-            pa, pb = cl.offset([a, b], [front, front])
-            ha = terrain.height(pa[0], pa[1])
-            hb = terrain.height(pb[0], pb[1])
-            planes.append(_plane_record(len(planes) + 1, [[*pa, ha - 0.5], [*pb, hb - 0.5],
-                                                          [*pb, hb + height],
-                                                          [*pa, ha + height]]))
+            _add_planar(mb, planes, plane_tris,
+                        *quad([[*p0, h0 - 0.5], [*p1, h0 - 0.5], [*p1, h0 + height],
+                               [*p0, h0 + height]]), LABEL_STATIC, refl, "end_wall")
+        _add_planar(mb, planes, plane_tris,
+                    *wall(cl, terrain, a, b, back, -0.5, height, base_lateral=front),
+                    LABEL_STATIC, refl, "back_wall", grid_cols=2)
 
 
 def _build_urban(route_length_m, rng, n_stops=0):
@@ -235,16 +372,20 @@ def _build_urban(route_length_m, rng, n_stops=0):
     cl = Centerline(_segments_urban(total))
     terrain = Terrain()
     mb = MeshBuilder()
-    planes, targets, target_tris, static_objects = [], [], {}, []
+    planes, targets, target_tris, static_objects, plane_tris = [], [], {}, [], {}
     L = cl.length
     road, park, walk = 3.5, 5.5, 14.0
     tunnel = (start + 18.0, start + 44.0)
     # Ground: road (asphalt), curb faces, sidewalks / plazas.
-    mb.add(*ribbon(cl, terrain, 0, L, [-park, -road, 0.0, road, park], 0.0), LABEL_GROUND, 0.12)
+    _add_planar(mb, planes, plane_tris,
+                *ribbon(cl, terrain, 0, L, [-park, -road, 0.0, road, park], 0.0), LABEL_GROUND,
+                0.12, "road", grid_cols=5)
     for side in (-1, 1):
-        mb.add(*wall(cl, terrain, 0, L, side * park, 0.0, 0.15), LABEL_STATIC, 0.3)
-        mb.add(*ribbon(cl, terrain, 0, L, [side * park, side * 9.0, side * walk], 0.15),
-               LABEL_GROUND, 0.25)
+        _add_planar(mb, planes, plane_tris, *wall(cl, terrain, 0, L, side * park, 0.0, 0.15),
+                    LABEL_STATIC, 0.3, "curb", grid_cols=2)
+        _add_planar(mb, planes, plane_tris,
+                    *ribbon(cl, terrain, 0, L, [side * park, side * 9.0, side * walk], 0.15),
+                    LABEL_GROUND, 0.25, "sidewalk", grid_cols=3)
     # Lane markings: dashed centre line, solid edge lines (5 mm proud of the asphalt).
     for s0 in np.arange(0, L - 3, 9.0):
         mb.add(*ribbon(cl, terrain, s0, s0 + 3.0, [-0.075, 0.075], 0.005, step=1.5),
@@ -254,18 +395,23 @@ def _build_urban(route_length_m, rng, n_stops=0):
         mb.add(*ribbon(cl, terrain, 0, L, [lat - 0.075, lat + 0.075], 0.005), LABEL_GROUND, 0.85)
     # Underpass: a slab over the road (blocks the sky), walls along it.
     a, b = tunnel
-    mb.add(*ribbon(cl, terrain, a, b, [-14.0, 14.0], 5.0), LABEL_STATIC, 0.35, sky_blocking=True)
-    mb.add(*ribbon(cl, terrain, a, b, [-14.0, 14.0], 6.2), LABEL_STATIC, 0.35, sky_blocking=True)
+    _add_planar(mb, planes, plane_tris, *ribbon(cl, terrain, a, b, [-14.0, 14.0], 5.0),
+                LABEL_STATIC, 0.35, "underpass_slab", sky_blocking=True, grid_cols=2)
+    _add_planar(mb, planes, plane_tris, *ribbon(cl, terrain, a, b, [-14.0, 14.0], 6.2),
+                LABEL_STATIC, 0.35, "underpass_top", sky_blocking=True, grid_cols=2)
     for e in (a, b):
         p0, p1 = cl.offset([e, e], [-14.0, 14.0])
         h0, h1 = terrain.height(p0[0], p0[1]), terrain.height(p1[0], p1[1])
-        mb.add(*quad([[*p0, h0 + 5.0], [*p1, h1 + 5.0], [*p1, h1 + 6.2], [*p0, h0 + 6.2]]),
-               LABEL_STATIC, 0.35, sky_blocking=True)
+        _add_planar(mb, planes, plane_tris,
+                    *quad([[*p0, h0 + 5.0], [*p1, h1 + 5.0], [*p1, h1 + 6.2], [*p0, h0 + 6.2]]),
+                    LABEL_STATIC, 0.35, "underpass_face", sky_blocking=True)
     for side in (-1, 1):
-        mb.add(*wall(cl, terrain, a, b, side * 8.0, -0.5, 5.0), LABEL_STATIC, 0.35)
+        _add_planar(mb, planes, plane_tris, *wall(cl, terrain, a, b, side * 8.0, -0.5, 5.0),
+                    LABEL_STATIC, 0.35, "underpass_wall", grid_cols=2)
     # Buildings both sides.
     for side in (-1, 1):
-        _buildings(mb, planes, rng, cl, terrain, 0.0, L, side, 9.0, [(a - 3, b + 3)])
+        _buildings(mb, planes, plane_tris, rng, cl, terrain, 0.0, L, side, 9.0,
+                   [(a - 3, b + 3)])
     # Poles (street lights) with signalised targets on some.
     for k, s in enumerate(np.arange(8.0, L, 24.0)):
         for side in (-1, 1):
@@ -287,11 +433,12 @@ def _build_urban(route_length_m, rng, n_stops=0):
         if n_stops:
             # Calibration scene (only with --stops: the default world is unchanged): nine
             # more plates, 15 per scene, spread in range (6-26 m), azimuth and height
-            # (0.5-4 m), tilted to face the sensor (~1.95 m above the road) in 3D.
+            # (0.5-4 m), tilted to face the sensor (~1.95 m above the road) in 3D, then
+            # tilted and turned further (CALIBRATION_SCENE_TARGETS).
             z_look = terrain.height(look[0], look[1]) + 1.95
-            for ds, lat, hgt, tilt in CALIBRATION_SCENE_TARGETS:
+            for ds, lat, hgt, tilt, turn in CALIBRATION_SCENE_TARGETS:
                 _add_post_target(mb, targets, target_tris, cl, terrain, here + ds, lat, hgt,
-                                 look, z_look, tilt)
+                                 look, z_look, tilt, turn, CALIBRATION_PLATE_M)
     # Parked cars in the parking strips (static objects).
     template = car_template()
     for side in (-1, 1):
@@ -311,7 +458,8 @@ def _build_urban(route_length_m, rng, n_stops=0):
                                    [pb[0], pb[1], pb[2] + 0.75], "size_lwh": [4.5, 1.8, 1.5],
                                    "yaw_rad": float(psi[0])})
     return _finish("urban", mb, cl, terrain, planes, static_objects, targets, target_tris,
-                   start_station=start, lane_offset=-1.75, cruise_mps=10.0,
+                   plane_triangles=plane_tris, start_station=start, lane_offset=-1.75,
+                   cruise_mps=10.0,
                    slow_zones=[(start + 110, start + 125, 4.0)], a_lat_max=2.5,
                    stops=[(s, None) for s in stops])
 
@@ -324,14 +472,16 @@ def _build_highway(route_length_m, rng):
     cl = Centerline(segs, smooth_m=20.0)
     terrain = Terrain(slope_e=0.015, slope_n=0.0, amp=1.0, wavelength=400.0)
     mb = MeshBuilder()
-    planes, targets, target_tris, static_objects = [], [], {}, []
+    planes, targets, target_tris, static_objects, plane_tris = [], [], {}, [], {}
     L = cl.length
     edge = 12.5
-    mb.add(*ribbon(cl, terrain, 0, L, [-edge, -6.0, 0.0, 6.0, edge], 0.0, step=2.0),
-           LABEL_GROUND, 0.12)
+    _add_planar(mb, planes, plane_tris,
+                *ribbon(cl, terrain, 0, L, [-edge, -6.0, 0.0, 6.0, edge], 0.0, step=2.0),
+                LABEL_GROUND, 0.12, "road", grid_cols=5)
     for side in (-1, 1):
-        mb.add(*ribbon(cl, terrain, 0, L, [side * edge, side * 20.0, side * 30.0], 0.0, step=2.0),
-               LABEL_GROUND, 0.2)
+        _add_planar(mb, planes, plane_tris,
+                    *ribbon(cl, terrain, 0, L, [side * edge, side * 20.0, side * 30.0], 0.0,
+                            step=2.0), LABEL_GROUND, 0.2, "verge", grid_cols=3)
         for lat in (0.5, 4.25, 8.0, 11.75):       # lane lines (dashed inner, solid edges)
             dashed = lat in (4.25, 8.0)
             step = 12.0 if dashed else None
@@ -371,9 +521,10 @@ def _build_highway(route_length_m, rng):
                    LABEL_STATIC, 0.35)
     # Noise barrier walls (planar on the straights).
     for side in (-1, 1):
-        _buildings(mb, planes, rng, cl, terrain, 0.0, L, side, 24.0, [])
+        _buildings(mb, planes, plane_tris, rng, cl, terrain, 0.0, L, side, 24.0, [])
     return _finish("highway", mb, cl, terrain, planes, static_objects, targets, target_tris,
-                   start_station=start, lane_offset=-6.125, cruise_mps=20.0, slow_zones=[],
+                   plane_triangles=plane_tris, start_station=start, lane_offset=-6.125,
+                   cruise_mps=20.0, slow_zones=[],
                    a_lat_max=2.0)
 
 
@@ -383,21 +534,21 @@ def _build_corridor(rng):
                     smooth_m=0.8)
     terrain = FlatTerrain()
     mb = MeshBuilder()
-    planes, targets, target_tris = [], [], {}
+    planes, targets, target_tris, plane_tris = [], [], {}, {}
     H, x0, xa, xb, y0, y1, ya = 3.0, -15.0, 34.0, 40.0, -3.0, 70.0, 3.0
     # x0: west end wall, walls y=y0 (x0..xb), y=ya (x0..xa), x=xa (ya..y1), x=xb (y0..y1), y=y1.
 
-    def vwall(p, q, refl=0.55):
-        c = [[p[0], p[1], 0.0], [q[0], q[1], 0.0], [q[0], q[1], H], [p[0], p[1], H]]
-        mb.add(*quad(c), LABEL_STATIC, refl)
-        planes.append(_plane_record(len(planes) + 1, c))
+    def surface(c, label, refl, kind):
+        plane_tris[len(planes) + 1] = mb.add(*quad(c), label, refl)
+        planes.append(_plane_record(len(planes) + 1, c, kind))
 
-    floor = [[x0, y0, 0.0], [xb, y0, 0.0], [xb, y1, 0.0], [x0, y1, 0.0]]
-    mb.add(*quad(floor), LABEL_GROUND, 0.3)
-    planes.append(_plane_record(len(planes) + 1, floor))
-    ceil = [[x0, y0, H], [x0, y1, H], [xb, y1, H], [xb, y0, H]]
-    mb.add(*quad(ceil), LABEL_STATIC, 0.6)
-    planes.append(_plane_record(len(planes) + 1, ceil))
+    def vwall(p, q, refl=0.55):
+        surface([[p[0], p[1], 0.0], [q[0], q[1], 0.0], [q[0], q[1], H], [p[0], p[1], H]],
+                LABEL_STATIC, refl, "wall")
+
+    surface([[x0, y0, 0.0], [xb, y0, 0.0], [xb, y1, 0.0], [x0, y1, 0.0]], LABEL_GROUND, 0.3,
+            "floor")
+    surface([[x0, y0, H], [x0, y1, H], [xb, y1, H], [xb, y0, H]], LABEL_STATIC, 0.6, "ceiling")
     vwall((x0, y0), (xb, y0))
     vwall((xb, y0), (xb, y1))
     vwall((xb, y1), (xa, y1))
@@ -419,7 +570,8 @@ def _build_corridor(rng):
         targets.append({"id": tid, "center_enu": c.tolist(), "normal_enu": nrm.tolist(),
                         "size_m": 0.6})
     return _finish("corridor", mb, cl, terrain, planes, [], targets, target_tris,
-                   start_station=2.0, lane_offset=0.0, cruise_mps=1.8, slow_zones=[],
+                   plane_triangles=plane_tris, start_station=2.0, lane_offset=0.0,
+                   cruise_mps=1.8, slow_zones=[],
                    a_lat_max=1.0)
 
 

@@ -11,6 +11,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from .config import EPOCH_NS
+from .world import PLANAR_TOLERANCE_M, PLANE_OBSERVATION_RULE, observe_planes
 
 log = logging.getLogger(__name__)
 
@@ -248,8 +249,11 @@ def write_truth(drive, truth_dir) -> dict:
         "laser": np.concatenate([s.laser for s in drive.scans]).astype(np.uint8)
         if drive.scans else np.zeros(0, np.uint8),
     }
+    plane_id = (np.concatenate([_plane_ids(s) for s in drive.scans]) if drive.scans
+                else np.zeros(0, np.int32))
     if cfg.full_truth and drive.scans:
         arrays["hit_enu"] = np.concatenate([s.hit_enu for s in drive.scans])
+        arrays["plane_id"] = plane_id
     np.savez_compressed(truth_dir / "points_truth.npz", **arrays)
     # Sensor truth (not in the contract; handy for sensor-level checks).
     imu = drive.imu
@@ -278,7 +282,9 @@ def write_truth(drive, truth_dir) -> dict:
         "gnss_outages_ns": [[int(drive.t_to_ns(a)), int(drive.t_to_ns(b))]
                             for a, b in drive.gnss_outages_s],
         "gnss_outage_mode": cfg.gnss_outage_mode, "gnss_frame_offset": list(cfg.gnss_frame_offset),
-        "planes": world.planes, "topics": TOPICS, "frames": FRAMES,
+        "planes": _observed_planes(world.planes, plane_id, drive.scans),
+        "planes_rule": {**PLANE_OBSERVATION_RULE, "planar_tolerance_m": PLANAR_TOLERANCE_M},
+        "topics": TOPICS, "frames": FRAMES,
         "lidar": {"model": lid.name, "rate_hz": lid.rate_hz, "n_columns": lid.n_columns,
                   "elevations_deg_firing_order": lid.elevations_deg.tolist(),
                   "rings_firing_order": lid.rings().tolist(),
@@ -301,3 +307,17 @@ def write_truth(drive, truth_dir) -> dict:
     (truth_dir / "scenario.json").write_text(json.dumps(scenario, indent=1))
     files["truth"] = str(truth_dir)
     return files
+
+
+def _plane_ids(scan) -> np.ndarray:
+    if scan.plane_id is None:
+        return np.full(len(scan.true_range_m), -1, np.int32)
+    return scan.plane_id.astype(np.int32)
+
+
+def _observed_planes(planes, plane_id, scans) -> list:
+    """The truth surfaces with their observation by the drive (``observe_planes``)."""
+    out = [dict(p) for p in planes]
+    hits = np.concatenate([s.hit_enu for s in scans]) if scans else np.zeros((0, 3))
+    observe_planes(out, plane_id, hits)
+    return out

@@ -1,12 +1,18 @@
 """End to end: `calibrate` recovers the simulator's TRUE lever arm and boresight.
 
-A calibration drive (urban, vlp16, `stops=3` scene: start + two stops reached in 55 s at
-headings 0 / 70 / -20 deg, 15 signalised plates per scene) is simulated; `process` (the
-georeference node, RTS-smoothed) produces the trajectory with the NOMINAL LiDAR mounting and
-the surveyed antenna lever arm; `calibrate` starts from the nominal calibration, measures
-each target's centre in the noisy scans (high-intensity returns near the predicted
-position) and pairs it with the surveyed plate centre and normal. Truth:
+A calibration drive (urban, vlp16, `stops=3` scene: the start + two 8 s stops reached in 66 s
+at headings 0 / 70 / -20 deg, 15 signalised plates per scene, nine of them 0.9 m plates tilted
+and turned away from the line of sight) is simulated; `process` (the georeference node,
+RTS-smoothed) produces the trajectory with the NOMINAL LiDAR mounting and the surveyed antenna
+lever arm; `calibrate` starts from the nominal calibration, segments each plate's returns in
+the noisy scans (high-intensity returns near the predicted position) and adjusts one
+point-to-plane equation per return against the surveyed plate planes. Truth:
 `truth/calibration_true.yaml` (never given to the commands).
+
+Two trajectories: the simulator's true one isolates what `calibrate` itself determines (target
+measurement + adjustment: the issue's 0.01 m / 0.01 deg are asserted); the fused RTK one adds
+the trajectory's own error at the scenes (1-3 cm, 0.01-0.05 deg, passed 1:1 into the
+calibration) and is asserted at what it meets, with sigmas that include it.
 """
 
 from __future__ import annotations
@@ -24,10 +30,21 @@ LEVER_TOL_M = 0.01       # issue 4: lever arm within 0.01 m per axis
 BORE_TOL_DEG = 0.01      # issue 4: boresight within 0.01 deg per axis
 
 
+def _errors(out: Path, true: dict):
+    res = yaml.safe_load(out.read_text())
+    adj = res["adjustment"]
+    lever_err = np.abs(np.subtract(res["lever_arm_m"], true["lever_arm_m"]))
+    bore_err = np.abs(np.subtract(res["boresight_rpy_deg"], true["boresight_rpy_deg"]))
+    print(out.name, "lever err (m)", lever_err, "sigma", adj["sigma"]["lever_arm_m"])
+    print(out.name, "boresight err (deg)", bore_err, "sigma", adj["sigma"]["boresight_rpy_deg"])
+    return adj, lever_err, bore_err
+
+
 @pytest.mark.slow
 def test_calibrate_recovers_true_mounting_on_simulated_calibration_drive(tmp_path: Path):
-    cfg = SimConfig(scenario="urban", sensor="vlp16", duration_s=55.0, seed=3, stops=3,
-                    speed_mps=16.0, lidar_rate_hz=5.0, horizontal_resolution_deg=0.4)
+    cfg = SimConfig(scenario="urban", sensor="vlp16", duration_s=66.0, seed=3, stops=3,
+                    stop_duration_s=8.0, speed_mps=16.0, lidar_rate_hz=5.0,
+                    horizontal_resolution_deg=0.4)
     drive_dir = tmp_path / "drive"
     write_drive(simulate_drive(cfg), drive_dir)
     truth = drive_dir / "truth"
@@ -39,6 +56,27 @@ def test_calibrate_recovers_true_mounting_on_simulated_calibration_drive(tmp_pat
     start = dict(nominal, gnss_lever_arm_m=true["gnss_lever_arm_m"])
     start_yaml = tmp_path / "start.yaml"
     start_yaml.write_text(yaml.safe_dump(start))
+    nom_lever_err = np.abs(np.subtract(nominal["lever_arm_m"], true["lever_arm_m"]))
+    nom_bore_err = np.abs(np.subtract(nominal["boresight_rpy_deg"], true["boresight_rpy_deg"]))
+    assert nom_lever_err.max() > 0.03 and nom_bore_err.max() > 0.3   # a real correction
+
+    # 1. the true trajectory: what the target measurement and the adjustment achieve
+    out = tmp_path / "cal_true_traj.yaml"
+    assert cli_main(["calibrate", "--truth", str(truth), "--trajectory",
+                     str(truth / "poses_base.tum"), "--bag", str(drive_dir), "--initial",
+                     str(start_yaml), "--out", str(out)]) == 0
+    adj, lever_err, bore_err = _errors(out, true)
+    assert adj["converged"] and adj["plane_points"] > 8000          # every plate return
+    assert 0.7 < adj["a_posteriori_sigma0"] < 1.3                  # the range noise model
+    # Measured: lever arm 0.3 / 0.0 / 0.3 mm, boresight 0.006 / 0.002 / 0.004 deg.
+    assert np.all(lever_err <= LEVER_TOL_M), lever_err
+    assert np.all(bore_err <= BORE_TOL_DEG), bore_err
+    assert np.all(lever_err < 4 * np.asarray(adj["sigma"]["lever_arm_m"]) + 1e-3)
+    assert np.all(bore_err < 4 * np.asarray(adj["sigma"]["boresight_rpy_deg"]) + 2e-3)
+
+    # 2. the fused RTS trajectory (what a user has), the start scene skipped (the underpass
+    # outage right after it leaves the smoothed attitude there ~0.09 deg off), the RTK
+    # trajectory's own uncertainty per scene given (2 cm / 3 cm / 0.01 deg floor)
     run_dir = tmp_path / "run"
     assert cli_main(["process", str(drive_dir), "--out", str(run_dir), "--nodes",
                      "georeference", "--calibration", str(start_yaml), "-p",
@@ -47,28 +85,19 @@ def test_calibrate_recovers_true_mounting_on_simulated_calibration_drive(tmp_pat
     out = tmp_path / "cal.yaml"
     assert cli_main(["calibrate", "--truth", str(truth), "--trajectory",
                      str(run_dir / "trajectory.tum"), "--bag", str(drive_dir), "--initial",
-                     str(start_yaml), "--out", str(out)]) == 0
-    res = yaml.safe_load(out.read_text())
-    adj = res["adjustment"]
-    lever_err = np.abs(np.subtract(res["lever_arm_m"], true["lever_arm_m"]))
-    bore_err = np.abs(np.subtract(res["boresight_rpy_deg"], true["boresight_rpy_deg"]))
-    nom_lever_err = np.abs(np.subtract(nominal["lever_arm_m"], true["lever_arm_m"]))
-    nom_bore_err = np.abs(np.subtract(nominal["boresight_rpy_deg"], true["boresight_rpy_deg"]))
-    print("lever err (m)", lever_err, "sigma", adj["sigma"]["lever_arm_m"])
-    print("boresight err (deg)", bore_err, "sigma", adj["sigma"]["boresight_rpy_deg"])
+                     str(start_yaml), "--skip-scenes", "0", "--pose-sigma", "0.02", "0.03",
+                     "0.01", "--out", str(out)]) == 0
+    adj, lever_err, bore_err = _errors(out, true)
     assert adj["converged"]
-    assert adj["observations"] >= 30                       # three scenes, ~11 plates each
-    assert nom_lever_err.max() > 0.03 and nom_bore_err.max() > 0.3   # a real correction
-    # Measured on this drive: lever arm 3.0 / 19.6 / 4.6 mm (sigma 4.8 / 4.9 / 9.0), boresight
-    # 0.030 / 0.015 / 0.027 deg (sigma 0.085 / 0.044 / 0.017). The issue's 0.01 m / 0.01 deg
-    # are NOT met on the simulated VLP-16 calibration drive (see docs/GEOREFERENCE.md);
-    # asserted is what is met with margin: cm-level lever arm, a boresight 10x better than
-    # the nominal one, and errors consistent with the formal sigmas.
-    assert np.all(lever_err < 2.5 * LEVER_TOL_M), lever_err
-    assert np.all(bore_err < 10 * BORE_TOL_DEG), bore_err
+    # Measured on this drive: lever arm 5.2 / 5.9 / 8.0 mm (sigma 14 / 15 / 23), boresight
+    # 0.007 / 0.006 / 0.040 deg (sigma 0.045 / 0.019 / 0.036): the yaw is the trajectory's
+    # heading error at the two stops (0.035 / 0.050 deg). The issue's 0.01 deg is NOT met
+    # on the fused RTK trajectory (docs/GEOREFERENCE.md); asserted is what is met: a lever
+    # arm within 0.01 m here (its honest sigma is 1.5-2.3 cm), a boresight 10x better than
+    # the nominal one, and errors consistent with the sigmas that include the trajectory.
+    assert np.all(lever_err < LEVER_TOL_M), lever_err
     assert np.all(bore_err < nom_bore_err / 8), bore_err
-    # The formal sigmas are meaningful: the true errors lie within 4 sigma.
-    assert np.all(lever_err < 4 * np.asarray(adj["sigma"]["lever_arm_m"]) + 1e-3)
-    assert np.all(bore_err < 4 * np.asarray(adj["sigma"]["boresight_rpy_deg"]) + 1e-3)
-    assert len(adj["residuals_m"]) == adj["observations"]
-    assert adj["residual_rms_m"] < 0.04                    # cm-level target centres
+    assert np.all(lever_err < 3 * np.asarray(adj["sigma"]["lever_arm_m"]))
+    assert np.all(bore_err < 3 * np.asarray(adj["sigma"]["boresight_rpy_deg"]))
+    assert np.all(np.asarray(adj["sigma"]["targets_only_lever_arm_m"])
+                  < np.asarray(adj["sigma"]["lever_arm_m"]) / 5)  # the trajectory dominates

@@ -210,7 +210,9 @@ def test_bad_inputs_rejected_with_reasons():
             ctx.inject("/gnss/fix", "sensor_msgs/msg/NavSatFix",
                        _fix(t_log, np.nan, 11.58, 520.0, 0.01), t_log)
             ctx.inject("/gnss/fix", "sensor_msgs/msg/NavSatFix",
-                       _fix(t_log, 48.1, 11.58, 520.0, 0.01, status=-1), t_log)
+                       _fix(t_log + 1000, 48.1, 11.58, 520.0, 0.01, status=-1), t_log)
+            # (a distinct stamp: the runtime rejects a repeated (frame, stamp) as
+            # duplicate_stamp before the node sees it)
             ctx.inject("/imu/data", "sensor_msgs/msg/Imu",
                        _imu(t_log - int(1e9), [0, 0, 9.8], [0, 0, 0]), t_log)
             ctx.inject("/imu/data", "sensor_msgs/msg/Imu",

@@ -15,7 +15,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from lidar_registration.calibration import ControlObservations, calibrate
+from lidar_registration.calibration import ControlObservations, PlaneObservations, calibrate
 from lidar_registration.georeference import CalibrationConfig
 from lidar_registration.se3 import PoseTrajectory
 
@@ -157,3 +157,112 @@ def test_plate_targets_ignore_the_in_plane_vertical_offset_of_the_centroid():
     assert naive.rms_m > 0.05                        # the centroid offsets are not noise
     d = res.as_yaml_dict()["adjustment"]
     assert len(d["residuals_m"]) == m and len(d["target_ids"]) == m
+
+
+def _plates(traj, seed=0, noise=0.01, n_per=60, stray=0):
+    """Returns on 12 surveyed 0.8 m plates (normals in many directions), seen in the static
+    scans of the four scenes with the TRUE mounting, ``noise`` along the line of sight;
+    ``stray`` bright returns off the plates (a neighbouring reflector inside the gate)."""
+    rng = np.random.default_rng(seed)
+    centers = np.column_stack([rng.uniform(-25, 25, 12), rng.uniform(-25, 25, 12),
+                               rng.uniform(0.5, 5.0, 12)])
+    az = rng.uniform(0, 2 * np.pi, 12)
+    el = np.radians(rng.uniform(-40, 40, 12))
+    normals = np.column_stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    side = np.cross([0.0, 0.0, 1.0], normals)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    up = np.cross(normals, side)
+    R_b, a = TRUE.R_base_lidar, np.asarray(TRUE.lever_arm_m)
+    st, pl, cm, nm, ids = [], [], [], [], []
+    for i in range(4):
+        t_true = T0 + int(round((i * 10.0 + 1.013) * 1e9))
+        rot, tr, _ = traj.interpolate(np.array([t_true]))
+        for j in range(12):
+            uv = rng.uniform(-0.4, 0.4, (n_per, 2))
+            p_map = centers[j] + uv[:, :1] * side[j] + uv[:, 1:] * up[j]
+            if stray and j == 0:
+                p_map[:stray] += normals[j] * 0.3                 # 30 cm in front of it
+            p_l = (rot.inv().apply(p_map - tr[0]) - a) @ R_b       # R_b^T per row
+            ray = p_l / np.linalg.norm(p_l, axis=1, keepdims=True)
+            p_l = p_l + ray * rng.normal(0, noise, (n_per, 1))
+            st.append(np.full(n_per, t_true))
+            pl.append(p_l)
+            cm.append(np.tile(centers[j], (n_per, 1)))
+            nm.append(np.tile(normals[j], (n_per, 1)))
+            ids.append(np.full(n_per, j + 1))
+    return PlaneObservations(np.concatenate(st), np.concatenate(pl), np.concatenate(cm),
+                             np.concatenate(nm), np.concatenate(ids), noise,
+                             0.8 / np.sqrt(2.0))
+
+
+def test_plane_points_recover_the_mounting_with_meaningful_sigmas():
+    traj, _ = _scenes()
+    planes = _plates(traj, noise=0.01)
+    res = calibrate(None, traj, NOMINAL, planes=planes)
+    lever_err = np.abs(np.subtract(res.calibration.lever_arm_m, TRUE.lever_arm_m))
+    bore_err = np.abs(np.subtract(res.calibration.boresight_rpy_deg, TRUE.boresight_rpy_deg))
+    assert res.success and res.n_plane_points >= 0.99 * len(planes)   # few rejected
+    assert np.all(lever_err < 0.003), lever_err
+    assert np.all(bore_err < 0.01), bore_err
+    assert np.all(lever_err < 4 * res.sigma["lever_arm_m"] + 1e-4)
+    assert np.all(bore_err < 4 * res.sigma["boresight_rpy_deg"] + 1e-4)
+    assert res.s0 == pytest.approx(1.0, rel=0.15)     # unit-less: the a-priori sigma was right
+    adj = res.as_yaml_dict()["adjustment"]
+    assert adj["plane_points"] == res.n_plane_points and len(adj["plane_targets"]) == 13
+    assert "a_posteriori_sigma0" in adj
+
+
+def test_plane_points_off_the_plate_are_rejected():
+    traj, _ = _scenes()
+    planes = _plates(traj, noise=0.005, stray=15)
+    res = calibrate(None, traj, NOMINAL, planes=planes)
+    assert res.plane_residuals[1][1] >= 4 * 15 * 0.9   # the stray returns of plate 1, 4 scenes
+    assert sum(v[1] for v in res.plane_residuals.values()) <= 4 * 15 + 5
+    assert np.all(np.abs(np.subtract(res.calibration.lever_arm_m, TRUE.lever_arm_m)) < 0.003)
+
+
+def test_pose_sigma_is_propagated_into_the_calibration_sigma():
+    """The trajectory's own error at each scene passes into the calibration: with a 2 cm /
+    0.02 deg pose sigma per scene, the lever-arm sigma is ~cm (four scenes), not the
+    sub-millimetre that the many returns alone suggest; the targets-only sigma is kept."""
+    traj, _ = _scenes()
+    planes = _plates(traj, noise=0.01)
+    plain = calibrate(None, traj, NOMINAL, planes=planes)
+    full = calibrate(None, traj, NOMINAL, planes=planes,
+                     pose_sigma=[0.02, 0.02, 0.03, 0.02, 0.02, 0.02])
+    assert np.all(full.sigma["lever_arm_m"] > 5 * plain.sigma["lever_arm_m"])
+    assert np.all(full.sigma["lever_arm_m"] > 0.005)
+    assert np.allclose(full.sigma["targets_only_lever_arm_m"], plain.sigma["lever_arm_m"])
+    # a callable gives the sigma per scene (e.g. from the run's trajectory.csv)
+    per = calibrate(None, traj, NOMINAL, planes=planes,
+                    pose_sigma=lambda t: [0.02, 0.02, 0.03, 0.02, 0.02, 0.02])
+    assert np.allclose(per.sigma["lever_arm_m"], full.sigma["lever_arm_m"])
+    # a scene's pose error passes into the solution like the sigma says: shift one scene
+    shifted = PlaneObservations(planes.stamps_ns, planes.points_lidar,
+                                planes.centers_map + np.where(
+                                    (planes.stamps_ns < T0 + int(10e9))[:, None],
+                                    [0.02, 0.0, 0.0], 0.0), planes.normals_map,
+                                planes.target_ids, planes.sigma_m, planes.half_extent_m)
+    moved = calibrate(None, traj, NOMINAL, planes=shifted)
+    d = np.abs(np.subtract(moved.calibration.lever_arm_m, plain.calibration.lever_arm_m))
+    assert d.max() > 0.002                              # ~2 cm / 4 scenes
+
+
+def test_plane_observations_json_and_validation():
+    doc = {"targets": [{"id": 1, "center_enu": [10.0, 0.0, 2.0], "normal_enu": [-1.0, 0, 0],
+                        "size_m": 0.6}],
+           "plane_observations": [{"stamp_ns": T0, "target_id": 1,
+                                   "points_lidar": [[9.0, 0.1, 0.2], [9.0, -0.1, 0.3]]},
+                                  {"stamp_ns": T0, "target_id": 7,      # unknown target
+                                   "points_lidar": [[1.0, 0.0, 0.0]]}]}
+    pl = PlaneObservations.from_json(doc, sigma_m=0.02)
+    assert len(pl) == 2 and pl.target_ids.tolist() == [1, 1]
+    assert pl.half_extent_m[0] == pytest.approx(0.6 / np.sqrt(2))
+    assert len(PlaneObservations.from_json({"targets": []})) == 0
+    with pytest.raises(ValueError):
+        PlaneObservations([T0], [[1.0, 0, 0]], [[0.0, 0, 0]], [[0.0, 0, 0]])  # zero normal
+    with pytest.raises(ValueError):
+        PlaneObservations([T0], [[1.0, 0, 0]], [[0.0, 0, 0]], [[1.0, 0, 0]], sigma_m=0.0)
+    traj, _ = _scenes()
+    with pytest.raises(ValueError):                       # 2 equations for 6 parameters
+        calibrate(None, traj, NOMINAL, planes=PlaneObservations.from_json(doc))

@@ -85,6 +85,28 @@ def test_per_point_time_moving_vehicle_matches_closed_form():
     assert np.abs(one - expected).max() > 1.0
 
 
+def test_node_blend_is_independent_of_point_order_and_chunking():
+    """Time-ordered points (a sweep) take the run-length path, shuffled ones the gather
+    path; clouds larger than one chunk and with invalid points mixed in: the same result,
+    within the node-blend + float32 bound of the exact Slerp."""
+    traj, _, _ = _rotating_traj()
+    rng = np.random.default_rng(3)
+    n = 50_000                                            # > 3 chunks
+    stamps = T0 + np.sort(rng.integers(200_000_000, 300_000_000, n))
+    p_L = rng.uniform(-100, 100, (n, 3)).astype(np.float32)
+    p_L[::997] = np.nan                                   # invalid points in between
+    T = CalibrationConfig(lever_arm_m=[0.4, -0.2, 1.3],
+                          boresight_rpy_deg=[0.3, -0.2, 0.4]).T_base_lidar
+    exact, ok = georeference_points(traj, p_L, stamps, T, slice_s=0.0)
+    fast, ok_f = georeference_points(traj, p_L, stamps, T, slice_s=0.0002)
+    perm = rng.permutation(n)
+    shuf, ok_s = georeference_points(traj, p_L[perm], stamps[perm], T, slice_s=0.0002)
+    assert (ok == ok_f).all() and (ok_s == ok[perm]).all() and (~ok).sum() == len(p_L[::997])
+    assert np.isnan(fast[~ok]).all() and np.isfinite(fast[ok]).all()
+    assert np.abs(fast[ok] - exact[ok]).max() < 3e-5
+    assert np.abs(shuf[ok_s] - fast[perm][ok_s]).max() < 1e-9
+
+
 def test_clock_offset_shifts_the_pose_time():
     traj, omega, v = _rotating_traj()
     p_L = np.array([[20.0, 0.0, 0.0]])

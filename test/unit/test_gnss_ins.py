@@ -87,8 +87,11 @@ def test_lever_arm_is_applied():
     assert _rms(e_bad[-1000:]) > 0.5  # ignoring a 1.2 m vertical lever puts the base 1.2 m up
 
 
-def test_outage_dead_reckoning_and_smoothing():
-    cfg = FusionConfig(**CFG, store_for_smoothing=True)
+@pytest.mark.parametrize("tau", [0.0, 2.0])
+def test_outage_dead_reckoning_and_smoothing(tau):
+    """Dead reckoning through a 10 s outage and its smoothing, also with the Gauss-Markov
+    GNSS error state (18 states, the smoother carries them)."""
+    cfg = FusionConfig(**CFG, store_for_smoothing=True, gnss_error_tau_s=tau)
     sy, f, rej = _run(gs.turning(), duration=40.0, cfg=cfg, outage=(20.0, 30.0))
     assert not rej
     assert len(f.outages) == 1 and f.outages[0][1] > 0
@@ -273,3 +276,64 @@ def test_gate_lockout_recovers():
     assert reasons[:4] == ["innovation_gate"] * 4
     assert f.stats.get("gate_resets", 0) >= 1
     assert None in reasons[4:]
+
+
+def test_gauss_markov_gnss_error_keeps_the_covariance_honest():
+    """RTK-like fixes whose error is correlated over 2 s (sigma 2 cm), vehicle at rest: the
+    white-noise model averages the 150 fixes as if independent (its sigma ~1 cm, its error
+    up to 2 cm here); the Gauss-Markov error state (``gnss_error_tau_s``) keeps a larger
+    sigma that covers the error (measured: sigma 16 / 16 / 15 mm, error 3-4 mm)."""
+    import dataclasses
+
+    sy = gs.make(gs.static(), duration_s=30.0, fix_sigma=0.02, seed=5, yaw0=0.7,
+                 gnss_lever=(0, 0, 1.2), **NOISY)
+    rng = np.random.default_rng(11)
+    phi = math.exp(-0.2 / 2.0)                         # 5 Hz fixes, tau 2 s
+    err = np.zeros((len(sy.fix_t_ns), 3))
+    e = 0.02 * rng.standard_normal(3)
+    for k in range(len(err)):
+        e = phi * e + 0.02 * math.sqrt(1 - phi * phi) * rng.standard_normal(3)
+        err[k] = e
+    truth_fix = sy.fix_enu - (sy.fix_enu - sy.fix_enu.mean(axis=0))  # static antenna
+    sy = dataclasses.replace(sy, fix_enu=truth_fix + err)
+    out = {}
+    for tau in (0.0, 2.0):
+        f = GnssInsFusion(FusionConfig(**CFG, initial_yaw_deg=math.degrees(0.7),
+                                       gnss_error_tau_s=tau), gnss_lever_arm_m=(0, 0, 1.2))
+        # fixes + GNSS velocity (zero, 2 cm/s: the receiver sees the vehicle stand still)
+        ev = [(int(t), 0, i) for i, t in enumerate(sy.imu_t_ns)]
+        ev += [(int(t), 1, i) for i, t in enumerate(sy.fix_t_ns)]
+        for t, kind, i in sorted(ev):
+            if kind == 0:
+                assert f.add_imu(t, sy.accel[i], sy.gyro[i]) is None
+            else:
+                assert f.add_fix(t, sy.fix_enu[i], np.eye(3) * 4e-4, status=2,
+                                 covariance_type=2) is None
+                assert f.add_velocity(t, np.zeros(3), np.eye(3) * 4e-4) is None
+        tr = f.trajectory()
+        _, _, _, dp = gs.errors(tr, sy)
+        out[tau] = (np.abs(dp[-1]), tr.sigmas[-1, :3])
+    (e_w, s_w), (e_gm, s_gm) = out[0.0], out[2.0]
+    assert np.all(s_gm > 1.4 * s_w) and np.all(s_gm > 0.01)
+    assert np.all(e_gm < 3 * s_gm)                     # the GM sigma covers the error
+    assert np.linalg.norm(e_gm) < 2 * np.linalg.norm(e_w) + 0.005   # no worse an estimate
+
+
+def test_gauss_markov_error_estimate_decays_between_fixes():
+    """The GNSS error estimate is a Gauss-Markov process: without fixes its nominal value
+    decays as exp(-t / tau) (a re-anchoring after an outage must not leave a lasting
+    offset in the GNSS error state, which would shift every later position)."""
+    sy = gs.make(gs.straight(), duration_s=8.0, gnss_lever=LEVER, seed=1)
+    f = GnssInsFusion(FusionConfig(**CFG, gnss_error_tau_s=2.0), gnss_lever_arm_m=LEVER)
+    gs.feed(f, sy)
+    assert f.initialised and f.nx == 18
+    f.gb = np.array([0.3, -0.2, 0.1])
+    t, dt = int(sy.imu_t_ns[-1]), 5_000_000
+    for k in range(1, 801):                                # 4 s of IMU, no fixes
+        assert f.add_imu(t + k * dt, sy.accel[-1], sy.gyro[-1]) is None
+    assert np.allclose(f.gb, np.array([0.3, -0.2, 0.1]) * np.exp(-4.0 / 2.0), rtol=1e-3)
+    assert GnssInsFusion(FusionConfig(**CFG)).nx == 15     # off by default: 15 states
+    with pytest.raises(ValueError):
+        FusionConfig(gnss_error_tau_s=-1.0)
+    with pytest.raises(ValueError):
+        FusionConfig(gnss_error_correlated_fraction=1.0)
