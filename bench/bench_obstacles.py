@@ -61,18 +61,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     scene = _scene(0)
     cases = {}
-    frames = [scene.scan("4layer", noise_m=0.03, seed=i).points for i in range(6)]
-    pts4 = np.vstack(frames)
-    cases["4layer_x6"] = (pts4, "4layer", 6, np.repeat(np.arange(6), [len(f) for f in frames]))
-    cases["vlp16"] = (scene.scan("vlp16", noise_m=0.02).points, "vlp16", 1, None)
-    big = scene.scan("hdl64", noise_m=0.02).points
-    reps = int(np.ceil(130_000 / len(big)))
-    big = np.vstack([big] * reps)[:130_000] + np.random.default_rng(1).normal(0, 0.005,
-                                                                             (130_000, 3))
-    cases["cloud_130k"] = (big, "hdl64", 1, None)
+    scans = [scene.scan("4layer", noise_m=0.03, seed=i) for i in range(6)]
+    pts4 = np.vstack([f.points for f in scans])
+    cases["4layer_x6"] = (pts4, "4layer", 6,
+                          np.repeat(np.arange(6), [len(f.points) for f in scans]),
+                          np.concatenate([f.ring for f in scans]))
+    v16 = scene.scan("vlp16", noise_m=0.02)
+    cases["vlp16"] = (v16.points, "vlp16", 1, None, v16.ring)
+    h64 = scene.scan("hdl64", noise_m=0.02)
+    reps = int(np.ceil(130_000 / len(h64.points)))
+    big = np.vstack([h64.points] * reps)[:130_000] + np.random.default_rng(1).normal(
+        0, 0.005, (130_000, 3))
+    cases["cloud_130k"] = (big, "hdl64", 1, None, np.tile(h64.ring, reps)[:130_000])
 
     rows = []
-    for name, (pts, pattern, n_frames, age) in cases.items():
+    for name, (pts, pattern, n_frames, age, ring) in cases.items():
         pts = pts.astype(np.float32)
         mode = "forward" if pattern == "4layer" else "360"
         cfg = ObstacleDetectionConfig(mode=mode, ground=GroundConfig(
@@ -81,27 +84,29 @@ def main(argv=None) -> int:
         stamp = [1_700_000_000_000_000_000]
 
         def detect_and_track(pts=pts, cfg=cfg, tracker=tracker, n_frames=n_frames, age=age,
-                             stamp=stamp):
-            det = detect_obstacles(pts, cfg, n_frames=n_frames, point_age=age)
+                             ring=ring, stamp=stamp):
+            det = detect_obstacles(pts, cfg, n_frames=n_frames, point_age=age,
+                                   point_ring=ring)
             stamp[0] += 100_000_000
             tracker.update(stamp[0], det.centers, det.sizes, det.yaws)
             return det
 
         det = detect_and_track()
         wall, cpu = _best(detect_and_track, args.repeat)
-        g_wall, _ = _best(lambda pts=pts, cfg=cfg: classify_ground(pts, cfg.ground),
-                          args.repeat)
+        g_wall, _ = _best(lambda pts=pts, cfg=cfg, ring=ring, age=age: classify_ground(
+            pts, cfg.ground, ring=ring, frame_index=age), args.repeat)
         # full node path on the replay backend (PointCloud2 in, four outputs)
         from lidar_registration.nodes.obstacle_detection import ObstacleDetectionNode
 
         ctx = ReplayContext()
         node = ObstacleDetectionNode(context=ctx, parameter_overrides={  # noqa: F841 (kept)
             "mode": mode, "ground.sensor_height_m": PATTERNS[pattern].height_m})
-        dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")]
+        dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")]
         if age is not None:
             dt.append(("age", "u1"))
         arr = np.zeros(len(pts), dtype=dt)
         arr["x"], arr["y"], arr["z"] = pts.T
+        arr["ring"] = ring
         if age is not None:
             arr["age"] = age
         t_ns = [2_000_000_000_000_000_000]

@@ -20,6 +20,7 @@ obstacle_detection:
     min_cells: 2
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     gap_fill_lateral: false        # ... also sideways (y); false: along x only
+    gap_fill_weak: true            # ... also cells with non-ground points below the threshold
     split_oversize: true           # a too-large bridged component: its own cells' parts
     split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
@@ -29,7 +30,9 @@ obstacle_detection:
     min_newest_points: 1           # an object needs points of the newest frame (no ghosts)
     box_max_age: 0                 # >= 0: boxes from fused frames up to this age; -1: all
     box_min_points: 3
+    ground_roi_margin_m: 2.0       # >= 0: classify ground only in the grid extent + this
     age_field: age
+    ring_fields: [ring, layer]     # point field of the scan line (ground occluder test)
     reflectance_field: intensity
     reflectance_scale: 1.0         # reflectance = field / scale, in [0, 1]
     base_height_m: 0.55            # base_link above the road (the simulator's vehicle);
@@ -57,6 +60,8 @@ obstacle_detection:
       level_ring_rise_m: 0.3       # ... a one-ring first line at most this off level
       compact_max_coverage: 0.0    # > 0 (0.3 for spinning sensors): a far line on a short
       compact_min_range_m: 30.0    # ... arc (a car's ring) is no road
+      lowest_line_fraction: 0.25   # > 0: from lowest_line_min_range_m on, the road is the
+      lowest_line_min_range_m: 30.0  # ... lowest line with this fraction of the best count
       neighbour_sectors: 2         # a sector with no road yet borrows +-N sectors' line
       sector_outlier_deg: 1.0      # a sector pitch this far from its neighbours' median
       fit_max_points: 12000        # fit on a subsample (thinning points nearer than ...)
@@ -66,6 +71,13 @@ obstacle_detection:
       step_height_m: 0.0           # > 0: candidates above their 3x3 cells' lowest point (off)
       step_cell_m: 0.25
       step_extent_m: 60.0
+      occluder_height_m: 0.35      # > 0: a candidate its own ring shows this far above the
+      occluder_min_range_m: 20.0   # ... road (the ring reaches the road farther beside it)
+      occluder_max_range_m: 200.0  # ... tested between these ranges
+      occluder_window_deg: 10.0    # ... farthest return of the ring within +-this azimuth
+      occluder_gap_far: true       # ... azimuths without a return count as beyond range
+      occluder_gap_window_deg: 5.0 # ... within +-this
+      occluder_gap_range_m: 100.0  # ... taken as this range (about the sensor's range)
       use_reflectance: false       # keep bright points (lane marks) in the histogram
       reflectance_threshold: 0.8
       zvar_cell_m: 0.5             # zvar method only

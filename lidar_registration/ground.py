@@ -61,6 +61,8 @@ __all__ = [
 _LOG = logging.getLogger(__name__)
 
 METHODS = ("line_sweep", "zvar")
+# the elevation spread (tan, std) within one scan line above which it is taken for no ring
+_RING_MAX_SPREAD_TAN = math.tan(math.radians(1.0))
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,13 @@ class GroundConfig:
     less than this fraction of the sector's azimuth span (a car's ring, not a road ring)
     is no road: the road continues, the arc's points are not ground; 0: off."""
     compact_min_range_m: float = 30.0
+    lowest_line_fraction: float = 0.25
+    """> 0: in bands from ``lowest_line_min_range_m`` on, the road is the *lowest* swept line
+    with at least this fraction of the best line's count (and ``min_support``), not the
+    line with most points: beyond the last road ring an object's lowest ring (a car's
+    bumper, a parked car's side) outnumbers the far road ring behind it, yet lies above
+    it (the ground is the lowest surface); 0: the line with most points (the method)."""
+    lowest_line_min_range_m: float = 30.0
     neighbour_sectors: int = 2
     sector_outlier_deg: float = 1.0
     """A sector's road pitch deviating more than this from its neighbours' median is
@@ -134,6 +143,29 @@ class GroundConfig:
     ground (curb faces; also sidewalk edges, so off by default); 0 disables."""
     step_cell_m: float = 0.25
     step_extent_m: float = 60.0
+    occluder_height_m: float = 0.35
+    """> 0 (needs a ring/layer field): a ground candidate beyond ``occluder_min_range_m``
+    that its own ring (scan line) shows to be more than this above the road is no road.
+    A downward ring meets the road at the range ``R`` where it reaches it; a return of
+    the same ring at a nearer range ``r`` (elevation ``e``) is ``(R - r) tan|e|`` above
+    that road. ``R`` is the farthest return of the ring within ``occluder_window_deg``
+    of azimuth. A grazing ring on the lowest decimetres of a parked car at 45 m lies within
+    the road tolerance of the road line, but the same ring reaches the road metres
+    farther beside the car; a sidewalk (0.15 m) stays below the threshold; 0: off."""
+    occluder_min_range_m: float = 20.0
+    occluder_max_range_m: float = 200.0
+    """Only candidates from ``occluder_min_range_m`` up to this range are tested."""
+    occluder_window_deg: float = 10.0
+    """Azimuth half-window (deg) in which the ring's farthest return is sought."""
+    occluder_gap_far: bool = True
+    occluder_gap_window_deg: float = 5.0
+    """Half-window (deg) of such a gap's influence."""
+    occluder_gap_range_m: float = 100.0
+    """The range taken for such a gap (about the sensor's maximum range)."""
+    """Azimuths (1-degree bins) where a ring has no return at all, between azimuths where it
+    has returns, count as beyond the sensor's range (a downward ring without a return did
+    not meet the road within range); False: they are ignored (a sensor with dropouts on
+    dark surfaces)."""
     use_reflectance: bool = False
     """Keep high-reflectance points (lane markings) in the histogram regardless of height."""
     reflectance_threshold: float = 0.8
@@ -261,15 +293,23 @@ def _height_and_pitch(
 
 def classify_ground(
     points: np.ndarray, config: GroundConfig, reflectance: np.ndarray | None = None,
-    sensor_height_m: float | None = None,
+    sensor_height_m: float | None = None, roi: np.ndarray | None = None,
+    ring: np.ndarray | None = None, frame_index: np.ndarray | None = None,
 ) -> GroundResult:
     """Classify every point of ``points`` (N, 3) as ground or not (see module doc).
 
     ``sensor_height_m`` overrides ``config.sensor_height_m`` as the prior (e.g. from
     TF or a running estimate); with ``config.estimate_sensor_height`` the scan refines
-    it. ``reflectance`` (N,) in [0, 1] is used when ``config.use_reflectance``.
+    it (from the whole cloud). ``reflectance`` (N,) in [0, 1] is used when
+    ``config.use_reflectance``. ``roi`` (N,) bool: classify only these points (e.g. the
+    elevation grid's extent: the road profile is chained outward from the vehicle, so
+    points beyond do not change it); the others are not ground, with a NaN height.
+    ``ring`` (N,) int: the scan line (laser ring, layer) of every point, and for a fused
+    cloud ``frame_index`` (N,) its source frame: used by the occluder test
+    (``config.occluder_height_m``).
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    n = pts.shape[0]
     prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     valid = _finite_rows(pts)
     if config.estimate_sensor_height:
@@ -277,21 +317,142 @@ def classify_ground(
         h, lane_tan = _height_and_pitch(pts, prior, config.height_search_m)
     else:
         h, lane_tan = prior, None
+    sub = None
+    if roi is not None:
+        roi = np.asarray(roi, dtype=bool).reshape(-1) & valid
+        if not roi.all():
+            sub = np.flatnonzero(roi)
+    p_in = pts if sub is None else pts[sub]
+    v_in = valid if sub is None else np.ones(sub.size, dtype=bool)
+    refl = reflectance
+    if refl is not None and sub is not None:
+        refl = np.asarray(refl).reshape(-1)[sub]
     if config.method == "zvar":
-        res = zvar_ground(pts, config, valid=valid, sensor_height_m=h)
+        res = zvar_ground(p_in, config, valid=v_in, sensor_height_m=h)
     else:
-        res = line_sweep_ground(pts, config, reflectance=reflectance, valid=valid,
+        res = line_sweep_ground(p_in, config, reflectance=refl, valid=v_in,
                                 sensor_height_m=h, start_tan=lane_tan)
     if config.step_height_m > 0.0 or config.column_height_m > 0.0:
         # heights above the fitted road (overhead structure above column_top_m ignored)
         z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
-        local = local_structure_points(pts[:, :2], z_local, res.is_ground,
+        local = local_structure_points(p_in[:, :2], z_local, res.is_ground,
                                        config.step_cell_m, config.step_extent_m,
                                        config.step_height_m, config.column_height_m,
                                        cand_top=config.ground_tolerance_m)
         res.is_ground &= ~local
         res.profile["n_local_structure_points"] = int(np.count_nonzero(local))
+    if config.occluder_height_m > 0.0 and ring is not None:
+        x_min = None
+        if sub is not None:
+            x_min = float(pts[sub, 0].min()) - 5.0 if sub.size else None
+        occ = ring_occluders(pts, valid, ring, frame_index, config, x_min_m=x_min)
+        occ_in = occ if sub is None else occ[sub]
+        hit = occ_in & res.is_ground
+        res.is_ground &= ~occ_in
+        # an occluder is above the road by at least the tolerance (the grid counts it)
+        res.height_m = np.where(hit, np.maximum(res.height_m, config.ground_tolerance_m),
+                                res.height_m)
+        res.profile["n_occluder_points"] = int(np.count_nonzero(hit))
+    if sub is not None:
+        is_ground = np.zeros(n, dtype=bool)
+        height = np.full(n, np.nan)
+        is_ground[sub] = res.is_ground
+        height[sub] = res.height_m
+        res.is_ground, res.height_m, res.valid = is_ground, height, valid
+        res.profile["n_classified"] = int(sub.size)
     return res
+
+
+def ring_occluders(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
+                   frame_index: np.ndarray | None, config: GroundConfig,
+                   x_min_m: float | None = None) -> np.ndarray:
+    """Points that their own ring shows to stand above the road (see
+    :attr:`GroundConfig.occluder_height_m`).
+
+    Per (source frame, ring) and 1-degree azimuth bin the farthest return below the
+    sensor origin (z < 0) is kept (one ``np.maximum.at``), a maximum filter over
+    ``±occluder_window_deg`` gives ``R``; a point at range ``r`` >= ``occluder_min_range_m``
+    with ``(R - r) · (-z / r) > occluder_height_m`` is flagged. No loop over points.
+    ``x_min_m``: only points with x at least this are tested and used (the region of
+    interest's rear edge minus the window).
+    """
+    n = pts.shape[0]
+    out = np.zeros(n, dtype=bool)
+    ring = np.asarray(ring).reshape(-1)
+    if ring.size != n or n == 0:
+        return out
+    with np.errstate(invalid="ignore"):
+        sel = valid & (pts[:, 2] < 0.0)
+        if x_min_m is not None:     # only points ahead of x_min_m are tested and used
+            sel &= pts[:, 0] >= x_min_m
+        if ring.dtype.kind == "f":  # a float ring field: NaN rings take no part
+            sel &= np.isfinite(ring)
+    idx = np.flatnonzero(sel)
+    if idx.size < 3:
+        return out
+    # single precision is plenty for 1-degree bins and decimetre heights
+    x, y, z = (pts[idx, k].astype(np.float32) for k in range(3))
+    r = np.hypot(x, y)
+    grp = ring[idx].astype(np.int64)
+    if grp.min() < 0 or grp.max() > 4095:       # not a small ring index: renumber
+        grp = np.unique(grp, return_inverse=True)[1].reshape(-1)
+    if frame_index is not None and np.asarray(frame_index).size == n:
+        fr = np.asarray(frame_index).reshape(-1)[idx]
+        fr = np.nan_to_num(fr, nan=-1.0).astype(np.int64) if fr.dtype.kind == "f" else \
+            fr.astype(np.int64)
+        if fr.min() < 0 or fr.max() > 255:
+            fr = np.unique(fr, return_inverse=True)[1].reshape(-1)
+        grp = grp + (int(grp.max()) + 1) * fr
+    # the returns beyond the tested range's start give the farthest return per bin (a
+    # nearer one is never farther than a tested point); all returns of the rings that
+    # have such returns tell which bins have a return at all (a steep ring that meets the
+    # road within the range has nothing to test and is skipped)
+    is_far = r >= config.occluder_min_range_m
+    if not is_far.any():
+        return out
+    ring_far = np.bincount(grp[is_far], minlength=int(grp.max()) + 1) > 0
+    use = np.flatnonzero(ring_far[grp])
+    is_far_u = is_far[use]
+    use = np.concatenate([use[is_far_u], use[~is_far_u]])   # the far ones first
+    far_pts = use[: int(np.count_nonzero(is_far_u))]
+    grp = grp[use]
+    n_bins = 360
+    abin = np.minimum(((np.arctan2(y[use], x[use]) + math.pi) * (n_bins / (2.0 * math.pi))
+                       ).astype(np.int64), n_bins - 1)
+    n_grp = int(grp.max()) + 1
+    cell = grp * n_bins + abin
+    nf = far_pts.size
+    far = np.zeros(n_grp * n_bins, dtype=np.float32)
+    np.maximum.at(far, cell[:nf], r[far_pts])
+    if config.occluder_gap_far:
+        # no return at all in a bin between bins with returns: the rays went beyond range
+        has = (np.bincount(cell, minlength=n_grp * n_bins) > 0).reshape(n_grp, n_bins)
+        inner = (np.cumsum(has, axis=1) > 0) & (np.cumsum(has[:, ::-1], axis=1)[:, ::-1] > 0)
+        gap = inner & ~has
+    half = max(int(round(config.occluder_window_deg)), 0)
+    far = ndimage.maximum_filter1d(far.reshape(n_grp, n_bins), size=2 * half + 1, axis=1,
+                                   mode="wrap").reshape(-1)
+    if config.occluder_gap_far:
+        gh = max(int(round(config.occluder_gap_window_deg)), 0)
+        near_gap = ndimage.maximum_filter1d(gap, size=2 * gh + 1, axis=1, mode="wrap")
+        far = np.where(near_gap.reshape(-1), np.maximum(far, config.occluder_gap_range_m),
+                       far)
+    rf, zf = r[far_pts], z[far_pts]
+    tan_e = -zf / np.maximum(rf, 1e-6)
+    above = (far[cell[:nf]] - rf) * tan_e
+    # a scan line has one elevation: a group whose returns spread over more than ~1 deg
+    # is no ring (a constant or broken ring field): no evidence, nothing flagged
+    g_far = grp[:nf]
+    cnt = np.bincount(g_far, minlength=n_grp).astype(np.float64)
+    s1 = np.bincount(g_far, weights=tan_e, minlength=n_grp)
+    s2 = np.bincount(g_far, weights=tan_e.astype(np.float64) ** 2, minlength=n_grp)
+    mean = s1 / np.maximum(cnt, 1.0)
+    spread = np.sqrt(np.maximum(s2 / np.maximum(cnt, 1.0) - mean ** 2, 0.0))
+    one_line = spread <= _RING_MAX_SPREAD_TAN
+    flag = (one_line[g_far] & (rf <= config.occluder_max_range_m)
+            & (above > config.occluder_height_m))
+    out[idx[far_pts[flag]]] = True
+    return out
 
 
 def _finite_rows(pts: np.ndarray) -> np.ndarray:
@@ -466,7 +627,11 @@ def line_sweep_ground(
             outside &= anchored[:, None]
             counts[outside] = -1
             nb[outside] = -1
-            best = _plateau_centre(counts)
+            if config.lowest_line_fraction > 0.0 and r_k >= config.lowest_line_min_range_m:
+                best = _lowest_plateau(counts, config.lowest_line_fraction,
+                                       config.min_support)
+            else:
+                best = _plateau_centre(counts)
             sup = np.maximum(counts[all_rows, best], 0)
             nb_best = _plateau_centre(nb)
             nb_sup = nb[all_rows, nb_best]
@@ -595,6 +760,26 @@ def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_d
     tan = np.where(bad, med, tan)
     off = np.where(bad, 0.0, off)
     return tan, off, trusted & ~bad
+
+
+def _lowest_plateau(counts: np.ndarray, fraction: float, min_support: int) -> np.ndarray:
+    """Per row, the plateau centre of the lowest-pitch run of bins whose count reaches
+    ``max(fraction * row max, min_support)`` (rows without such a bin: the usual
+    :func:`_plateau_centre`). Within that run, the middle of its maximal counts."""
+    mx = counts.max(axis=1, keepdims=True)
+    thr = np.maximum(fraction * mx, min_support)
+    ok = counts >= thr
+    has = ok.any(axis=1)
+    i0 = np.argmax(ok, axis=1)
+    n_bins = counts.shape[1]
+    idx = np.arange(n_bins)[None, :]
+    # the run of qualifying bins starting at i0
+    after = ~ok & (idx > i0[:, None])
+    i1 = np.where(after.any(axis=1), np.argmax(after, axis=1), n_bins)
+    in_run = (idx >= i0[:, None]) & (idx < i1[:, None])
+    masked = np.where(in_run, counts, -1)
+    centre = _plateau_centre(masked)
+    return np.where(has, centre, _plateau_centre(counts))
 
 
 def _plateau_centre(counts: np.ndarray) -> np.ndarray:

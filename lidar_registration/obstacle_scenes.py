@@ -58,10 +58,11 @@ class Box:
 
 @dataclass
 class Scan:
-    """Points (N, 3) in the sensor frame, per-point labels, and the ray hit mask."""
+    """Points (N, 3) in the sensor frame, per-point labels and ring (layer) index."""
 
     points: np.ndarray
     labels: np.ndarray
+    ring: np.ndarray | None = None
 
 
 @dataclass
@@ -167,4 +168,5 @@ class Scene:
             lut[g] = lab
         gid = np.where(hit, gid, max(ids) + 1).astype(np.int64)
         labels = lut[np.clip(gid, 0, lut.size - 1)]
-        return Scan(points=pts[hit], labels=labels[hit])
+        ring = np.broadcast_to(np.arange(len(el), dtype=np.uint16), A.shape).reshape(-1)
+        return Scan(points=pts[hit], labels=labels[hit], ring=ring[hit])

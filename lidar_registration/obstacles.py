@@ -96,6 +96,10 @@ class ObstacleDetectionConfig:
     """Unobserved cells bridge sideways (y) too; False: only along x (the gaps between a
     scanner's rings on one object, and its shadow, lie along the range, mostly x ahead: a
     pedestrian's shadow on a wall beside him no longer joins the two)."""
+    gap_fill_weak: bool = True
+    """Cells with non-ground points below the density threshold bridge like unobserved
+    cells (a sparse ring along a car's side leaves obstacle cells and thinner cells
+    between them); False: only unobserved cells bridge."""
     split_oversize: bool = True
     """A component joined through unobserved cells (``gap_fill_cells``) that no box within
     the size limits can hold is split into its obstacle cells' own components (a row of
@@ -117,8 +121,16 @@ class ObstacleDetectionConfig:
     newest positions of a moving object), when it has ``box_min_points`` of them; -1:
     from all fused points (the method)."""
     box_min_points: int = 3
+    ground_roi_margin_m: float = 2.0
+    """>= 0: the ground is classified only within the grid's extent plus this margin
+    (``points/ground`` then covers that region; the sensor height still comes from the
+    whole cloud); < 0: the whole cloud (slower: a spinning sensor's points behind and
+    beside the grid)."""
     age_field: str = "age"
     """Point field telling the source frame of each fused point (number of frames)."""
+    ring_fields: list[str] = field(default_factory=lambda: ["ring", "layer"])
+    """Point fields tried (in order) for the scan line of each point (the ground's
+    occluder test, ``ground.occluder_height_m``)."""
     reflectance_field: str = "intensity"
     reflectance_scale: float = 1.0
     """Divide the reflectance field by this to get [0, 1] (e.g. 255 for uint8)."""
@@ -203,19 +215,29 @@ class Detection:
 def detect_obstacles(
     points: np.ndarray, config: ObstacleDetectionConfig, n_frames: int = 1,
     reflectance: np.ndarray | None = None, sensor_height_m: float | None = None,
-    point_age: np.ndarray | None = None,
+    point_age: np.ndarray | None = None, point_ring: np.ndarray | None = None,
 ) -> Detection:
     """Run steps 3-6 on ``points`` (N, 3) in a vehicle frame (x forward, z up).
 
     ``n_frames``: how many frames were fused into the cloud (scales the density
     threshold). ``sensor_height_m``: prior height of the frame origin above the road
     (default ``config.ground.sensor_height_m``). ``point_age`` (N,): source frame of
-    each fused point (0 newest), used by ``box_max_age``. Non-finite points are ignored.
+    each fused point (0 newest), used by ``box_max_age``; ``point_ring`` (N,): the scan
+    line of each point (the ground's occluder test). Non-finite points are ignored.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
+    roi = None
+    if config.ground_roi_margin_m >= 0.0:
+        # the road profile is chained outward from the vehicle: points beyond the grid
+        # (plus a margin) change nothing inside it; only these are classified
+        m = config.ground_roi_margin_m
+        with np.errstate(invalid="ignore"):
+            roi = ((pts[:, 0] >= config.x_min_m - m) & (pts[:, 0] <= config.range_ahead_m + m)
+                   & (np.abs(pts[:, 1]) <= config.lateral_m + m))
     ground = classify_ground(pts, config.ground, reflectance=reflectance,
-                             sensor_height_m=sensor_height_m)
+                             sensor_height_m=sensor_height_m, roi=roi, ring=point_ring,
+                             frame_index=point_age)
     thr = density_threshold_for(config, n_frames)
     nx, ny = config.grid_shape
     grid = np.full((nx, ny), GRID_UNKNOWN, dtype=np.int8)
@@ -257,6 +279,8 @@ def detect_obstacles(
         # roof, occluded by the object) connect its parts; observed free cells do not
         # geodesic dilation: grow only through unobserved cells
         unknown = ~seen.reshape(nx, ny)
+        if config.gap_fill_weak:
+            unknown = unknown | (count > 0).reshape(nx, ny)
         grow = eight if config.gap_fill_lateral else np.array([[0, 1, 0]] * 3, bool)
         connect = ndimage.binary_dilation(obstacle, grow, iterations=config.gap_fill_cells,
                                           mask=unknown | obstacle)

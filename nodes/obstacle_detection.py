@@ -144,6 +144,11 @@ class ObstacleDetectionNode(Node):
             ok = np.isfinite(age) if age.dtype.kind == "f" else np.ones(age.size, bool)
             if ok.any():
                 n_frames = int(np.clip(np.nanmax(age[ok]), 0, 1000)) + 1
+        ring = None
+        for name in cfg.ring_fields:
+            if name in dtype.names and arr.size:
+                ring = np.asarray(arr[name])
+                break
         refl = None
         if cfg.ground.use_reflectance and cfg.reflectance_field in dtype.names:
             refl = np.asarray(arr[cfg.reflectance_field], dtype=float) / cfg.reflectance_scale
@@ -155,7 +160,8 @@ class ObstacleDetectionNode(Node):
                 self.get_logger().info(f"ground prior from TF: frame origin "
                                        f"{self.height_prior:.2f} m above the road")
         det = detect_obstacles(xyz, cfg, n_frames=n_frames, reflectance=refl,
-                               sensor_height_m=self.height_prior, point_age=age)
+                               sensor_height_m=self.height_prior, point_age=age,
+                               point_ring=ring)
         # a running estimate of the sensor height: slow exponential smoothing
         if det.ground.valid.any():
             self.height_prior = 0.8 * self.height_prior + 0.2 * det.ground.sensor_height_m

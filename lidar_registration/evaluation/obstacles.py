@@ -8,6 +8,9 @@ scans), and the simulator truth. Figures (all dotted names ``obstacles.*``):
   50 m) with at least ``MIN_RETURNS`` LiDAR returns in the fused window (the sum of
   their ``n_returns`` over the fused scans), matched one-to-one to a detection; also
   per class and motion (``recall.car.static``, ``recall.pedestrian.moving``, ...);
+  ``recall_newest5`` (and ``_strict``): the same over the objects that also have at
+  least ``MIN_RETURNS_NEWEST`` (5) returns in the evaluated (newest) scan, a tighter
+  reading of "at least a few returns";
 - ``precision``: detections that match any true object, over detections that match an
   object or hit nothing real. A detection is *matched* when its centre is within
   ``1 m`` of the true centre, or the ground-plane IoU of the two oriented boxes is
@@ -28,7 +31,9 @@ scans), and the simulator truth. Figures (all dotted names ``obstacles.*``):
   ``obstacle_detection`` parameters, the node's ground prior from ``base_height_m`` and
   ``/tf_static``) on every raw scan of ``output.mcap``, whose point order is the truth
   order; this is single-scan accuracy (the node classifies fused clouds with the same
-  code). ``ground_accuracy_min`` is the worst scan;
+  code), over the whole scan (the node classifies only the grid's extent), with the
+  scan's ring/layer field for the occluder test. ``ground_accuracy_min`` is the worst
+  scan;
 - ``velocity_rmse_mps``: tracked moving true objects (confirmed tracks matched to a
   moving object), the track's horizontal velocity against the true velocity, in
   ENU. A track in ``map`` is compared directly; in ``odom`` the odom axes are taken
@@ -54,6 +59,7 @@ __all__ = ["box_corners", "box_iou", "compute", "match_detections"]
 log = logging.getLogger(__name__)
 
 MIN_RETURNS = 10
+MIN_RETURNS_NEWEST = 5
 MAX_RANGE_M = 50.0
 CENTER_TOL_M = 1.0
 IOU_MIN = 0.3
@@ -155,7 +161,7 @@ def _ground_accuracy(run_dir: Path, truth: Any, cfg: Any) -> dict[str, float]:
     from lidar_registration.ground import classify_ground
     from lidar_registration.io.bags import BagReader
     from lidar_registration.msgs import stamp_to_ns
-    from lidar_registration.msgs.pointcloud2 import read_xyz
+    from lidar_registration.msgs.pointcloud2 import read_points, read_xyz
 
     bag = run_dir / "output.mcap"
     if not bag.exists():
@@ -178,7 +184,12 @@ def _ground_accuracy(run_dir: Path, truth: Any, cfg: Any) -> dict[str, float]:
         xyz, _mask = read_xyz(msg, skip_nans=False)
         if len(xyz) != len(label):
             continue
-        res = classify_ground(xyz, cfg.ground, sensor_height_m=prior)
+        ring = None
+        if cfg.ground.occluder_height_m > 0.0:
+            arr = read_points(msg).reshape(-1)
+            names = arr.dtype.names or ()
+            ring = next((np.asarray(arr[f]) for f in cfg.ring_fields if f in names), None)
+        res = classify_ground(xyz, cfg.ground, sensor_height_m=prior, ring=ring)
         prior = 0.8 * prior + 0.2 * res.sensor_height_m
         v = res.valid
         good = int(np.count_nonzero(res.is_ground[v] == (label[v] == LABEL_GROUND)))
@@ -234,7 +245,8 @@ def _truth_objects_at(truth: Any, stamp_true_ns: int, scan_k: int, n_fused: int,
         out.append({"id": o["id"], "class": o["class"], "moving": bool(o.get("moving")),
                     "center": c, "xy": c[:2], "lw": lw, "yaw": yaw, "velocity": v[:2],
                     "xy_sweep": c[:2] - 0.5 * move, "lw_sweep": lw_sweep,
-                    "returns": returns.get(o["id"], 0)})
+                    "returns": returns.get(o["id"], 0),
+                    "returns_newest": int(o.get("n_returns", 0))})
     return out
 
 
@@ -278,6 +290,7 @@ def compute(run_dir, truth) -> dict[str, Any]:
     scan_stamps = np.asarray(truth.scan_stamps_ns, dtype=np.int64)
     period_ns = int(np.median(np.diff(scan_stamps))) if scan_stamps.size > 1 else 100_000_000
     n_truth = n_hit = n_hit_strict = 0
+    n_truth5 = n_hit5 = n_hit5_strict = 0
     tp = fp = tp_strict = fp_strict = n_static = 0
     by_class_n: dict[str, int] = {}
     by_class_hit: dict[str, int] = {}
@@ -316,6 +329,18 @@ def compute(run_dir, truth) -> dict[str, Any]:
             eligible.append(j)
         m = match_detections(dets, objs)
         ms = match_detections(dets, objs, strict=True)
+        # the tighter reading of "a few returns": also >= 5 in the evaluated (newest) scan
+        el5 = [j for j in eligible if objs[j]["returns_newest"] >= MIN_RETURNS_NEWEST]
+        n_truth5 += len(el5)
+        for mat, strict in ((m, False), (ms, True)):
+            if el5:
+                sub5 = mat[:, el5]
+                r5, c5 = linear_sum_assignment(~sub5)
+                h5 = int(np.count_nonzero(sub5[r5, c5]))
+                if strict:
+                    n_hit5_strict += h5
+                else:
+                    n_hit5 += h5
         for mat, strict in ((m, False), (ms, True)):
             sub = mat[:, eligible] if eligible else np.zeros((len(dets), 0), bool)
             hits = 0
@@ -375,6 +400,9 @@ def compute(run_dir, truth) -> dict[str, Any]:
     out["obstacles.n_truth"] = n_truth
     out["obstacles.recall"] = n_hit / n_truth if n_truth else None
     out["obstacles.recall_strict"] = n_hit_strict / n_truth if n_truth else None
+    out["obstacles.n_truth_newest5"] = n_truth5
+    out["obstacles.recall_newest5"] = n_hit5 / n_truth5 if n_truth5 else None
+    out["obstacles.recall_newest5_strict"] = n_hit5_strict / n_truth5 if n_truth5 else None
     for key in sorted(by_class_n):
         out[f"obstacles.recall.{key}"] = by_class_hit.get(key, 0) / by_class_n[key]
         out[f"obstacles.n_truth.{key}"] = by_class_n[key]

@@ -171,3 +171,93 @@ def test_compact_far_arc_is_not_road():
     res = classify_ground(pts, GroundConfig(sensor_height_m=1.8, compact_max_coverage=0.3))
     assert not res.is_ground[is_car].any()
     assert res.is_ground[~is_car][: len(road)].mean() > 0.995
+
+
+def test_lowest_line_takes_the_far_road_ring_not_a_car_ring():
+    """Beyond the last near ring a far band holds a car's ring (many points, 0.3 m above
+    the road) and the road's own ring farther out (fewer points): the line with most
+    points is the car ring; the lowest line with enough support is the road."""
+    radii = np.array([6.7, 7.8, 9.3, 11.2, 14.0, 18.5, 27.4])
+    road = _rings(radii, -1.8 - 0.01 * radii)
+    # the car ring lies on the road line continued; the road there is below it (a crest)
+    car = _rings([44.0], -1.8 - 0.44, az_span=(np.radians(-4), np.radians(4)), n=120)
+    far = _rings([55.0], -1.8 - 0.55 - 0.45, az_span=(np.radians(-5), np.radians(5)), n=40)
+    pts = np.vstack([road, car, far])
+    is_car = np.r_[np.zeros(len(road), bool), np.ones(len(car), bool),
+                   np.zeros(len(far), bool)]
+    base = classify_ground(pts, GroundConfig(sensor_height_m=1.8, lowest_line_fraction=0.0,
+                                             occluder_height_m=0.0))
+    assert base.is_ground[is_car].mean() > 0.5        # the most-points line: the car
+    res = classify_ground(pts, GroundConfig(sensor_height_m=1.8, lowest_line_fraction=0.25,
+                                            occluder_height_m=0.0))
+    assert not res.is_ground[is_car].any()
+    assert res.is_ground[~is_car].mean() > 0.99
+
+
+@pytest.mark.parametrize(("grade", "x_car"), [(-0.05, 40.0), (-0.05, 50.0), (-0.07, 45.0)])
+def test_ring_occluder_finds_a_car_bumper_on_a_downhill(grade, x_car):
+    """A car at 45 m on a road falling away ahead: its only returns (the grazing -3 deg
+    ring on its lowest decimetres) lie on the road line continued from the near rings;
+    the same ring reaches the road metres farther beside the car, so its own ring shows
+    it above the road. Without the ring index the test cannot run."""
+    scene = Scene(boxes=[Box(x_car, 0.5, 4.5, 1.8, 1.5, label=1001)], slope_start_m=15.0,
+                  slope_grade=grade, slope_transition_m=30.0)
+    scan = scene.scan("vlp16")
+    car = scan.labels >= 1000
+    cfg = GroundConfig(sensor_height_m=PATTERNS["vlp16"].height_m)
+    assert car.sum() >= 8
+    plain = classify_ground(scan.points, cfg)
+    assert plain.is_ground[car].mean() > 0.9
+    res = classify_ground(scan.points, cfg, ring=scan.ring)
+    assert not res.is_ground[car].any()
+    assert res.profile["n_occluder_points"] >= car.sum()
+    assert res.is_ground[scan.labels == 0].mean() > 0.97
+    off = classify_ground(scan.points, GroundConfig(
+        sensor_height_m=PATTERNS["vlp16"].height_m, occluder_height_m=0.0), ring=scan.ring)
+    assert off.is_ground[car].mean() > 0.9
+
+
+@pytest.mark.parametrize("pattern", ["vlp16", "4layer", "hdl64"])
+def test_ring_occluder_keeps_a_flat_street_with_curbs(pattern):
+    """Flat road, curbs and sidewalks, cars: no road or sidewalk point is taken for an
+    occluder (the sidewalk's 0.15 m is below the threshold; the rays beyond the scene's
+    edge have no return, which counts as beyond range only up to the gap range)."""
+    scene = Scene(boxes=[Box(30.0, -4.0, 4.5, 1.8, 1.5, label=1001),
+                         Box(45.0, 0.0, 4.5, 1.8, 1.5, label=1002)], curb_y_m=5.5)
+    scan = scene.scan(pattern, noise_m=0.02)
+    cfg = GroundConfig(sensor_height_m=PATTERNS[pattern].height_m)
+    plain = classify_ground(scan.points, cfg)
+    res = classify_ground(scan.points, cfg, ring=scan.ring)
+    ground = scan.labels == 0
+    assert res.is_ground[ground].mean() >= plain.is_ground[ground].mean() - 0.002
+    assert res.is_ground[~ground].mean() <= plain.is_ground[~ground].mean()
+
+
+def test_roi_classifies_only_the_region_and_keeps_its_result():
+    """Ground classified only inside a region: the same labels there as on the whole
+    cloud (the profile is chained outward), the rest not ground with a NaN height."""
+    scene = Scene(boxes=[Box(15.0, 1.0, 4.5, 1.8, 1.5, label=1001)], curb_y_m=5.5)
+    scan = scene.scan("vlp16", noise_m=0.02)
+    cfg = GroundConfig(sensor_height_m=PATTERNS["vlp16"].height_m)
+    p = scan.points
+    roi = (p[:, 0] > -2.0) & (p[:, 0] < 52.0) & (np.abs(p[:, 1]) < 12.0)
+    full = classify_ground(p, cfg)
+    part = classify_ground(p, cfg, roi=roi)
+    inner = roi & (p[:, 0] > 0.0) & (np.abs(p[:, 1]) < 10.0)
+    assert (part.is_ground[inner] == full.is_ground[inner]).mean() > 0.995
+    assert not part.is_ground[~roi].any()
+    assert np.isnan(part.height_m[~roi]).all()
+    assert part.valid.all() and part.profile["n_classified"] == int(roi.sum())
+
+
+def test_ring_field_of_any_kind_never_crashes():
+    """Float rings with NaN, huge or negative values, a ring array of the wrong length:
+    the occluder test renumbers, skips or ignores them, it never raises."""
+    scan = Scene(boxes=[Box(45.0, 0.0, 4.5, 1.8, 1.5, label=1001)]).scan("vlp16")
+    cfg = GroundConfig(sensor_height_m=PATTERNS["vlp16"].height_m)
+    nan_rings = scan.ring.astype(float)
+    nan_rings[::5] = np.nan
+    for ring in (nan_rings, np.full(scan.ring.size, np.nan), np.full(scan.ring.size, 7e4),
+                 -scan.ring.astype(np.int32), scan.ring[:10]):
+        res = classify_ground(scan.points, cfg, ring=ring)
+        assert res.is_ground[scan.labels == 0].mean() > 0.98

@@ -290,3 +290,28 @@ def test_two_bridged_parked_cars_longer_than_a_car_are_split():
     near = [_nearest(split, (x - 1.5, 5.0)) for x in xs]
     assert near[0][0] != near[1][0] and all(d < 2.5 for _, d in near)
     assert split.sizes[:, 0].max() <= 4.8
+
+
+def test_weak_cells_bridge_a_sparse_car_side():
+    """A car's side seen by one ring at 40 m: dense cells alternate with cells holding a
+    single non-ground point. With ``gap_fill_weak`` the thin cells join the dense ones into
+    one object; without, each dense cell is a one-cell component (below ``min_cells``)."""
+    gx, gy = np.meshgrid(np.arange(0.1, 50.0, 0.3), np.arange(-9.9, 10.0, 0.35))
+    road = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)]
+    keep = ~((road[:, 0] > 39.5) & (road[:, 0] < 44.5) & (np.abs(road[:, 1] - 5.0) < 0.6))
+    side = []
+    for k, x0 in enumerate(np.arange(39.6, 44.4, 0.6)):     # one 0.6 m cell each
+        n = 5 if k % 2 == 0 else 1
+        side.append(np.c_[x0 + 0.05 + 0.1 * np.arange(n), np.full(n, 5.1),
+                          np.full(n, -1.2)])
+    pts = np.vstack([road[keep]] + side)
+    cfg = ObstacleDetectionConfig(mode="forward", density_threshold=4,
+                                  ground=GroundConfig(sensor_height_m=1.8,
+                                                      estimate_sensor_height=False))
+    on = detect_obstacles(pts, cfg, n_frames=6)
+    off = detect_obstacles(pts, ObstacleDetectionConfig(
+        mode="forward", density_threshold=4, gap_fill_weak=False, ground=cfg.ground),
+        n_frames=6)
+    assert off.n_objects == 0
+    assert on.n_objects == 1
+    assert abs(on.centers[0, 0] - 42.0) < 1.0 and on.sizes[0, 0] > 3.5
