@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 import traceback
+import zlib
 from collections import defaultdict, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -229,8 +230,10 @@ def _header_problem(msg: Any, recent: deque) -> tuple[str, str] | None:
 
     ``bad_stamp``: ``nanosec`` outside [0, 1e9) (a malformed Time, never normalised
     silently). ``duplicate_stamp``: the same (frame_id, stamp) as one of the last
-    ``RECENT_STAMPS`` messages received on this topic (a re-sent message is processed
-    once, by every node). Messages without a header pass.
+    ``RECENT_STAMPS`` messages received on this topic, and for messages with a ``data``
+    payload (clouds) the same payload too (its length and a CRC of its first and last
+    64 KiB: some drivers stamp several different sweeps alike, which is no duplicate), so
+    a re-sent message is processed once, by every node. Messages without a header pass.
     """
     header = getattr(msg, "header", None)
     stamp = getattr(header, "stamp", None)
@@ -239,7 +242,14 @@ def _header_problem(msg: Any, recent: deque) -> tuple[str, str] | None:
     nanosec = int(stamp.nanosec)
     if not 0 <= nanosec < 1_000_000_000:
         return "bad_stamp", f"header.stamp.nanosec = {nanosec} outside [0, 1e9)"
-    key = (str(header.frame_id), int(stamp.sec) * 1_000_000_000 + nanosec)
+    key: tuple = (str(header.frame_id), int(stamp.sec) * 1_000_000_000 + nanosec)
+    data = getattr(msg, "data", None)
+    if data is not None:
+        try:
+            view = memoryview(data).cast("B")
+            key += (len(view), zlib.crc32(view[-65536:], zlib.crc32(view[:65536])))
+        except (TypeError, ValueError):
+            key += (id(data),)
     if key in recent:
         return "duplicate_stamp", f"'{key[0]}' at {key[1]} ns received twice"
     recent.append(key)
@@ -544,7 +554,7 @@ class Node:
         label = topic
         internal = not accounted
 
-        recent: deque[tuple[str, int]] = deque(maxlen=RECENT_STAMPS)
+        recent: deque[tuple] = deque(maxlen=RECENT_STAMPS)
 
         def wrapped(msg: Any) -> None:
             if internal:

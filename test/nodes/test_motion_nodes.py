@@ -197,7 +197,8 @@ def test_deskew_node_rejects_bad_clouds_with_reasons(drive):
                            data=good.data, is_dense=True)
     run.ctx.inject("/points", "sensor_msgs/msg/PointCloud2", bad, T0)
     long_pts = np.ones((10, 3))
-    long = _cloud(long_pts, T0 + np.arange(10) * 100_000_000, T0, VELODYNE)
+    # its own stamp: a second cloud stamped T0 would be rejected as a duplicate first
+    long = _cloud(long_pts, T0 + np.arange(10) * 100_000_000, T0 + 1_000_000, VELODYNE)
     run.ctx.inject("/points", "sensor_msgs/msg/PointCloud2", long, T0 + 1)
     acc = run.motion.inputs.as_dict()["points"]
     assert acc["rejected"] == 2

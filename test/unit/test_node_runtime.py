@@ -280,3 +280,23 @@ def test_exception_after_settling_is_counted_not_hidden():
     assert acc["used"] == 3 and acc["callback_errors"] == 1 and node.inputs.balanced()
     values = {kv.key: kv.value for kv in node.diagnostics.status_message().values}
     assert values["input /s callback errors"] == "1"
+
+
+def test_header_check_duplicates_and_malformed_stamps():
+    """The runtime's pre-check: a re-sent cloud is a duplicate; a different cloud with the
+    same stamp (drivers that stamp sweeps alike) is not; nanosec >= 1e9 is bad_stamp."""
+    from collections import deque
+
+    from lidar_registration.faults import velodyne_cloud
+    from lidar_registration.runtime.node import RECENT_STAMPS, _header_problem
+
+    recent: deque = deque(maxlen=RECENT_STAMPS)
+    a = velodyne_cloud(10**18, seed=1)
+    b = velodyne_cloud(10**18, seed=2)  # same stamp and frame, other points
+    assert _header_problem(a, recent) is None
+    assert _header_problem(b, recent) is None
+    assert _header_problem(a, recent)[0] == "duplicate_stamp"
+    assert _header_problem(velodyne_cloud(10**18 + 1, seed=1), recent) is None
+    bad = velodyne_cloud(10**18 + 2)
+    bad.header.stamp.nanosec = 1_500_000_000
+    assert _header_problem(bad, recent)[0] == "bad_stamp"
