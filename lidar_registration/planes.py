@@ -78,10 +78,12 @@ class PlanarMapConfig:
     seed_cell_m: float = 0.6         # 2-D connectivity cell of the seed component ...
     seed_cell_per_m: float = 0.04    # ... grown with the range (scan-line spacing)
     seed_max_rms_factor: float = 0.7  # a seed's rms distance to its plane <= this * sigma
-    seed_ransac_iterations: int = 100
+    seed_ransac_iterations: int = 200  # 100: seeds on poorer hypotheses, wider count spread
     seed_min_incidence: float = 0.015  # median |cos| of the ray-normal angle of a seed's
     #                                    points (grazing below ~0.9 deg: scan-line artefacts)
     seed_radius_m: float = 10.0      # seeds are fitted in a neighbourhood of this radius
+    seed_min_radius_m: float = 2.5   # ... halved while too thick, down to this (curved
+    #                                    façades / ground: 10, 5, 2.5 m tiles)
     seed_max_per_step: int = 8
     max_rms_factor: float = 1.25     # surfaces thicker than this * sigma are removed
     close_rms_factor: float = 0.8    # thicker than this * sigma: the surface stops growing
@@ -99,7 +101,8 @@ class PlanarMapConfig:
     #                                    quarter of that (slow platforms; 0: off)
 
     def __post_init__(self) -> None:
-        positive = ("sigma_m", "z_max_m", "voxel_m", "seed_cell_m", "merge_offset_m")
+        positive = ("sigma_m", "z_max_m", "voxel_m", "seed_cell_m", "merge_offset_m",
+                    "seed_radius_m", "seed_min_radius_m")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"planes.{name} must be > 0, got {getattr(self, name)}")
@@ -603,8 +606,8 @@ class OnlinePlanarMap:
         """Seed new surfaces from the unexplained active points. True if any was added.
 
         A seed is fitted in a ``seed_radius_m`` neighbourhood of a random unexplained
-        point; when that fit is too thick (a curved surface: a façade along a bend), once
-        more in half the radius around the same point.
+        point; while that fit is too thick (a curved surface: a façade along a bend), again
+        in half the radius around the same point, down to ``seed_min_radius_m``.
         """
         c = self.config
         pool = np.flatnonzero(ml_idx < 0)
@@ -641,8 +644,8 @@ class OnlinePlanarMap:
             W = np.full(1, float(len(Q)))
             mu, vals, vecs = _fit_scatter(W, Q.sum(axis=0)[None], (Q.T @ Q)[None])
             if np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m \
-                    and radius == c.seed_radius_m:
-                radius = 0.5 * c.seed_radius_m      # curved? try a smaller tile here
+                    and 0.5 * radius >= c.seed_min_radius_m:
+                radius *= 0.5                       # curved? try a smaller tile here
                 continue
             centre = None
             pool = np.setdiff1d(pool, members, assume_unique=True)

@@ -318,6 +318,29 @@ def test_curved_ground_is_continued_not_lost():
     assert all(p.rms_m <= 1.25 * 0.03 for p in m.planes)
 
 
+def _curved_facade_map(seed_min_radius_m, seed):
+    """A façade along a bend (radius 40 m, 30 m long, 6 m tall) passed from 15 m."""
+    rng = np.random.default_rng(seed)
+    m = OnlinePlanarMap(PlanarMapConfig(seed_min_radius_m=seed_min_radius_m))
+    radius = 40.0
+    for k in range(6):
+        ang = rng.uniform(-0.15 * 100 / radius, 0.15 * 100 / radius, 3000)
+        r = radius + rng.normal(0, 0.01, len(ang))
+        pts = np.c_[r * np.cos(ang), r * np.sin(ang), rng.uniform(0, 6, len(ang))]
+        m.update(pts, np.array([radius - 15.0, 2.0 * k - 5, 1.5]))
+    return m
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_curved_facade_seeds_in_smaller_tiles(seed):
+    """10 m and 5 m seed tiles of a façade along a bend are too thick; halving once more
+    (2.5 m tiles) seeds it; stopping at 5 m (the former rule) leaves it mostly unexplained."""
+    assert _curved_facade_map(2.5, seed).explained_fraction > 0.95
+    assert _curved_facade_map(5.0, seed).explained_fraction < 0.5
+    with pytest.raises(ValueError):
+        PlanarMapConfig(seed_min_radius_m=0.0)
+
+
 def test_sim_returns_carry_their_surface_and_the_observation():
     """Each simulated return knows its truth surface (the hit lies on that plane); the
     writer's observation marks the corridor's surfaces seen from the drive as counted."""
