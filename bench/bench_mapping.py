@@ -70,11 +70,14 @@ def bench_timing(n_scans: int) -> dict:
         scans = [cast_scan(scene, T, model, rng=rng) for T in poses]
         mapper = Mapper(MapBuildingConfig())
         times = []
-        cov = np.diag([1.5**2, 1.5**2, 2.0**2, 1e-4, 1e-4, 1e-4])
+        # SPS position, a converged INS attitude (0.05 deg: below start_attitude_sigma_deg)
+        cov = np.diag([1.5**2, 1.5**2, 2.0**2] + [np.deg2rad(0.05) ** 2] * 3)
+        cpu = []
         for i, (T, s) in enumerate(zip(poses, scans, strict=True)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             mapper.process(i * 100_000_000, s @ T[:3, :3].T + T[:3, 3], T, cov)
             times.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
         t_lo = []
         lo = Mapper(MapBuildingConfig(input_mode="sensor"))
         for i, s in enumerate(scans):
@@ -84,6 +87,7 @@ def bench_timing(n_scans: int) -> dict:
         row = {"points_per_scan": float(np.mean([len(s) for s in scans])),
                "ours_georef_ms_mean": float(np.mean(times[3:])),
                "ours_georef_ms_median": float(np.median(times[3:])),
+               "ours_georef_cpu_ms_mean": float(np.mean(cpu[3:])),
                "ours_lidar_odometry_ms_mean": float(np.mean(t_lo[3:]))}
         kiss = _kiss(max_range, deskew=False)  # the synthetic scans are motion-free
         if kiss is not None:
@@ -238,12 +242,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--timing-scans", type=int, default=60)
     ap.add_argument("--max-scans", type=int, default=None)
-    ap.add_argument("--skip-drive", action="store_true")
+    ap.add_argument("--skip-drive", action="store_true",
+                    help="timing only; the drive parts of an existing results file are kept")
     args = ap.parse_args(argv)
     from lidar_registration.evaluation.truth import load_truth
 
-    res: dict = {"kiss_icp_available": _kiss(100.0) is not None}
+    res: dict = {}
+    old = RESULTS / "bench_mapping.json"
+    if args.skip_drive and old.exists():
+        res = json.loads(old.read_text())
+    res["kiss_icp_available"] = _kiss(100.0) is not None
+    # the machine may be shared: the load average next to the timing
+    res["timing_loadavg_1min"] = [round(os.getloadavg()[0], 2)]
     res["timing"] = bench_timing(args.timing_scans)
+    res["timing_loadavg_1min"].append(round(os.getloadavg()[0], 2))
     if not args.skip_drive:
         drive = args.drive or _simulate(Path(f"/tmp/bench_mapping_urban_{args.seed}"),
                                         args.duration, args.seed)

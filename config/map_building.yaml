@@ -27,7 +27,7 @@ map_building:
       max_correspondence_m: 1.0
       max_iterations: 20
       relative_rmse: 1.0e-05
-      max_source_points: 2000
+      max_source_points: 1500
       kernel: tukey                  # tukey | huber | cauchy | gm | l2
       kernel_scale_m: 0.3
       normals_knn: 12
@@ -43,11 +43,13 @@ map_building:
       ground_zvar_m2: 0.01
     planes:
       enabled: false                 # online EM planar map (issue 8): map/planes, planes.json
+      keyframe_distance_m: 2.0       # EM update when the vehicle moved this far (keyframes)
+      keyframe_max_skip: 3           # ... or after 3 skipped keyframes (slow platforms)
     min_range_m: 2.0
     max_range_m: 80.0
     local_map_radius_m: 40.0         # ICP target around the vehicle
     target_voxel_m: 0.6
-    target_update_distance_m: 6.0
+    target_update_distance_m: 10.0
     target_update_scans: 20
     min_fitness: 0.3                 # below: ICP rejected, pose predicted (coarse retried)
     icp_sigma_floor_m: 0.02
@@ -63,8 +65,12 @@ map_building:
     reanchor_step_m: 0.05            # max GNSS pull per scan (re-anchoring without tearing)
     reanchor_step_deg: 0.05
     outage_prior: constant_velocity  # constant_velocity | georeferenced (INS) in outages
+    icp_init: constant_velocity      # ICP start with GNSS: LiDAR constant velocity | prior
     deskew: true                     # sensor-frame input with point times
+    start_attitude_sigma_deg: 0.3    # the map starts once the prior's attitude sigma is below
+    start_max_wait_s: 10.0           # ... or this long after the first prior (INS alignment)
     coarse_enabled: true
     coarse_every_scans: 10
+    quality_every_scans: 5           # q_a / q_r (registration quality indexes) cadence
     keyframe_distance_m: 1.0
     max_path_poses: 100000

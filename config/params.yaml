@@ -61,6 +61,8 @@ georeference:
       fix_vertical_factor: 2.0
       fix_min_sigma_m: 0.005
       fix_gate_chi2: 40.0
+      gnss_error_tau_s: 0.0      # > 0: Gauss-Markov GNSS error state (correlation time, s)
+      gnss_error_correlated_fraction: 0.9
       use_gnss_velocity: true
       gnss_velocity_sigma_mps: 0.05
       odometry_mode: outage      # always | outage | never
@@ -145,6 +147,7 @@ obstacle_detection:
     min_cells: 2
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     gap_fill_lateral: false        # ... also sideways (y); false: along x only
+    gap_fill_weak: true            # ... also cells with non-ground points below the threshold
     split_oversize: true           # a too-large bridged component: its own cells' parts
     split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
@@ -154,7 +157,9 @@ obstacle_detection:
     min_newest_points: 1           # an object needs points of the newest frame (no ghosts)
     box_max_age: 0                 # >= 0: boxes from fused frames up to this age; -1: all
     box_min_points: 3
+    ground_roi_margin_m: 2.0       # >= 0: classify ground only in the grid extent + this
     age_field: age
+    ring_fields: [ring, layer]     # point field of the scan line (ground occluder test)
     reflectance_field: intensity
     reflectance_scale: 1.0         # reflectance = field / scale, in [0, 1]
     base_height_m: 0.55            # base_link above the road (the simulator's vehicle);
@@ -182,6 +187,8 @@ obstacle_detection:
       level_ring_rise_m: 0.3       # ... a one-ring first line at most this off level
       compact_max_coverage: 0.0    # > 0 (0.3 for spinning sensors): a far line on a short
       compact_min_range_m: 30.0    # ... arc (a car's ring) is no road
+      lowest_line_fraction: 0.25   # > 0: from lowest_line_min_range_m on, the road is the
+      lowest_line_min_range_m: 30.0  # ... lowest line with this fraction of the best count
       neighbour_sectors: 2         # a sector with no road yet borrows +-N sectors' line
       sector_outlier_deg: 1.0      # a sector pitch this far from its neighbours' median
       fit_max_points: 12000        # fit on a subsample (thinning points nearer than ...)
@@ -191,6 +198,13 @@ obstacle_detection:
       step_height_m: 0.0           # > 0: candidates above their 3x3 cells' lowest point (off)
       step_cell_m: 0.25
       step_extent_m: 60.0
+      occluder_height_m: 0.35      # > 0: a candidate its own ring shows this far above the
+      occluder_min_range_m: 20.0   # ... road (the ring reaches the road farther beside it)
+      occluder_max_range_m: 200.0  # ... tested between these ranges
+      occluder_window_deg: 10.0    # ... farthest return of the ring within +-this azimuth
+      occluder_gap_far: true       # ... azimuths without a return count as beyond range
+      occluder_gap_window_deg: 5.0 # ... within +-this
+      occluder_gap_range_m: 100.0  # ... taken as this range (about the sensor's range)
       use_reflectance: false       # keep bright points (lane marks) in the histogram
       reflectance_threshold: 0.8
       zvar_cell_m: 0.5             # zvar method only
@@ -238,7 +252,7 @@ map_building:
       max_correspondence_m: 1.0
       max_iterations: 20
       relative_rmse: 1.0e-05
-      max_source_points: 2000
+      max_source_points: 1500
       kernel: tukey                  # tukey | huber | cauchy | gm | l2
       kernel_scale_m: 0.3
       normals_knn: 12
@@ -254,11 +268,13 @@ map_building:
       ground_zvar_m2: 0.01
     planes:
       enabled: false                 # online EM planar map (issue 8): map/planes, planes.json
+      keyframe_distance_m: 2.0       # EM update when the vehicle moved this far (keyframes)
+      keyframe_max_skip: 3           # ... or after 3 skipped keyframes (slow platforms)
     min_range_m: 2.0
     max_range_m: 80.0
     local_map_radius_m: 40.0         # ICP target around the vehicle
     target_voxel_m: 0.6
-    target_update_distance_m: 6.0
+    target_update_distance_m: 10.0
     target_update_scans: 20
     min_fitness: 0.3                 # below: ICP rejected, pose predicted (coarse retried)
     icp_sigma_floor_m: 0.02
@@ -274,8 +290,12 @@ map_building:
     reanchor_step_m: 0.05            # max GNSS pull per scan (re-anchoring without tearing)
     reanchor_step_deg: 0.05
     outage_prior: constant_velocity  # constant_velocity | georeferenced (INS) in outages
+    icp_init: constant_velocity      # ICP start with GNSS: LiDAR constant velocity | prior
     deskew: true                     # sensor-frame input with point times
+    start_attitude_sigma_deg: 0.3    # the map starts once the prior's attitude sigma is below
+    start_max_wait_s: 10.0           # ... or this long after the first prior (INS alignment)
     coarse_enabled: true
     coarse_every_scans: 10
+    quality_every_scans: 5           # q_a / q_r (registration quality indexes) cadence
     keyframe_distance_m: 1.0
     max_path_poses: 100000

@@ -7,14 +7,17 @@ sensor frame (pure LiDAR odometry).
 
 State: a rigid correction ``C`` of the prior, acting about the vehicle position ``p0``
 (the prior's translation), so ``T_map_base = Tr(p0) C Tr(-p0) T_prior``; ``C`` is the
-offset between where GNSS/INS puts the vehicle and where the map says it is. Per scan:
+offset between where GNSS/INS puts the vehicle and where the map says it is. The map
+starts once the prior's attitude sigma is below ``start_attitude_sigma_deg`` (scans
+before are ``waiting``), with ``P`` = that prior's covariance. Per scan:
 
 1. predict ``C``: constant (the georeferenced relative motion is trusted) while GNSS is
    good; a constant-velocity prediction of the corrected pose when GNSS is lost or
    absent (``outage_prior``). The drift covariance ``P`` grows by
    ``(drift_per_metre * d)^2`` per metre ``d`` travelled.
-2. refine against the local map: open3d point-to-plane ICP (Tukey kernel) from the
-   prediction. The ICP step is fused with the prediction in information form,
+2. refine against the local map: open3d point-to-plane ICP (Tukey kernel), started from
+   the LiDAR constant-velocity prediction (``icp_init``). The ICP step is fused with the
+   prediction in information form,
    ``delta = (W_prior + H / s^2)^-1 (H / s^2) delta_icp``, so a degenerate direction
    (corridor, tunnel: small eigenvalue of ``H``) keeps the prediction there.
    ICP failure (fitness below ``min_fitness``) with a non-empty map tries the coarse
@@ -74,7 +77,7 @@ __all__ = ["MapBuildingConfig", "Mapper", "ScanRecord", "OutageRecord", "PlanarM
 
 _log = logging.getLogger(__name__)
 
-MODES = ("init", "gnss", "lidar_odometry", "coarse", "prediction")
+MODES = ("waiting", "init", "gnss", "lidar_odometry", "coarse", "prediction")
 
 
 @dataclass(frozen=True)
@@ -96,13 +99,15 @@ class MapBuildingConfig:
     odometry_buffer_s: float = 10.0
     max_wait_s: float = 1.0
     voxel_map: VoxelMapConfig = VoxelMapConfig()
-    registration: RegistrationConfig = RegistrationConfig()
+    # 1500 ICP source points (not the registration default 2000): 10 % faster, and on the
+    # RTK / SPS drives as accurate (docs/MAPPING.md, figures)
+    registration: RegistrationConfig = RegistrationConfig(max_source_points=1500)
     planes: PlanarMapConfig = PlanarMapConfig(enabled=False)
     min_range_m: float = 2.0
     max_range_m: float = 80.0
     local_map_radius_m: float = 40.0
     target_voxel_m: float = 0.6
-    target_update_distance_m: float = 6.0
+    target_update_distance_m: float = 10.0
     target_update_scans: int = 20
     min_fitness: float = 0.3
     icp_sigma_floor_m: float = 0.02
@@ -118,9 +123,15 @@ class MapBuildingConfig:
     reanchor_step_m: float = 0.05
     reanchor_step_deg: float = 0.05
     outage_prior: str = "constant_velocity"  # or "georeferenced"
+    # ICP's initial pose with GNSS: the LiDAR constant-velocity prediction, or the prior
+    icp_init: str = "constant_velocity"  # constant_velocity | prior
     deskew: bool = True  # constant-velocity deskew of sensor-frame input with point times
+    # the map starts once the prior's attitude has converged (GNSS/INS alignment)
+    start_attitude_sigma_deg: float = 0.3  # largest attitude sigma of the prior to start
+    start_max_wait_s: float = 10.0  # start anyway this long after the first prior
     coarse_enabled: bool = True
     coarse_every_scans: int = 10
+    quality_every_scans: int = 5  # q_a / q_r (registration.quality_indexes) cadence
     keyframe_distance_m: float = 1.0
     max_path_poses: int = 100000
 
@@ -135,6 +146,9 @@ class MapBuildingConfig:
         if self.outage_prior not in ("constant_velocity", "georeferenced"):
             raise ValueError("outage_prior must be constant_velocity or georeferenced, got "
                              f"{self.outage_prior!r}")
+        if self.icp_init not in ("constant_velocity", "prior"):
+            raise ValueError(f"icp_init must be constant_velocity or prior, got "
+                             f"{self.icp_init!r}")
         if not 0 < self.min_range_m < self.max_range_m:
             raise ValueError("need 0 < min_range_m < max_range_m")
         for name in ("local_map_radius_m", "target_voxel_m", "target_update_distance_m",
@@ -142,15 +156,20 @@ class MapBuildingConfig:
                      "cv_step_sigma_m",
                      "gnss_correlation_time_s", "gnss_correlation_sigma_m",
                      "gnss_lost_sigma_m", "max_correction_sigma",
-                     "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m"):
+                     "reanchor_step_m", "reanchor_step_deg", "keyframe_distance_m",
+                     "start_attitude_sigma_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.min_fitness <= 1:
             raise ValueError("min_fitness must be in [0, 1]")
+        if self.start_max_wait_s < 0:
+            raise ValueError("start_max_wait_s must be >= 0")
         if self.drift_per_metre < 0 or self.drift_deg_per_metre < 0:
             raise ValueError("drift rates must be >= 0")
-        if self.target_update_scans < 1 or self.coarse_every_scans < 1:
-            raise ValueError("target_update_scans and coarse_every_scans must be >= 1")
+        if min(self.target_update_scans, self.coarse_every_scans,
+               self.quality_every_scans) < 1:
+            raise ValueError("target_update_scans, coarse_every_scans and "
+                             "quality_every_scans must be >= 1")
 
 
 @dataclass
@@ -277,6 +296,9 @@ class Mapper:
         if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
             self.planar_map = OnlinePlanarMap(self.config.planes)
         self.distance_m = 0.0
+        self._first_prior_ns: int | None = None
+        self._started = False
+        self._cov_wait: np.ndarray | None = None  # prior covariance while waiting
 
     # ------------------------------------------------------------------ helpers
     def _predict_cv(self, stamp_ns: int) -> np.ndarray | None:
@@ -299,7 +321,7 @@ class Mapper:
     def _rebuild_target(self, centre: np.ndarray) -> None:
         cfg = self.config
         local = self.map.local_map(centre, cfg.local_map_radius_m, max_per_voxel=2)
-        local = downsample(local, cfg.target_voxel_m)
+        local = downsample(local, cfg.target_voxel_m, finite=True)
         self._target_centre = centre.copy()
         self._target = RegistrationTarget(local - centre, cfg.registration)
         self._target_scan = self._n_scans
@@ -349,6 +371,14 @@ class Mapper:
                                                         1e-3)
         rec = ScanRecord(stamp_ns=int(stamp_ns), mode="init", n_points=len(pts),
                          gnss_sigma_m=gnss_sigma)
+        if not self._started:
+            if self._wait_for_start(stamp_ns, have_prior, S_g):
+                rec.mode = "waiting"
+                rec.T_map_base = T_prior.copy()
+                rec.time_ms = (time.perf_counter() - t_start) * 1e3
+                self.records.append(rec)
+                return rec
+            self._start(S_g)
         self._track_outage(stamp_ns, gnss_ok)
 
         # 1. prediction of C
@@ -370,21 +400,32 @@ class Mapper:
 
         # range filter relative to the sensor (prior) position; centred coordinates
         src = pts - p0
-        rng2 = (src ** 2).sum(axis=1)
+        rng2 = np.einsum("ij,ij->i", src, src)
         keep = (rng2 >= cfg.min_range_m ** 2) & (rng2 <= cfg.max_range_m ** 2)
         src = src[keep]
 
         C_new = C_pred
         W_prior = np.diag([np.deg2rad(cfg.prior_step_sigma_deg) ** -2] * 3
                           + [cfg.prior_step_sigma_m ** -2] * 3)
-        if self.map.n_points > 0 and len(src) > 0:
+        if self.map.n_points > 0 and len(src) > 0:  # (a running count: cheap)
             T_pred_abs = _Tr(p0) @ C_pred @ _Tr(-p0) @ T_prior
             centre = T_pred_abs[:3, 3]
             if self._need_target(centre):
                 self._rebuild_target(centre)
-            src_ds = downsample(src, cfg.registration.source_voxel_m)
-            T_init = _Tr(p0 - self._target_centre) @ C_pred
-            res = icp(src_ds, self._target, T_init, cfg.registration, downsampled=True)
+            src_ds = downsample(src, cfg.registration.source_voxel_m, finite=True)
+            C_init = C_pred
+            if not use_cv and cfg.icp_init == "constant_velocity":
+                # ICP starts from the LiDAR's own constant-velocity prediction: the
+                # georeferenced increment carries the GNSS fix-to-fix jumps (decimetres
+                # with SPS), enough to drop the ground out of the robust kernel; it stays
+                # the prior the ICP step is fused with
+                T_cv = self._predict_cv(stamp_ns)
+                if T_cv is not None and len(self._T_hist) >= 2:
+                    C_init = _Tr(-p0) @ T_cv @ invert_T(T_prior) @ _Tr(p0)
+            T_init = _Tr(p0 - self._target_centre) @ C_init
+            res = icp(src_ds, self._target, T_init, cfg.registration, downsampled=True,
+                      quality=(cfg.registration.quality_indexes
+                               and self._n_scans % cfg.quality_every_scans == 0))
             rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
             rec.n_inliers = res.n_inliers
             rec.q_a_m, rec.q_r_rad, rec.quality_regime = res.q_a_m, res.q_r_rad, \
@@ -487,9 +528,10 @@ class Mapper:
         # 4. map update
         T_corr = _Tr(p0) @ self.C @ _Tr(-p0)
         T_map_base = T_corr @ T_prior
-        pts_map = pts[keep] @ T_corr[:3, :3].T + T_corr[:3, 3] if have_prior else \
-            pts[keep] @ T_map_base[:3, :3].T + T_map_base[:3, 3]
-        self.map.insert(pts_map, tag=self._n_scans)
+        # the kept points are src + p0 (finite): M (src + p0) = R src + (R p0 + t)
+        M = T_corr if have_prior else T_map_base
+        pts_map = src @ M[:3, :3].T + (M[:3, :3] @ p0 + M[:3, 3])
+        self.map.insert(pts_map, tag=self._n_scans, finite=True)
         pos = T_map_base[:3, 3]
         keyframe = (self._last_key_pos is None
                     or np.linalg.norm(pos - self._last_key_pos) >= cfg.keyframe_distance_m)
@@ -510,6 +552,44 @@ class Mapper:
         rec.time_ms = (time.perf_counter() - t_start) * 1e3
         self.records.append(rec)
         return rec
+
+    def _wait_for_start(self, stamp_ns: int, have_prior: bool, S_g: np.ndarray | None
+                        ) -> bool:
+        """True while the map should not start yet: the prior's attitude not converged.
+
+        A map begun on the GNSS/INS's first, still aligning, heading (degrees off) keeps
+        that heading, since LiDAR holds the map together; when the filter's attitude later
+        converges to a tight covariance, the map and GNSS disagree by many sigma. So the
+        map starts when the prior's largest attitude sigma is at most
+        ``start_attitude_sigma_deg``, or ``start_max_wait_s`` after the first prior,
+        or at once with no prior or no covariance (nothing to wait for).
+        """
+        cfg = self.config
+        if not have_prior or S_g is None:
+            return False
+        if self._first_prior_ns is None:
+            self._first_prior_ns = int(stamp_ns)
+        self._cov_wait = rt_cov_to_ros(S_g)
+        sig_deg = float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(S_g[:3, :3])[-1], 0.0))))
+        if sig_deg <= cfg.start_attitude_sigma_deg:
+            return False
+        if (stamp_ns - self._first_prior_ns) * 1e-9 >= cfg.start_max_wait_s:
+            _log.warning("prior attitude sigma %.2f deg after %.0f s: map started anyway",
+                         sig_deg, cfg.start_max_wait_s)
+            return False
+        return True
+
+    def _start(self, S_g: np.ndarray | None) -> None:
+        """First mapped scan: the map frame is as uncertain as this scan's prior.
+
+        ``P`` starts at the prior's covariance (plus the small initial drift covariance):
+        the covariance gate allows for the pose the map was started on, and the GNSS/INS
+        pulls it in at the rate its correlation time allows.
+        """
+        self._started = True
+        self._cov_wait = None
+        if S_g is not None:
+            self.P = self.P + S_g
 
     def _track_outage(self, stamp_ns: int, gnss_ok: bool) -> None:
         """Open / close GNSS-outage records; drift is measured at reacquisition."""
@@ -546,7 +626,10 @@ class Mapper:
         return self.map.points()
 
     def covariance_ros(self) -> np.ndarray:
-        """Current 6x6 pose covariance (ROS order) of the mapped pose."""
+        """Current 6x6 pose covariance (ROS order) of the mapped pose (the prior's while
+        the map waits for its start)."""
+        if not self._started and self._cov_wait is not None:
+            return self._cov_wait.copy()
         return rt_cov_to_ros(self.P)
 
     def summary(self) -> dict:

@@ -132,10 +132,12 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
                                                                                    float)))
 
 
-def downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Voxel-grid downsample (centroid per voxel, open3d); NaN rows are dropped."""
+def downsample(points: np.ndarray, voxel_m: float, finite: bool = False) -> np.ndarray:
+    """Voxel-grid downsample (centroid per voxel, open3d); NaN rows are dropped
+    (``finite``: the caller guarantees there are none)."""
     points = np.asarray(points, float).reshape(-1, 3)
-    points = points[np.isfinite(points).all(axis=1)]
+    if not finite:
+        points = points[np.isfinite(points).all(axis=1)]
     if len(points) == 0:
         return points
     return np.asarray(_cloud(points).voxel_down_sample(voxel_m).points)
@@ -213,12 +215,14 @@ def degeneracy(H: np.ndarray, n: int, threshold: float = 0.03,
 
 def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarray,
         config: RegistrationConfig | None = None, downsampled: bool = False,
-        hessian_origin: np.ndarray | None = None) -> IcpResult:
+        hessian_origin: np.ndarray | None = None, quality: bool | None = None) -> IcpResult:
     """Refine ``T`` (source -> target) from ``T_init`` by robust ICP against ``target``.
 
     The returned information matrix ``hessian`` is taken about ``hessian_origin`` (target
     coordinates; default: where ``T`` puts the source origin, i.e. the sensor), the
-    rotational block thus being rotations about the sensor.
+    rotational block thus being rotations about the sensor. ``quality`` overrides
+    ``config.quality_indexes`` for this call (q_a / q_r cost a normal estimation on the
+    source; the mapper computes them on every few scans only).
     """
     cfg = config or target.config
     src = np.asarray(source_points, float)
@@ -269,7 +273,7 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     inl = np.abs(r) < k
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float(res.inlier_rmse)
     out = IcpResult(T, float(res.fitness), rmse, int(len(corr)), H, deg, True)
-    if cfg.quality_indexes:
+    if cfg.quality_indexes if quality is None else quality:
         from lidar_registration.quality import scan_to_map_quality
 
         # conjugate local planes: scan points whose neighbourhood is planar (smallest
@@ -312,11 +316,18 @@ def _fpfh(points: np.ndarray, cfg: RegistrationConfig):
 
 def coarse_register(source_points: np.ndarray, target_points: np.ndarray,
                     config: RegistrationConfig | None = None, remove_ground: bool = True,
-                    seed: int = 0) -> CoarseResult:
-    """Global registration without a pose prior: FPFH + RANSAC (open3d), then ICP.
+                    seed: int = 0, use_planes: bool = True,
+                    plane_accept_fitness: float = 0.6) -> CoarseResult:
+    """Global registration without a pose prior, then ICP.
+
+    First the conjugate-plane closed form (:func:`features.plane_initialiser`: planes of
+    both clouds from the online EM map, hypotheses from conjugate plane triples, the
+    weighted closed form on all matched planes); its ICP result is kept when ICP converges
+    with fitness >= ``plane_accept_fitness``. Otherwise (or with ``use_planes=False``, or
+    too few planes) FPFH + RANSAC (open3d) and ICP, keeping the better ICP fitness.
 
     Returns ``T`` mapping source into target coordinates. With ``remove_ground`` the
-    features are computed on the structure left after z-variance ground removal
+    FPFH features are computed on the structure left after z-variance ground removal
     (METHODS.md section 3), which makes them more distinctive; the refinement ICP
     uses all points.
     """
@@ -324,6 +335,19 @@ def coarse_register(source_points: np.ndarray, target_points: np.ndarray,
     reg = o3d.pipelines.registration
     src_all = downsample(source_points, cfg.coarse_voxel_m)
     tgt_all = downsample(target_points, cfg.coarse_voxel_m)
+    planar = None
+    if use_planes and len(src_all) >= 50 and len(tgt_all) >= 50:
+        from lidar_registration.features import plane_initialiser
+
+        T_pl, score, n_planes = plane_initialiser(source_points, target_points)
+        if score > 0:
+            ref = icp(src_all, RegistrationTarget(tgt_all, cfg), T_pl, cfg, downsampled=True)
+            planar = CoarseResult(ref.T if ref.converged else T_pl, score,
+                                  ref.inlier_rmse_m, n_planes, ref)
+            if ref.converged and ref.fitness >= plane_accept_fitness:
+                _log.info("coarse: plane closed form (%d planes, inliers %.2f), ICP fitness "
+                          "%.2f", n_planes, score, ref.fitness)
+                return planar
     src, tgt = src_all, tgt_all
     if remove_ground:
         s2 = remove_ground_zvar(src_all, cfg.ground_cell_m, cfg.ground_zvar_m2)
@@ -331,7 +355,7 @@ def coarse_register(source_points: np.ndarray, target_points: np.ndarray,
         if len(s2) >= 100 and len(t2) >= 100:
             src, tgt = s2, t2
     if len(src) < 10 or len(tgt) < 10:
-        return CoarseResult(np.eye(4), 0.0, float("inf"), 0, None)
+        return planar or CoarseResult(np.eye(4), 0.0, float("inf"), 0, None)
     o3d.utility.random.seed(seed)
     ps, fs = _fpfh(src, cfg)
     pt, ft = _fpfh(tgt, cfg)
@@ -345,5 +369,9 @@ def coarse_register(source_points: np.ndarray, target_points: np.ndarray,
     target = RegistrationTarget(tgt_all, cfg)
     refined = icp(src_all, target, T0, cfg, downsampled=True)
     T = refined.T if refined.converged else T0
-    return CoarseResult(T, float(res.fitness), float(res.inlier_rmse),
-                        int(len(res.correspondence_set)), refined)
+    out = CoarseResult(T, float(res.fitness), float(res.inlier_rmse),
+                       int(len(res.correspondence_set)), refined)
+    if planar is not None and planar.refined.converged and \
+            planar.refined.fitness > (refined.fitness if refined.converged else 0.0):
+        return planar
+    return out

@@ -73,6 +73,7 @@ class VoxelHashMap:
         self._keys = np.empty(0, np.int64)
         self._slot_of = np.empty(0, np.int64)
         self._n_slots = 0
+        self._n_points = 0  # running total (n_points is asked for every scan)
         self._alloc(1024)
 
     # ------------------------------------------------------------------ storage
@@ -101,7 +102,7 @@ class VoxelHashMap:
     @property
     def n_points(self) -> int:
         """Number of stored points."""
-        return int(self._count[: self._n_slots].sum())
+        return self._n_points
 
     @property
     def nbytes(self) -> int:
@@ -118,20 +119,26 @@ class VoxelHashMap:
 
     # ------------------------------------------------------------------ insert
     def insert(self, points: np.ndarray, tag: int = 0,
-               dynamic: np.ndarray | None = None) -> int:
+               dynamic: np.ndarray | None = None, finite: bool = False) -> int:
         """Insert (N, 3) points (NaN rows skipped); returns the number of points stored.
 
         ``tag`` is stored with every point (e.g. the keyframe index) for
         :meth:`remove_tagged`. ``dynamic`` (N,) bool marks points of moving objects:
         they are dropped when ``config.drop_dynamic`` is set, else stored and flagged
-        (removable later with :meth:`remove_dynamic`).
+        (removable later with :meth:`remove_dynamic`). ``finite``: the caller guarantees
+        there are no NaN rows (saves a pass over the points).
         """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
-        ok = np.isfinite(points).all(axis=1)
-        dyn = np.zeros(len(points), bool) if dynamic is None else np.asarray(dynamic, bool)
-        if self.config.drop_dynamic:
-            ok &= ~dyn
-        points, dyn = points[ok], dyn[ok]
+        if dynamic is None:
+            if not finite:
+                points = points[np.isfinite(points).all(axis=1)]
+            dyn = None
+        else:
+            dyn = np.asarray(dynamic, bool).reshape(-1)
+            ok = np.isfinite(points).all(axis=1)
+            if self.config.drop_dynamic:
+                ok &= ~dyn
+            points, dyn = points[ok], dyn[ok]
         if len(points) == 0:
             return 0
         if self.origin is None:
@@ -150,7 +157,9 @@ class VoxelHashMap:
         # at most K candidates per voxel go further
         cand = rank < self._K
         order, group, rank = order[cand], group[cand], rank[cand]
-        points, dyn = points[order], dyn[order]
+        points = points[order]
+        if dyn is not None:
+            dyn = dyn[order]
         ukeys = keys[start]
         pos = np.searchsorted(self._keys, ukeys)
         found = np.zeros(len(ukeys), bool)
@@ -176,13 +185,15 @@ class VoxelHashMap:
         pslot, dest = pslot[keep], dest[keep]
         self._points[pslot, dest] = points[keep]
         self._tag[pslot, dest] = tag
-        self._dynamic[pslot, dest] = dyn[keep]
+        self._dynamic[pslot, dest] = False if dyn is None else dyn[keep]
         # the points of one voxel are contiguous (sorted by key): count per voxel from
         # the run lengths (no second sort)
         if len(pslot):
             run = np.flatnonzero(np.r_[True, pslot[1:] != pslot[:-1]])
             self._count[pslot[run]] += np.diff(np.r_[run, len(pslot)]).astype(np.int32)
-        return int(np.count_nonzero(keep))
+        stored = len(pslot)
+        self._n_points += stored
+        return stored
 
     # ------------------------------------------------------------------ queries
     def _valid(self, slots: np.ndarray) -> np.ndarray:
@@ -232,6 +243,7 @@ class VoxelHashMap:
         self._tag[:n] = np.take_along_axis(self._tag[:n], order, axis=1)
         self._dynamic[:n] = np.take_along_axis(self._dynamic[:n], order, axis=1)
         self._count[:n] = valid.sum(axis=1)
+        self._n_points -= removed
         return removed
 
     def remove_tagged(self, tags: np.ndarray) -> int:

@@ -236,7 +236,9 @@ class MapBuildingNode(Node):
         d.set("drift_sigma_m", round(rec.drift_sigma_m, 4))
         d.set("map_points", self.mapper.map.n_points)
         d.set("update_ms", round(rec.time_ms, 2))
-        if rec.mode == "prediction":
+        if rec.mode == "waiting":
+            d.level(WARN, "waiting for the GNSS/INS attitude to converge: scan not mapped")
+        elif rec.mode == "prediction":
             d.level(WARN, "ICP rejected: pose predicted")
         elif rec.degenerate:
             d.level(WARN, "degenerate geometry: prior kept along unconstrained directions")

@@ -9,8 +9,12 @@
   transform (the absolute georeferencing bias). All map figures use the points outside
   the truth object boxes (the mesh is the static scene; boxes applied after the
   alignment); ``map.object_fraction`` is the share left out.
-- ``map.raw_*``: the same figures for the raw georeferenced clouds of the run
-  (``/points/georeferenced``, every ``RAW_STRIDE``-th point), the baseline mapping improves.
+- ``map.raw.*``: the same figures for the raw georeferenced clouds of the run
+  (``/points/georeferenced``, every ``RAW_STRIDE``-th point), the baseline mapping improves;
+  ``map.relative_improvement`` the ratio of the relative figures. ``map.raw_mapped_scans.*``
+  (and ``map.relative_improvement_mapped_scans``): the same restricted to the clouds the
+  mapper put into its map (``map_scans.json``: not those it waited out while the GNSS/INS
+  attitude converged, nor those it never received), when that is a proper subset.
 - ``map.completeness``: fraction of the observed true surface (noise-free static hits,
   0.1 m voxels, so "within range and visible") with a map point within 0.1 m;
   ``map.relative_completeness`` the same after the rigid alignment.
@@ -223,6 +227,20 @@ def _frames(run_dir: Path, truth: Any):
     return None
 
 
+def _mapped_stamps(run_dir: Path) -> set[int] | None:
+    """Stamps of the scans the mapper put into the map (``map_scans.json``), or None."""
+    p = run_dir / "map_scans.json"
+    if not p.exists():
+        return None
+    try:
+        scans = json.loads(p.read_text())["scans"]
+    except (ValueError, KeyError, TypeError) as exc:
+        log.warning("unreadable %s: %s", p, exc)
+        return None
+    return {int(r["stamp_ns"]) for r in scans
+            if r.get("mode") != "waiting" and r.get("n_points", 0) > 0}
+
+
 def map_figures(pts: np.ndarray, scene, truth: Any = None,
                 truth_surface: np.ndarray | None = None) -> dict[str, float]:
     """Absolute and relative map figures of (N, 3) points (see the module docstring).
@@ -293,19 +311,26 @@ def compute(run_dir: str | Path, truth: Any) -> dict[str, Any]:
     from lidar_registration.msgs import pointcloud2 as pc2
 
     reader = BagReader(mcap)
-    raw = []
+    mapped = _mapped_stamps(run_dir)
+    raw, raw_used = [], []
     for bm in reader.messages(topics=[POINTS_TOPIC]):
-        xyz, _ = pc2.read_xyz(bm.message())
+        m = bm.message()
+        xyz, _ = pc2.read_xyz(m)
         raw.append(xyz[::RAW_STRIDE])
-    if raw:
-        r = np.concatenate(raw)
+        if mapped is not None and stamp_to_ns(m.header.stamp) in mapped:
+            raw_used.append(raw[-1])
+    for key, clouds in (("raw", raw), ("raw_mapped_scans", raw_used)):
+        if not clouds or (key == "raw_mapped_scans" and len(raw_used) == len(raw)):
+            continue
+        r = np.concatenate(clouds)
         if conv is not None:
             r = conv(r)
         fig = map_figures(r, scene, truth)
-        out.update({f"map.raw.{k}": v for k, v in fig.items()})
-        if "map.relative_rmse_m" in out and out.get("map.raw.relative_rmse_m"):
-            out["map.relative_improvement"] = (out["map.raw.relative_rmse_m"]
-                                               / max(out["map.relative_rmse_m"], 1e-9))
+        out.update({f"map.{key}.{k}": v for k, v in fig.items()})
+        if "map.relative_rmse_m" in out and out.get(f"map.{key}.relative_rmse_m"):
+            suffix = "" if key == "raw" else "_mapped_scans"
+            out[f"map.relative_improvement{suffix}"] = (
+                out[f"map.{key}.relative_rmse_m"] / max(out["map.relative_rmse_m"], 1e-9))
 
     stamps, Ts = [], []
     for bm in reader.messages(topics=[ODOM_TOPIC]):

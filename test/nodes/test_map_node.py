@@ -22,7 +22,7 @@ from lidar_registration.se3 import make_T
 T0 = 1_717_408_800_000_000_000
 SCAN_NS = 100_000_000
 GEO = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t_abs", "<f8")])
-COV = np.diag([0.5**2, 0.5**2, 0.5**2, 1e-4, 1e-4, 1e-4])
+COV = np.diag([0.5**2, 0.5**2, 0.5**2] + [np.deg2rad(0.1) ** 2] * 3)  # converged INS
 
 
 @pytest.fixture(scope="module")

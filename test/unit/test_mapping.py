@@ -15,7 +15,8 @@ from lidar_registration.mapping_synthetic import (
 )
 from lidar_registration.se3 import invert_T, make_T
 
-SPS_COV = np.diag([1.5**2, 1.5**2, 0.8**2, 1e-4, 1e-4, 1e-4])
+# a converged GNSS/INS: SPS position, 0.1 deg attitude (below start_attitude_sigma_deg)
+SPS_COV = np.diag([1.5**2, 1.5**2, 0.8**2] + [np.deg2rad(0.1) ** 2] * 3)
 LOST_COV = np.diag([50.0**2] * 3 + [1e-2] * 3)
 
 
@@ -197,6 +198,10 @@ def test_config_validation():
         MapBuildingConfig(min_range_m=10.0, max_range_m=5.0)
     with pytest.raises(ValueError):
         MapBuildingConfig(min_fitness=2.0)
+    with pytest.raises(ValueError):
+        MapBuildingConfig(start_max_wait_s=-1.0)
+    with pytest.raises(ValueError):
+        MapBuildingConfig(start_attitude_sigma_deg=0.0)
 
 
 def test_attitude_correction_is_bounded_by_the_ins_covariance(street):
@@ -220,3 +225,48 @@ def test_attitude_correction_is_bounded_by_the_ins_covariance(street):
     assert any(r.gated for r in mapper.records[10:])
     assert rec.correction_deg <= 3.0 * sigma_deg * np.sqrt(3) + 1e-6
     assert rec.correction_deg < 0.5
+
+
+def test_map_waits_for_the_ins_attitude_to_converge(street):
+    """An aligning GNSS/INS (heading degrees off, sigma shrinking): the map starts only
+    once the attitude sigma is below start_attitude_sigma_deg, from that pose; the
+    scans before are 'waiting' (not mapped, the prior passed through)."""
+    rng = np.random.default_rng(7)
+    mapper = Mapper(MapBuildingConfig(start_attitude_sigma_deg=0.3))
+    n = 30
+    for i in range(n):
+        T = _truth(i)
+        Tn = T.copy()
+        # heading error decaying from 5 deg; its sigma from 3 deg to 0.1 deg
+        err_deg, sig_deg = 5.0 * np.exp(-i / 3.0), max(3.0 * np.exp(-i / 3.0), 0.1)
+        Tn[:3, :3] = Rotation.from_euler("z", err_deg, degrees=True).as_matrix() @ T[:3, :3]
+        cov = np.diag([0.5**2] * 3 + [np.deg2rad(sig_deg) ** 2] * 3)
+        rec = mapper.process(i * 100_000_000,
+                             cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3], Tn,
+                             cov)
+        if sig_deg > 0.3:
+            assert rec.mode == "waiting" and not rec.accepted
+            np.testing.assert_allclose(rec.T_map_base, Tn)
+            # the published covariance is the prior's while waiting
+            assert mapper.covariance_ros()[5, 5] == pytest.approx(np.deg2rad(sig_deg) ** 2)
+    waiting = [r for r in mapper.records if r.mode == "waiting"]
+    assert len(waiting) == 7  # 3 exp(-i / 3) <= 0.3 from i = 7
+    assert mapper.summary()["modes"]["waiting"] == len(waiting)
+    # started near-aligned (0.5 deg off, not 5): no gate hits, the map keeps that heading
+    assert not any(r.gated for r in mapper.records)
+    dR = Rotation.from_matrix(_truth(n - 1)[:3, :3].T @ rec.T_map_base[:3, :3])
+    assert np.rad2deg(dR.magnitude()) < 0.6
+
+
+def test_map_starts_anyway_after_the_maximum_wait(street):
+    rng = np.random.default_rng(8)
+    mapper = Mapper(MapBuildingConfig(start_max_wait_s=0.5))
+    cov = np.diag([0.5**2] * 3 + [np.deg2rad(2.0) ** 2] * 3)  # never converges
+    for i in range(10):
+        T = _truth(i)
+        mapper.process(i * 100_000_000, cast_scan(street, T, rng=rng) @ T[:3, :3].T
+                       + T[:3, 3], T, cov)
+    modes = [r.mode for r in mapper.records]
+    assert modes[:5] == ["waiting"] * 5 and "waiting" not in modes[5:]
+    # the map frame inherits the start prior's attitude uncertainty
+    assert np.sqrt(mapper.P[2, 2]) > np.deg2rad(1.0)

@@ -150,3 +150,6 @@ def test_icp_reports_q_a_q_r_that_separate_good_from_bad_alignment(street):
     assert bad.q_a_m > 1.5 * good.q_a_m
     off = RegistrationConfig(quality_indexes=False)
     assert np.isnan(icp(scan_b, target, T_a_b, off).q_a_m)
+    # the per-call override (the mapper computes them on every few scans only)
+    assert np.isnan(icp(scan_b, target, T_a_b, quality=False).q_a_m)
+    assert np.isfinite(icp(scan_b, target, T_a_b, off, quality=True).q_a_m)

@@ -96,6 +96,27 @@ def test_remove_tagged_dynamic_and_near():
     assert vmap.n_points == 0
 
 
+def test_running_point_count_matches_the_storage():
+    """n_points is a running total (asked for every scan): it must equal the stored
+    points through inserts (also the finite fast path) and every kind of removal."""
+    rng = np.random.default_rng(4)
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.5, max_points_per_voxel=3,
+                                       drop_dynamic=False))
+    for k in range(5):
+        pts = rng.uniform(-5, 5, size=(800, 3))
+        if k % 2:
+            vmap.insert(pts, tag=k, finite=True)
+        else:
+            pts[::7] = np.nan
+            vmap.insert(pts, tag=k, dynamic=rng.random(len(pts)) < 0.1)
+        assert vmap.n_points == len(vmap.points())
+    vmap.remove_tagged([1])
+    assert vmap.n_points == len(vmap.points())
+    vmap.remove_dynamic()
+    vmap.remove_near(rng.uniform(-5, 5, size=(20, 3)))
+    assert vmap.n_points == len(vmap.points()) > 0
+
+
 def test_large_coordinates_keep_precision():
     vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.1, max_points_per_voxel=2))
     pts = np.array([[500000.123456, 5400000.654321, 312.0001]])
