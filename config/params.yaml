@@ -293,7 +293,7 @@ map_building:
     icp_init: constant_velocity      # ICP start with GNSS: LiDAR constant velocity | prior
     deskew: true                     # sensor-frame input with point times
     start_attitude_sigma_deg: 0.3    # the map starts once the prior's attitude sigma is below
-    start_max_wait_s: 10.0           # ... or this long after the first prior (INS alignment)
+    start_max_wait_s: 5.0            # ... or this long after the first prior (INS alignment)
     coarse_enabled: true
     coarse_every_scans: 10
     quality_every_scans: 5           # q_a / q_r (registration quality indexes) cadence

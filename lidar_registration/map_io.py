@@ -166,5 +166,10 @@ def save_map(output_dir: Path, points: np.ndarray, crs: MapCRS,
     save_las(output_dir / f"{stem}.las", points, crs, intensity)
     save_ply(output_dir / f"{stem}.ply", points, intensity)
     save_pcd(output_dir / f"{stem}.pcd", points, intensity)
-    _log.info("map written to %s (%d points)", output_dir, len(points))
-    return {"map_las": f"{stem}.las", "map_ply": f"{stem}.ply", "map_pcd": f"{stem}.pcd"}
+    names = {"map_las": f"{stem}.las", "map_ply": f"{stem}.ply", "map_pcd": f"{stem}.pcd"}
+    missing = [n for n in names.values() if not (output_dir / n).exists()]
+    if missing:  # open3d writes nothing for an empty cloud: never list a file not written
+        _log.warning("map has %d points: %s not written", len(points), ", ".join(missing))
+    else:
+        _log.info("map written to %s (%d points)", output_dir, len(points))
+    return {k: n for k, n in names.items() if n not in missing}

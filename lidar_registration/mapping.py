@@ -128,7 +128,7 @@ class MapBuildingConfig:
     deskew: bool = True  # constant-velocity deskew of sensor-frame input with point times
     # the map starts once the prior's attitude has converged (GNSS/INS alignment)
     start_attitude_sigma_deg: float = 0.3  # largest attitude sigma of the prior to start
-    start_max_wait_s: float = 10.0  # start anyway this long after the first prior
+    start_max_wait_s: float = 5.0  # start anyway this long after the first prior
     coarse_enabled: bool = True
     coarse_every_scans: int = 10
     quality_every_scans: int = 5  # q_a / q_r (registration.quality_indexes) cadence

@@ -411,6 +411,15 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     probe_built, skipped_nodes = _build_nodes(wanted, probe, setup)
     parts = graph_components(probe, probe_built) if jobs > 1 else [list(probe_built)]
     pubs, _ = probe.graph()
+    # offline the map's prior is the smoothed trajectory, already as good as it gets:
+    # map_building's wait for the online INS to align (start_max_wait_s) would only drop
+    # the first scans (a short drive without GNSS velocity would get no map at all)
+    geo = probe_built.get("georeference")
+    if geo is not None and getattr(geo._config, "offline_smoothing", False) \
+            and "map_building" in probe_built \
+            and "start_max_wait_s" not in _node_overrides(params_file, "map_building")[1] \
+            and "start_max_wait_s" not in (overrides or {}).get("map_building", {}):
+        auto.setdefault("map_building", {})["start_max_wait_s"] = 0.0
     for node in probe_built.values():
         node.destroy_node()
     del probe, probe_built
