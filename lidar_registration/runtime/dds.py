@@ -674,18 +674,24 @@ class DdsContext(Context):
         n = 0
         with self._lock:
             readers = list(self._readers)
+        # take what every reader holds, then dispatch in source-timestamp order: a node
+        # busy with a long callback (a big cloud) then sees its IMU samples and fixes in
+        # the order they were published, not all IMU first (which made fixes look late)
+        ready: list[tuple[int, int, RawReader, bytes]] = []
         for r in readers:
-            if self._shutdown.is_set():
-                break
             while True:
                 samples = r.take()
                 if not samples:
                     break
-                for data, stamp in samples:
-                    n += 1
-                    self._dispatch(r, data, stamp)
+                ready.extend((stamp, len(ready), r, data) for data, stamp in samples)
                 if len(samples) < _TAKE_BATCH:
                     break
+        ready.sort(key=lambda item: (item[0], item[1]))
+        for stamp, _, r, data in ready:
+            if self._shutdown.is_set():
+                break
+            n += 1
+            self._dispatch(r, data, stamp)
         n += self._run_timers()
         return n
 
