@@ -96,14 +96,16 @@ class GeoreferenceNode(Node):
         self.tf_buffer()  # subscribes /tf and /tf_static (mounting)
         self.create_subscription("sensor_msgs/msg/PointCloud2", "points", self.on_points,
                                  QoS.sensor_data())
+        # deep queues for the small, fast inputs: a burst of cloud callbacks (> 1 s when
+        # the CPU is short) must not overwrite IMU samples (5 s at 200 Hz, ~0.3 MB)
         self.create_subscription("sensor_msgs/msg/Imu", "imu/data", self.on_imu,
-                                 QoS.sensor_data(200))
+                                 QoS.sensor_data(1000))
         self.create_subscription("sensor_msgs/msg/NavSatFix", "gnss/fix", self.on_fix,
-                                 QoS.sensor_data(20))
-        self.create_subscription("geometry_msgs/msg/TwistWithCovarianceStamped", "gnss/vel",
-                                 self.on_vel, QoS.sensor_data(20))
-        self.create_subscription("nav_msgs/msg/Odometry", "odom", self.on_odom,
                                  QoS.sensor_data(50))
+        self.create_subscription("geometry_msgs/msg/TwistWithCovarianceStamped", "gnss/vel",
+                                 self.on_vel, QoS.sensor_data(50))
+        self.create_subscription("nav_msgs/msg/Odometry", "odom", self.on_odom,
+                                 QoS.sensor_data(250))
         self.create_timer(0.5, self.on_timer)
 
     # ------------------------------------------------------------------ frames

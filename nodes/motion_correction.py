@@ -60,9 +60,9 @@ class MotionCorrectionNode(Node):
         self.create_subscription("sensor_msgs/msg/PointCloud2", "points", self.on_points,
                                  QoS.sensor_data())
         self.create_subscription("sensor_msgs/msg/Imu", "imu/data", self.on_imu,
-                                 QoS.sensor_data(depth=200))
+                                 QoS.sensor_data(depth=1000))  # 5 s at 200 Hz, see georeference
         self.create_subscription("nav_msgs/msg/Odometry", "odom", self.on_odom,
-                                 QoS.sensor_data(depth=50))
+                                 QoS.sensor_data(depth=250))
         self.tf = self.tf_buffer()
         self.pending: deque[_Pending] = deque()
         self.counts: dict[str, int] = {}
