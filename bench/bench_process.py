@@ -89,8 +89,10 @@ def run_process(bag: Path, out: Path, jobs: int | None = None) -> dict:
         "wall_s_including_startup": wall,
         "speed_x_realtime_including_startup": rep["bag_duration_s"] / wall,
         "replay_speed_x_realtime": rep["speed_x_realtime"],
-        "peak_rss_mb": max(peak_kb, before) / 1024.0,  # the largest single process
-        "peak_rss_all_processes_mb": tree_peak,  # sampled every 0.2 s, summed over the tree
+        # the process tree's RSS, sampled every 0.2 s and summed over its processes
+        "peak_rss_mb": tree_peak,
+        # getrusage: the largest child this benchmark ever waited for (the simulator too)
+        "peak_rss_largest_child_mb": max(peak_kb, before) / 1024.0,
         "processes": rep.get("processes", 1),
         "per_node": per_node,
     }
@@ -111,8 +113,7 @@ def main() -> int:
         print(f"{sensor}: {r['bag_duration_s']:.1f} s drive in {r['wall_s_including_startup']:.1f}"
               f" s wall = {r['speed_x_realtime_including_startup']:.2f}x real time "
               f"(replay only {r['replay_speed_x_realtime']:.2f}x), {r['processes']} "
-              f"process(es), peak RSS {r['peak_rss_mb']:.0f} MB (all processes "
-              f"{r['peak_rss_all_processes_mb']:.0f} MB)")
+              f"process(es), peak RSS {r['peak_rss_mb']:.0f} MB (all processes)")
         for name, topics in r["per_node"].items():
             for topic, t in topics.items():
                 if isinstance(t, dict):
