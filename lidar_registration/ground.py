@@ -158,14 +158,14 @@ class GroundConfig:
     occluder_window_deg: float = 10.0
     """Azimuth half-window (deg) in which the ring's farthest return is sought."""
     occluder_gap_far: bool = True
-    occluder_gap_window_deg: float = 5.0
-    """Half-window (deg) of such a gap's influence."""
-    occluder_gap_range_m: float = 100.0
-    """The range taken for such a gap (about the sensor's maximum range)."""
     """Azimuths (1-degree bins) where a ring has no return at all, between azimuths where it
     has returns, count as beyond the sensor's range (a downward ring without a return did
     not meet the road within range); False: they are ignored (a sensor with dropouts on
     dark surfaces)."""
+    occluder_gap_window_deg: float = 5.0
+    """Half-window (deg) of such a gap's influence."""
+    occluder_gap_range_m: float = 100.0
+    """The range taken for such a gap (about the sensor's maximum range)."""
     use_reflectance: bool = False
     """Keep high-reflectance points (lane markings) in the histogram regardless of height."""
     reflectance_threshold: float = 0.8
