@@ -292,6 +292,30 @@ def _run_part(built: dict[str, Any], ctx: Any, bag: str | Path, plan: TopicPlan,
                                      for name, node in built.items()}}
 
 
+def _run_recorded_part(names: list[str], setup: _Setup, bag: str | Path, plan: TopicPlan,
+                       out_dir: Path, record_topics: set[str], record_every: dict[str, int],
+                       compression: str, tag: str) -> dict[str, Any]:
+    """Run ``names`` on a replay context of their own recording their outputs to
+    ``out_dir/.<tag>.mcap`` (in the forked child, or here if the child failed)."""
+    from lidar_registration.runtime.replay import ReplayContext
+
+    ctx = ReplayContext(record_path=out_dir / f".{tag}.mcap", record_every=record_every,
+                        record_topics=record_topics, record_compression=compression)
+    built, _ = _build_nodes(names, ctx, setup)
+    result = _run_part(built, ctx, bag, plan, out_dir)
+    ctx.close()
+    return result
+
+
+def _merge_recording(part: Path, ctx: Any) -> None:
+    """Copy a part's recording into ``ctx``'s, then delete it."""
+    from lidar_registration.io.bags import BagReader
+
+    for bm in BagReader(part).messages():
+        ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
+    part.unlink(missing_ok=True)
+
+
 def _part_in_child(names: list[str], setup: _Setup, bag: str | Path, plan: TopicPlan,
                    out_dir: Path, record_topics: set[str], record_every: dict[str, int],
                    compression: str, tag: str) -> int:
@@ -306,14 +330,8 @@ def _part_in_child(names: list[str], setup: _Setup, bag: str | Path, plan: Topic
     code = 1
     try:
         _die_with_parent(parent_pid)
-        from lidar_registration.runtime.replay import ReplayContext
-
-        ctx = ReplayContext(record_path=out_dir / f".{tag}.mcap", record_every=record_every,
-                            record_topics=record_topics, record_compression=compression)
-        built, skipped = _build_nodes(names, ctx, setup)
-        result = _run_part(built, ctx, bag, plan, out_dir)
-        result["skipped"] = skipped
-        ctx.close()
+        result = _run_recorded_part(names, setup, bag, plan, out_dir, record_topics,
+                                    record_every, compression, tag)
         tmp = out_dir / f".{tag}.pkl.tmp"
         tmp.write_bytes(pickle.dumps(result))
         os.replace(tmp, out_dir / f".{tag}.pkl")
@@ -340,15 +358,12 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _collect_child(pid: int, out_dir: Path, tag: str, ctx: Any) -> dict[str, Any] | None:
     """Wait for a part's child, merge its recording into ``ctx``'s; its result or None."""
-    from lidar_registration.io.bags import BagReader
-
     _, status = os.waitpid(pid, 0)
     pkl, part = out_dir / f".{tag}.pkl", out_dir / f".{tag}.mcap"
     result = None
     if os.waitstatus_to_exitcode(status) == 0 and pkl.exists():
         result = pickle.loads(pkl.read_bytes())
-        for bm in BagReader(part).messages():
-            ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
+        _merge_recording(part, ctx)
     else:
         log.error("the part of the graph in process %d failed (status %s): running it here",
                   pid, status)
@@ -449,15 +464,9 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         other = _collect_child(child, out_dir, "part1", ctx)
         processes = 2 if other is not None else 1
         if other is None:  # the child failed: the same part, here, after ours
-            sub = ReplayContext(record_path=out_dir / ".part1.mcap",
-                                record_every=record_every, record_topics=record_topics,
-                                record_compression=compression)
-            b2, _ = _build_nodes(elsewhere, sub, setup)
-            other = _run_part(b2, sub, bag, plan, out_dir)
-            sub.close()
-            for bm in BagReader(out_dir / ".part1.mcap").messages():
-                ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
-            (out_dir / ".part1.mcap").unlink(missing_ok=True)
+            other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
+                                       record_every, compression, "part1")
+            _merge_recording(out_dir / ".part1.mcap", ctx)
         results.append(other)
     ctx.close()
 

@@ -139,6 +139,33 @@ def test_parts_in_two_processes_give_the_same_outputs(processed_run: Path, short
     assert not list(processed_run.glob(".part*")), "part files left behind"
 
 
+def test_failed_part_is_rerun_in_process(short_drive: Path, tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A second part whose process dies is run again in the process itself: every node's
+    results and recording are still there, no part file is left behind."""
+    import os
+
+    from lidar_registration import offline
+
+    def dying_child(*args, **kwargs) -> int:
+        pid = os.fork()
+        if pid == 0:
+            os._exit(1)
+        return pid
+
+    monkeypatch.setattr(offline, "_part_in_child", dying_child)
+    s = offline.process_bag(short_drive, tmp_path, progress=False, report=False, jobs=2)
+    if len(_available_nodes()) == len(NODE_MODULES):
+        assert s["replay"]["processes"] == 1 and len(s["replay"]["parts"]) == 2
+    assert set(s["nodes"]) == set(_available_nodes())
+    for node in s["nodes"].values():
+        assert node["accounting_balanced"]
+    topics = BagReader(tmp_path / "output.mcap").topics()
+    if "obstacle_detection" in s["nodes"]:
+        assert topics["/points/obstacles"].count > 0
+    assert not list(tmp_path.glob(".part*"))
+
+
 def test_graph_components_follow_topics() -> None:
     """Nodes linked by a topic stay together; LiDAR-only mapping (map_building fed by
     /points/deskewed) or an online georeference (live /tf) makes one part."""
