@@ -33,15 +33,23 @@ RADIUS_M, SPEED_MPS = 50.0, 10.0  # RADIUS_M: --radius
 LAT0, LON0, H0 = 48.1351, 11.5820, 520.0
 
 
+def proc_status(pid: int | str = "self") -> tuple[float, int]:
+    """(RSS MB, open fds) of a process from /proc; NaN / -1 once it is gone."""
+    try:
+        rss = next(int(line.split()[1]) / 1024.0
+                   for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+                   if line.startswith("VmRSS:"))
+        return rss, len(os.listdir(f"/proc/{pid}/fd"))
+    except (OSError, StopIteration):
+        return float("nan"), -1
+
+
 def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
+    return proc_status()[0]
 
 
 def open_fds() -> int:
-    return len(os.listdir("/proc/self/fd"))
+    return proc_status()[1]
 
 
 class World:

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import bench_soak
-from bench.bench_soak import Stream, World
+from bench.bench_soak import Stream, World, proc_status
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results"
@@ -48,17 +48,6 @@ OUTPUTS = {"/points/georeferenced": "georeference", "/points/deskewed": "motion_
            "/odometry/mapped": "map_building"}
 OUTPUT_TYPES = {"/odometry/mapped": "nav_msgs/msg/Odometry"}
 CLOUD = "sensor_msgs/msg/PointCloud2"
-
-
-def proc_status(pid: int) -> tuple[float, int]:
-    """(RSS MB, open fds) of a process; NaN / -1 once it is gone."""
-    try:
-        rss = next(int(line.split()[1]) / 1024.0
-                   for line in Path(f"/proc/{pid}/status").read_text().splitlines()
-                   if line.startswith("VmRSS:"))
-        return rss, len(os.listdir(f"/proc/{pid}/fd"))
-    except (OSError, StopIteration):
-        return float("nan"), -1
 
 
 def _header_stamp_ns(cdr: bytes) -> int:

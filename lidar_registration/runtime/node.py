@@ -242,7 +242,7 @@ def _header_problem(msg: Any, recent: deque) -> tuple[str, str] | None:
     nanosec = int(stamp.nanosec)
     if not 0 <= nanosec < 1_000_000_000:
         return "bad_stamp", f"header.stamp.nanosec = {nanosec} outside [0, 1e9)"
-    key: tuple = (str(header.frame_id), int(stamp.sec) * 1_000_000_000 + nanosec)
+    key: tuple = (str(header.frame_id), msgs.stamp_to_ns(stamp))
     data = getattr(msg, "data", None)
     if data is not None:
         try:
