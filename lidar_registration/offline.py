@@ -194,11 +194,11 @@ def graph_components(ctx: Any, built: dict[str, Any]) -> list[list[str]]:
             n = parent[n]
         return n
 
-    for topic, writers in pubs.items():
+    for topic, writers in pubs.items():  # names in both maps are keys of ``built``
         if topic in ("/tf", "/tf_static"):
-            writers = {w for w in writers if w in built and _live_tf(built[w])}
-        for w in writers & set(built):
-            for r in subs.get(topic, set()) & set(built):
+            writers = {w for w in writers if _live_tf(built[w])}
+        for w in writers:
+            for r in subs.get(topic, set()):
                 if w != r:
                     parent[find(w)] = find(r)
     parts: dict[str, list[str]] = {}
