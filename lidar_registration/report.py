@@ -11,6 +11,8 @@ import base64
 import html
 import json
 import logging
+import multiprocessing as mp
+import os
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +23,14 @@ __all__ = ["write_report", "load_run_series"]
 log = logging.getLogger(__name__)
 
 _ODOM_TOPICS = ("/odometry/georeferenced", "/odometry/mapped", "/odom")
+_MAP_TOPICS = ("/odometry/georeferenced", "/odometry/mapped")  # drawn over the map
 
 
-def load_run_series(run_dir: Path) -> dict[str, Any]:
-    """Time series from a run's ``output.mcap``: trajectories, fixes, diagnostics values."""
+def load_run_series(run_dir: Path, topics: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Time series from a run's ``output.mcap``: trajectories, fixes, diagnostics values.
+
+    ``topics`` restricts what is read (default: the odometry topics, fixes, diagnostics).
+    """
     from lidar_registration import msgs
     from lidar_registration.io.bags import BagReader
 
@@ -34,7 +40,8 @@ def load_run_series(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "output.mcap"
     if not path.exists():
         return series
-    wanted = set(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
+    wanted = set(topics) if topics is not None else \
+        set(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
     for bm in BagReader(path).messages(topics=wanted):
         msg = bm.message()
         if bm.topic in _ODOM_TOPICS:
@@ -281,23 +288,56 @@ def _table(rows: list[tuple[str, str]]) -> str:
     return f"<table>{body}</table>"
 
 
-def write_report(run_dir: str | Path) -> Path:
-    """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path."""
+def _map_and_tracks(run_dir: Path) -> tuple[Path | None, Path | None]:
+    """The two pictures that read the big products (map.ply, obstacles.json)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    series = load_run_series(run_dir, topics=_MAP_TOPICS)
+    return (_plot_map(run_dir, series, run_dir / "report_map.png"),
+            _plot_tracks(run_dir, run_dir / "report_tracks.png"))
+
+
+def write_report(run_dir: str | Path, jobs: int | None = None) -> Path:
+    """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path.
+
+    ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs). The map
+    and the obstacle tracks, which read the big products, are drawn in a forked process
+    while this one draws the rest; the PNGs are the same either way.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
+    jobs = min(2, os.cpu_count() or 1) if jobs is None else int(jobs)
+    pool = pending = None
+    if jobs > 1 and "fork" in mp.get_all_start_methods():
+        pool = mp.get_context("fork").Pool(1)
+        pending = pool.apply_async(_map_and_tracks, (run_dir,))
     series = load_run_series(run_dir)
+    rest = (_plot_gnss(series, run_dir / "report_gnss.png"),
+            _plot_quality(summary, run_dir / "report_quality.png", run_dir),
+            _plot_timing(summary, run_dir / "report_timing.png"))
+    drawn = None
+    if pool is not None:
+        try:
+            drawn = pending.get(timeout=600)
+        except Exception as exc:  # drawn here instead
+            log.warning("report: the picture process failed (%s); drawing here", exc)
+        finally:
+            pool.terminate()
+            pool.join()
+    if drawn is None:
+        drawn = (_plot_map(run_dir, series, run_dir / "report_map.png"),
+                 _plot_tracks(run_dir, run_dir / "report_tracks.png"))
+    map_png, tracks_png = drawn
     pics = [
-        ("Map coloured by height, with trajectory", _plot_map(run_dir, series,
-                                                              run_dir / "report_map.png")),
-        ("GNSS quality and outages", _plot_gnss(series, run_dir / "report_gnss.png")),
-        ("Registration quality per scan", _plot_quality(summary,
-                                                        run_dir / "report_quality.png",
-                                                        run_dir)),
-        ("Obstacle tracks", _plot_tracks(run_dir, run_dir / "report_tracks.png")),
-        ("Per-stage timing", _plot_timing(summary, run_dir / "report_timing.png")),
+        ("Map coloured by height, with trajectory", map_png),
+        ("GNSS quality and outages", rest[0]),
+        ("Registration quality per scan", rest[1]),
+        ("Obstacle tracks", tracks_png),
+        ("Per-stage timing", rest[2]),
     ]
     rep = summary.get("replay", {})
     overview = [

@@ -223,3 +223,21 @@ def test_report_renders_in_headless_chromium(processed_run: Path, tmp_path: Path
     # coloured pixels: the plots rendered (a text-only page is grey/black on white)
     saturation = img.max(axis=2) - img.min(axis=2)
     assert (saturation > 60).mean() > 0.01
+
+
+def test_report_pictures_same_in_one_or_two_processes(processed_run: Path,
+                                                      tmp_path: Path) -> None:
+    from lidar_registration.report import write_report
+
+    names = ["report_map.png", "report_tracks.png", "report_gnss.png",
+             "report_quality.png", "report_timing.png"]
+    pics = {}
+    for jobs in (1, 2):
+        run = tmp_path / f"jobs{jobs}"
+        shutil.copytree(processed_run, run)
+        for n in names:
+            (run / n).unlink(missing_ok=True)
+        write_report(run, jobs=jobs)
+        pics[jobs] = {n: (run / n).read_bytes() for n in names if (run / n).exists()}
+    assert set(pics[1]) == set(names)
+    assert pics[1] == pics[2]
