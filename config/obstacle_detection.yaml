@@ -78,6 +78,10 @@ obstacle_detection:
       occluder_gap_far: true       # ... azimuths without a return count as beyond range
       occluder_gap_window_deg: 5.0 # ... within +-this
       occluder_gap_range_m: 100.0  # ... taken as this range (about the sensor's range)
+      face_min_m: 0.03             # > 0: a candidate nearer than face_max_range_m that its
+      face_max_m: 0.12             # ... ring reaches the road this far below is on a curb
+      face_max_range_m: 20.0       # ... face: not ground, not in the grid; 0: off
+      face_window_deg: 3.0         # ... farthest return of the ring within +-this azimuth
       use_reflectance: false       # keep bright points (lane marks) in the histogram
       reflectance_threshold: 0.8
       zvar_cell_m: 0.5             # zvar method only

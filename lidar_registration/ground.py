@@ -25,8 +25,10 @@ Two methods, selected by :attr:`GroundConfig.method`:
     sector continues its own line (borrows its neighbours' before it has any road;
     with ``level_start`` the first band starts from the level road under the vehicle);
     ground candidates at the foot of a vertical surface (``column_height_m``) are not
-    ground. A slope ahead, a roll of the vehicle (left and right sectors see
-    different slopes) and a curb (a 0.15 m step, inside the tolerance) are followed.
+    ground; with a ring field, candidates a ring shows above the road beyond 20 m
+    (``occluder_height_m``) or on a curb face nearer (``face_min_m``) are not. A slope
+    ahead, a roll of the vehicle (left and right sectors see different slopes) and a curb
+    (a 0.15 m step, inside the tolerance) are followed.
 
 ``zvar`` (METHODS.md section 3, Li et al.)
     Occupancy grid; a cell whose z standard deviation is below a threshold and
@@ -166,6 +168,18 @@ class GroundConfig:
     """Half-window (deg) of such a gap's influence."""
     occluder_gap_range_m: float = 100.0
     """The range taken for such a gap (about the sensor's maximum range)."""
+    face_min_m: float = 0.03
+    """> 0 (needs a ring/layer field): a ground candidate nearer than ``face_max_range_m``
+    that its own ring would reach the road (the ring's farthest return within
+    ``occluder_window_deg``) between ``face_min_m`` and ``face_max_m`` below it is on a low
+    vertical face (a curb face): not ground, and left out of the grid (NaN height). A
+    ring meets a raised plane (a sidewalk) at exactly its height, the road at about 0; a
+    curb face lies between; 0: off."""
+    face_max_m: float = 0.12
+    face_max_range_m: float = 20.0
+    face_window_deg: float = 3.0
+    """Azimuth half-window (deg) of the face test's farthest return (narrower than the
+    occluder's: the road a near ring reaches varies with azimuth)."""
     use_reflectance: bool = False
     """Keep high-reflectance points (lane markings) in the histogram regardless of height."""
     reflectance_threshold: float = 0.8
@@ -195,14 +209,18 @@ class GroundConfig:
                 raise ValueError(f"ground.{name} must be > 0")
         if self.height_search_m < 0.0 or self.min_support < 1:
             raise ValueError("ground.height_search_m must be >= 0 and min_support >= 1")
+        if self.face_min_m > 0.0 and not (self.face_max_m > self.face_min_m
+                                          and self.face_window_deg >= 0.0):
+            raise ValueError("ground.face_max_m must be > face_min_m and face_window_deg >= 0")
 
 
 @dataclass
 class GroundResult:
     """Output of :func:`classify_ground`.
 
-    ``is_ground``: bool[N]; ``height_m``: float[N] height above the local road (NaN
-    for invalid points); ``valid``: bool[N] finite input points;
+    ``is_ground``: bool[N]; ``height_m``: float[N] height above the local road, in the
+    points' precision (NaN for invalid and unclassified points and curb faces);
+    ``valid``: bool[N] finite input points;
     ``sensor_height_m``: the origin height used; ``profile``: method-specific model
     (line_sweep: ``tan_pitch`` (S, B), ``z0`` (S, B), ``support`` (S, B)).
     """
@@ -247,14 +265,16 @@ def _height_and_pitch(
     min_points: int = 10, min_span_m: float = 4.0, max_points: int = 1500,
 ) -> tuple[float, float | None]:
     """:func:`estimate_sensor_height` and the lane's pitch (``tan``; None: the prior)."""
-    pts = np.asarray(points, dtype=float)
+    pts = _as_points(points)
     if search_m <= 0.0 or pts.shape[0] == 0:
         return float(prior_m), None
-    lane = np.flatnonzero(np.abs(pts[:, 1]) < corridor_m)   # cheap first cut
-    ax = np.abs(pts[lane, 0])
-    zl = pts[lane, 2]
+    with np.errstate(invalid="ignore"):   # NaN rows fail every comparison
+        lane = np.flatnonzero(np.abs(pts[:, 1]) < corridor_m)   # cheap first cut
+    # the few lane points in double precision (the full cloud stays as it is)
+    ax = np.abs(pts[lane, 0]).astype(np.float64)
+    zl = pts[lane, 2].astype(np.float64)
     sel = (ax > 1.0) & (ax < x_max_m) & (zl < -prior_m + search_m + 0.5)
-    x, z = pts[lane[sel], 0], zl[sel]
+    x, z = pts[lane[sel], 0].astype(np.float64), zl[sel]
     if x.size > max_points:  # subsample: the fit needs a few hundred points
         pick = np.random.default_rng(0).random(x.size) < max_points / x.size
         x, z = x[pick], z[pick]
@@ -271,8 +291,9 @@ def _height_and_pitch(
     # one histogram row per candidate height (all candidates in one pass)
     dz_all = ((z[None, :] + cands[:, None]) * sgn[None, :]).ravel()
     rows = np.repeat(np.arange(nc), x.size)
-    counts = _sweep_histogram(rows, np.tile(dr, nc), dz_all, 0.5 * band_m, theta_min, step,
-                              n_bins, nc)
+    ft = np.float32 if pts.dtype == np.float32 else np.float64   # the input's precision
+    counts = _sweep_histogram(rows, np.tile(dr.astype(ft), nc), dz_all.astype(ft),
+                              0.5 * band_m, theta_min, step, n_bins, nc)
     flat_best = int(np.argmax(counts))
     ib, jb = divmod(flat_best, n_bins)
     best = (int(counts[ib, jb]), float(cands[ib]), math.tan(theta_min + jb * step))
@@ -306,60 +327,98 @@ def classify_ground(
     points beyond do not change it); the others are not ground, with a NaN height.
     ``ring`` (N,) int: the scan line (laser ring, layer) of every point, and for a fused
     cloud ``frame_index`` (N,) its source frame: used by the occluder test
-    (``config.occluder_height_m``).
+    (``config.occluder_height_m``). Single or double precision input is used as it is
+    (the classification itself runs in single precision).
     """
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = _as_points(points)
     n = pts.shape[0]
-    prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     valid = _finite_rows(pts)
+    keep = valid if roi is None else (np.asarray(roi, dtype=bool).reshape(-1) & valid)
+    sub = None if keep.all() else np.flatnonzero(keep)
+    res = classify_subset(pts, valid, sub, config, reflectance=reflectance,
+                          sensor_height_m=sensor_height_m, ring=ring,
+                          frame_index=frame_index)
+    if sub is not None:
+        is_ground = np.zeros(n, dtype=bool)
+        height = np.full(n, np.nan, dtype=res.height_m.dtype)
+        is_ground[sub] = res.is_ground
+        height[sub] = res.height_m
+        res.is_ground, res.height_m = is_ground, height
+        if roi is not None:
+            res.profile["n_classified"] = int(sub.size)
+    res.valid = valid
+    return res
+
+
+def classify_subset(
+    pts: np.ndarray, valid: np.ndarray, sub: np.ndarray | None, config: GroundConfig,
+    reflectance: np.ndarray | None = None, sensor_height_m: float | None = None,
+    ring: np.ndarray | None = None, frame_index: np.ndarray | None = None,
+    columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> GroundResult:
+    """:func:`classify_ground` of the points ``sub`` (indices of valid points of ``pts``;
+    None: all points, all valid): the result's ``is_ground`` / ``height_m`` (in the points'
+    precision) / ``valid`` are over ``sub`` only. The sensor height and the occluder test still use
+    the whole cloud. ``columns``: ``(x, y, z)`` of the ``sub`` points as contiguous
+    arrays (:func:`_columns`) when the caller has them (no second gather)."""
+    prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     if config.estimate_sensor_height:
         # (non-finite points fail every comparison of the corridor selection)
         h, lane_tan = _height_and_pitch(pts, prior, config.height_search_m)
     else:
         h, lane_tan = prior, None
-    sub = None
-    if roi is not None:
-        roi = np.asarray(roi, dtype=bool).reshape(-1) & valid
-        if not roi.all():
-            sub = np.flatnonzero(roi)
-    p_in = pts if sub is None else pts[sub]
-    v_in = valid if sub is None else np.ones(sub.size, dtype=bool)
+    if columns is None:
+        columns = _columns(pts, sub)
+    x, y, z = columns
+    m = x.size
     refl = reflectance
     if refl is not None and sub is not None:
         refl = np.asarray(refl).reshape(-1)[sub]
     if config.method == "zvar":
-        res = zvar_ground(p_in, config, valid=v_in, sensor_height_m=h)
+        res = zvar_ground(np.stack([x, y, z], axis=1), config, valid=np.ones(m, dtype=bool),
+                          sensor_height_m=h)
+        res.height_m = res.height_m.astype(x.dtype)
     else:
-        res = line_sweep_ground(p_in, config, reflectance=refl, valid=v_in,
-                                sensor_height_m=h, start_tan=lane_tan)
-    if config.step_height_m > 0.0 or config.column_height_m > 0.0:
-        # heights above the fitted road (overhead structure above column_top_m ignored)
+        bright = None
+        if config.use_reflectance and refl is not None:
+            bright = np.nan_to_num(np.asarray(refl, dtype=float).reshape(-1), nan=0.0) \
+                > config.reflectance_threshold
+        res = _line_sweep(x, y, z, config, bright, h, lane_tan)
+    if config.step_height_m > 0.0:
         z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
-        local = local_structure_points(p_in[:, :2], z_local, res.is_ground,
+        local = local_structure_points(np.stack([x, y], axis=1), z_local, res.is_ground,
                                        config.step_cell_m, config.step_extent_m,
                                        config.step_height_m, config.column_height_m,
                                        cand_top=config.ground_tolerance_m)
         res.is_ground &= ~local
         res.profile["n_local_structure_points"] = int(np.count_nonzero(local))
-    if config.occluder_height_m > 0.0 and ring is not None:
+    elif config.column_height_m > 0.0:
+        # the foot of a wall, pole or car: ground candidates under raised points
+        local = _column_points(x, y, res.height_m, res.is_ground, config)
+        res.is_ground &= ~local
+        res.profile["n_local_structure_points"] = int(np.count_nonzero(local))
+    do_occ = config.occluder_height_m > 0.0 and ring is not None
+    do_face = config.face_min_m > 0.0 and ring is not None
+    if do_occ or do_face:
         x_min = None
         if sub is not None:
-            x_min = float(pts[sub, 0].min()) - 5.0 if sub.size else None
-        occ = ring_occluders(pts, valid, ring, frame_index, config, x_min_m=x_min)
+            x_min = float(x.min()) - 5.0 if m else None
+        occ, face = _ring_tests(pts, valid, ring, frame_index, config, x_min, do_occ, do_face)
+    if do_face:
+        # a curb face: no road, and no obstacle either (a NaN height keeps it out of the
+        # grid); nearer than face_max_range_m, where the occluder test does not look
+        face_in = (face if sub is None else face[sub]) & res.is_ground
+        res.is_ground &= ~face_in
+        res.height_m[face_in] = np.nan
+        res.profile["n_face_points"] = int(np.count_nonzero(face_in))
+    if do_occ:
         occ_in = occ if sub is None else occ[sub]
         hit = occ_in & res.is_ground
         res.is_ground &= ~occ_in
         # an occluder is above the road by at least the tolerance (the grid counts it)
-        res.height_m = np.where(hit, np.maximum(res.height_m, config.ground_tolerance_m),
-                                res.height_m)
+        if hit.any():
+            res.height_m[hit] = np.maximum(res.height_m[hit], config.ground_tolerance_m)
         res.profile["n_occluder_points"] = int(np.count_nonzero(hit))
-    if sub is not None:
-        is_ground = np.zeros(n, dtype=bool)
-        height = np.full(n, np.nan)
-        is_ground[sub] = res.is_ground
-        height[sub] = res.height_m
-        res.is_ground, res.height_m, res.valid = is_ground, height, valid
-        res.profile["n_classified"] = int(sub.size)
     return res
 
 
@@ -376,11 +435,37 @@ def ring_occluders(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
     ``x_min_m``: only points with x at least this are tested and used (the region of
     interest's rear edge minus the window).
     """
+    return _ring_tests(pts, valid, ring, frame_index, config, x_min_m, True, False)[0]
+
+
+def ring_faces(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
+               frame_index: np.ndarray | None, config: GroundConfig,
+               x_min_m: float | None = None) -> np.ndarray:
+    """Points on a low vertical face (a curb face) by their own ring (see
+    :attr:`GroundConfig.face_min_m`).
+
+    As in :func:`ring_occluders`, ``R`` is the farthest return of the point's (source
+    frame, ring) within ``±face_window_deg`` of azimuth (no-return azimuths between
+    returns count as ``occluder_gap_range_m``), over all rings and ranges; a point nearer
+    than ``face_max_range_m`` whose ring would reach that road ``(R - r) tan|e|`` between
+    ``face_min_m`` and ``face_max_m`` below it is on a face: a ring meets a raised plane (a
+    sidewalk, 0.15 m) at exactly its height, the road at about 0, a curb face between.
+    """
+    return _ring_tests(pts, valid, ring, frame_index, config, x_min_m, False, True)[1]
+
+
+def _ring_tests(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
+                frame_index: np.ndarray | None, config: GroundConfig,
+                x_min_m: float | None, occluders: bool, faces: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ring_occluders` and :func:`ring_faces` from one grouping of the returns
+    (``occluders`` / ``faces``: which to compute; the other mask stays all False)."""
     n = pts.shape[0]
-    out = np.zeros(n, dtype=bool)
+    occ = np.zeros(n, dtype=bool)
+    face = np.zeros(n, dtype=bool)
     ring = np.asarray(ring).reshape(-1)
     if ring.size != n or n == 0:
-        return out
+        return occ, face
     with np.errstate(invalid="ignore"):
         sel = valid & (pts[:, 2] < 0.0)
         if x_min_m is not None:     # only points ahead of x_min_m are tested and used
@@ -389,10 +474,10 @@ def ring_occluders(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
             sel &= np.isfinite(ring)
     idx = np.flatnonzero(sel)
     if idx.size < 3:
-        return out
+        return occ, face
     # single precision is plenty for 1-degree bins and decimetre heights
-    x, y, z = (pts[idx, k].astype(np.float32) for k in range(3))
-    r = np.hypot(x, y)
+    x, y, z = (c.astype(np.float32, copy=False) for c in _columns(pts, idx))
+    r = np.sqrt(x * x + y * y)
     grp = ring[idx].astype(np.int64)
     if grp.min() < 0 or grp.max() > 4095:       # not a small ring index: renumber
         grp = np.unique(grp, return_inverse=True)[1].reshape(-1)
@@ -406,52 +491,159 @@ def ring_occluders(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
     # the returns beyond the tested range's start give the farthest return per bin (a
     # nearer one is never farther than a tested point); all returns of the rings that
     # have such returns tell which bins have a return at all (a steep ring that meets the
-    # road within the range has nothing to test and is skipped)
+    # road within the range has nothing to test and is skipped, unless the face test
+    # needs every ring)
     is_far = r >= config.occluder_min_range_m
-    if not is_far.any():
-        return out
-    ring_far = np.bincount(grp[is_far], minlength=int(grp.max()) + 1) > 0
-    use = np.flatnonzero(ring_far[grp])
+    occluders = occluders and bool(is_far.any())
+    if not (occluders or faces):
+        return occ, face
+    if faces:
+        use = np.arange(idx.size)
+    else:
+        ring_far = np.bincount(grp[is_far], minlength=int(grp.max()) + 1) > 0
+        use = np.flatnonzero(ring_far[grp])
     is_far_u = is_far[use]
     use = np.concatenate([use[is_far_u], use[~is_far_u]])   # the far ones first
     far_pts = use[: int(np.count_nonzero(is_far_u))]
     grp = grp[use]
     n_bins = 360
-    abin = np.minimum(((np.arctan2(y[use], x[use]) + math.pi) * (n_bins / (2.0 * math.pi))
-                       ).astype(np.int64), n_bins - 1)
+    abin = np.minimum(((_atan2(y[use], x[use]) + np.float32(math.pi))
+                       * np.float32(n_bins / (2.0 * math.pi))).astype(np.int64), n_bins - 1)
     n_grp = int(grp.max()) + 1
     cell = grp * n_bins + abin
-    nf = far_pts.size
-    far = np.zeros(n_grp * n_bins, dtype=np.float32)
-    np.maximum.at(far, cell[:nf], r[far_pts])
+    near_gap = None
     if config.occluder_gap_far:
         # no return at all in a bin between bins with returns: the rays went beyond range
         has = (np.bincount(cell, minlength=n_grp * n_bins) > 0).reshape(n_grp, n_bins)
         inner = (np.cumsum(has, axis=1) > 0) & (np.cumsum(has[:, ::-1], axis=1)[:, ::-1] > 0)
         gap = inner & ~has
-    half = max(int(round(config.occluder_window_deg)), 0)
-    far = ndimage.maximum_filter1d(far.reshape(n_grp, n_bins), size=2 * half + 1, axis=1,
-                                   mode="wrap").reshape(-1)
-    if config.occluder_gap_far:
         gh = max(int(round(config.occluder_gap_window_deg)), 0)
-        near_gap = ndimage.maximum_filter1d(gap, size=2 * gh + 1, axis=1, mode="wrap")
-        far = np.where(near_gap.reshape(-1), np.maximum(far, config.occluder_gap_range_m),
-                       far)
-    rf, zf = r[far_pts], z[far_pts]
-    tan_e = -zf / np.maximum(rf, 1e-6)
-    above = (far[cell[:nf]] - rf) * tan_e
-    # a scan line has one elevation: a group whose returns spread over more than ~1 deg
-    # is no ring (a constant or broken ring field): no evidence, nothing flagged
-    g_far = grp[:nf]
-    cnt = np.bincount(g_far, minlength=n_grp).astype(np.float64)
-    s1 = np.bincount(g_far, weights=tan_e, minlength=n_grp)
-    s2 = np.bincount(g_far, weights=tan_e.astype(np.float64) ** 2, minlength=n_grp)
-    mean = s1 / np.maximum(cnt, 1.0)
-    spread = np.sqrt(np.maximum(s2 / np.maximum(cnt, 1.0) - mean ** 2, 0.0))
-    one_line = spread <= _RING_MAX_SPREAD_TAN
-    flag = (one_line[g_far] & (rf <= config.occluder_max_range_m)
-            & (above > config.occluder_height_m))
-    out[idx[far_pts[flag]]] = True
+        near_gap = ndimage.maximum_filter1d(gap, size=2 * gh + 1, axis=1,
+                                            mode="wrap").reshape(-1)
+
+    # the farthest return per (group, bin), from all used returns: the occluder's (far
+    # returns only) is the same where it reaches occluder_min_range_m, else none
+    far_bin = np.zeros(n_grp * n_bins, dtype=np.float32)
+    np.maximum.at(far_bin, cell, r[use])
+
+    def farthest(far, window_deg):
+        """Farthest return within ±window (gaps: beyond range)."""
+        half = max(int(round(window_deg)), 0)
+        far = ndimage.maximum_filter1d(far.reshape(n_grp, n_bins), size=2 * half + 1,
+                                       axis=1, mode="wrap").reshape(-1)
+        if near_gap is not None:
+            far = np.where(near_gap, np.maximum(far, config.occluder_gap_range_m), far)
+        return far
+
+    def one_line(g, tan_e):
+        """Groups whose returns lie on one elevation (a ring; a constant or broken ring
+        field spreads over more than ~1 deg: no evidence, nothing flagged)."""
+        cnt = np.bincount(g, minlength=n_grp).astype(np.float64)
+        s1 = np.bincount(g, weights=tan_e, minlength=n_grp)
+        s2 = np.bincount(g, weights=tan_e.astype(np.float64) ** 2, minlength=n_grp)
+        mean = s1 / np.maximum(cnt, 1.0)
+        spread = np.sqrt(np.maximum(s2 / np.maximum(cnt, 1.0) - mean ** 2, 0.0))
+        return spread <= _RING_MAX_SPREAD_TAN
+
+    if occluders:
+        nf = far_pts.size
+        far = farthest(np.where(far_bin >= config.occluder_min_range_m, far_bin,
+                                np.float32(0.0)), config.occluder_window_deg)
+        rf, zf = r[far_pts], z[far_pts]
+        tan_e = -zf / np.maximum(rf, 1e-6)
+        above = (far[cell[:nf]] - rf) * tan_e
+        g_far = grp[:nf]
+        flag = (one_line(g_far, tan_e)[g_far] & (rf <= config.occluder_max_range_m)
+                & (above > config.occluder_height_m))
+        occ[idx[far_pts[flag]]] = True
+    if faces:
+        far = farthest(far_bin, config.face_window_deg)
+        near = np.flatnonzero(r[use] < config.face_max_range_m)   # the tested returns
+        un = use[near]
+        rn, zn, gn = r[un], z[un], grp[near]
+        tan_e = -zn / np.maximum(rn, 1e-6)
+        above = (far[cell[near]] - rn) * tan_e
+        flag = (one_line(gn, tan_e)[gn] & (above >= config.face_min_m)
+                & (above <= config.face_max_m))
+        face[idx[un[flag]]] = True
+    return occ, face
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    """(N, 3) view of ``points`` in its own floating precision (other dtypes: float64)."""
+    pts = np.asarray(points)
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)
+    return pts.reshape(-1, 3)
+
+
+def _columns(pts: np.ndarray, idx: np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z of the points ``idx`` of (N, 3) ``pts`` (None: all) as contiguous arrays in
+    the points' precision (float32 or float64)."""
+    if idx is None:
+        return tuple(np.ascontiguousarray(pts[:, k]) for k in range(3))
+    return tuple(pts[idx, k] for k in range(3))
+
+
+def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``arctan2(y, x)`` in single precision, from numpy's ``arctan`` of ``y / x`` (its
+    float32 ``arctan`` is several times faster than ``arctan2``) and the quadrant; in
+    [-pi, pi], 0 at the origin. Agrees with ``np.arctan2`` to ~1e-7 rad."""
+    y = np.asarray(y, dtype=np.float32)
+    x = np.asarray(x, dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.arctan(y / x)
+    neg = x < 0
+    if neg.any():
+        a[neg] += np.copysign(np.float32(math.pi), y[neg])
+    zero = x == 0
+    if zero.any():   # y / 0: +-pi/2 from arctan(+-inf); the origin (0/0) is 0
+        a[zero] = np.where(y[zero] == 0, np.float32(0.0),
+                           np.copysign(np.float32(0.5 * math.pi), y[zero]))
+    return a
+
+
+def _band_index(r: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Distance band of every range: ``searchsorted(edges, r, 'right') - 1`` clipped to the
+    bands, as a sum of comparisons with the inner edges (small int: cheap to sort)."""
+    n_bands = edges.size - 1
+    band = np.zeros(r.shape, dtype=np.int8 if n_bands < 127 else np.int32)
+    for e in edges[1:-1]:
+        band += r >= r.dtype.type(e)
+    return band
+
+
+def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.ndarray,
+                   config: GroundConfig) -> np.ndarray:
+    """The column test of :func:`local_structure_points` (``step_height_m`` off): ground
+    candidates whose ``step_cell_m`` cell holds at least two points more than
+    ``column_height_m`` above the candidates' band (``ground_tolerance_m``) and below
+    ``column_top_m``; cells cover ``|x|, |y| < step_extent_m``."""
+    out = np.zeros(x.size, dtype=bool)
+    cell, ext = config.step_cell_m, config.step_extent_m
+    n_side = int(math.ceil(2.0 * ext / cell))
+    ft = x.dtype.type
+    fx = (x + ft(ext)) / ft(cell)
+    fy = (y + ft(ext)) / ft(cell)
+    with np.errstate(invalid="ignore"):
+        inside = (fx >= 0) & (fx < n_side) & (fy >= 0) & (fy < n_side)
+        raised = inside & (height > config.ground_tolerance_m + config.column_height_m) \
+            & (height < config.column_top_m)
+    if not raised.any():
+        return out
+    # cell indices (truncation is floor for these non-negative values), counted over the
+    # raised points' bounding cells only (not the whole extent's grid)
+    rx, ry = fx[raised].astype(np.int64), fy[raised].astype(np.int64)
+    x0, y0 = int(rx.min()), int(ry.min())
+    w = int(ry.max()) - y0 + 1
+    cnt = np.bincount((rx - x0) * w + (ry - y0))
+    test = np.flatnonzero(inside & cand)
+    tx = fx[test].astype(np.int64) - x0
+    ty = fy[test].astype(np.int64) - y0
+    flat = tx * w + ty
+    hit = (tx >= 0) & (ty >= 0) & (ty < w) & (flat < cnt.size)
+    out[test[hit]] = cnt[flat[hit]] >= 2
     return out
 
 
@@ -519,11 +711,33 @@ def line_sweep_ground(
     (from the own-lane fit; None: level), where ``config.level_start`` holds the first
     band's lines.
     """
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = _as_points(points)
     n = pts.shape[0]
     if valid is None:
         valid = _finite_rows(pts)
     h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
+    vidx = np.flatnonzero(valid)
+    sub = None if vidx.size == n else vidx
+    bright = None
+    if config.use_reflectance and reflectance is not None:
+        refl = np.asarray(reflectance, dtype=float).reshape(-1)
+        bright = np.nan_to_num(refl if sub is None else refl[sub], nan=0.0) \
+            > config.reflectance_threshold
+    res = _line_sweep(*_columns(pts, sub), config, bright, h, start_tan)
+    height = np.full(n, np.nan, dtype=res.height_m.dtype)
+    is_ground = np.zeros(n, dtype=bool)
+    height[vidx] = res.height_m
+    is_ground[vidx] = res.is_ground
+    res.is_ground, res.height_m, res.valid = is_ground, height, valid
+    return res
+
+
+def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfig,
+                bright: np.ndarray | None, h: float, start_tan: float | None) -> GroundResult:
+    """:func:`line_sweep_ground` of valid points given as contiguous columns; the result's
+    arrays are over these points. Single precision columns are worked in single precision
+    (the node's clouds: faster), double precision ones in double precision."""
+    n = x.size
     edges = np.asarray(config.band_edges_m, dtype=float)
     n_bands = edges.size - 1
     n_sectors = max(1, int(math.ceil(360.0 / config.sector_deg - 1e-9)))
@@ -537,41 +751,35 @@ def line_sweep_ground(
     tan_pitch = np.zeros((n_sectors, n_bands))
     z0 = np.zeros((n_sectors, n_bands))
     support = np.zeros((n_sectors, n_bands), dtype=np.int64)
-    height = np.full(n, np.nan)
-    is_ground = np.zeros(n, dtype=bool)
-
-    vidx = np.flatnonzero(valid)
-    if vidx.size == 0:
-        return GroundResult(is_ground, height, valid, h, "line_sweep",
+    if n == 0:
+        return GroundResult(np.zeros(0, dtype=bool), np.zeros(0, dtype=x.dtype),
+                            np.zeros(0, dtype=bool), h, "line_sweep",
                             {"tan_pitch": tan_pitch, "z0": z0, "support": support})
-    all_valid = vidx.size == n
-    if all_valid:   # no gathers
-        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    else:
-        x, y, z = pts[vidx, 0], pts[vidx, 1], pts[vidx, 2]
-    r = np.hypot(x, y)
-    az = np.arctan2(y, x)
-    sector = np.minimum(((az + math.pi) / (2.0 * math.pi) * n_sectors).astype(np.int64),
-                        n_sectors - 1)
-    band = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, n_bands - 1)
-    bright = None
-    if config.use_reflectance and reflectance is not None:
-        refl = np.asarray(reflectance, dtype=float).reshape(-1)[vidx]
-        bright = np.nan_to_num(refl, nan=0.0) > config.reflectance_threshold
+    ft = x.dtype.type
+    single = x.dtype == np.float32
+    r = np.sqrt(x * x + y * y) if single else np.hypot(x, y)
+    az = _atan2(y, x) if single else np.arctan2(y, x)
+    sector = ((az + ft(math.pi)) / ft(2.0 * math.pi) * n_sectors).astype(np.intp)
+    np.minimum(sector, n_sectors - 1, out=sector)
+    band = _band_index(r, edges)
 
     # fit on a random subsample (fixed seed: deterministic) of the dense near range;
     # far bands keep every point (a stride would alias with the ring order of an
     # organised cloud and drop whole rings)
-    fit = np.arange(vidx.size)
     near = r < config.fit_dense_range_m
     n_near = int(np.count_nonzero(near))
-    budget = max(config.fit_max_points - (vidx.size - n_near), config.fit_max_points // 4)
+    budget = max(config.fit_max_points - (n - n_near), config.fit_max_points // 4)
     if n_near > budget:
-        keep_fit = ~near | (np.random.default_rng(0).random(vidx.size) < budget / n_near)
-        fit = fit[keep_fit]
-    fband = band[fit]
-    order = fit[np.argsort(fband, kind="stable")]
+        keep_fit = ~near | (np.random.default_rng(0).random(n) < budget / n_near)
+        fit = np.flatnonzero(keep_fit)
+        order = fit[np.argsort(band[fit], kind="stable")]   # small ints: a radix sort
+    else:
+        order = np.argsort(band, kind="stable")
     bounds = np.searchsorted(band[order], np.arange(n_bands + 1))
+    # the fit points in band order: each band's points are a slice
+    s_all, r_all, z_all = sector[order], r[order], z[order]
+    az_all = az[order]
+    bright_all = None if bright is None else bright[order]
     half_w = 0.5 * config.band_m
     max_change = math.radians(config.max_pitch_change_deg)
     prefilter_growth = math.tan(math.radians(config.prefilter_slope_deg))
@@ -591,26 +799,31 @@ def line_sweep_ground(
         centre = (np.arange(n_sectors) + 0.5) * (2.0 * math.pi / n_sectors) - math.pi
         tan_prev = start_tan * np.cos(centre)
     all_rows = np.arange(n_sectors)
+    # the sector and its ±neighbour_sectors neighbours (wrapping), one row per offset
+    nbr = (all_rows[None, :] + np.arange(-config.neighbour_sectors,
+                                         config.neighbour_sectors + 1)[:, None]) % n_sectors
     arcs = np.full((n_sectors, n_bands, 4), np.nan)
-    # azimuth span the sensor covers in each sector (a forward scanner's edge sectors)
-    smin = np.full(n_sectors, np.inf)
-    smax = np.full(n_sectors, -np.inf)
-    np.minimum.at(smin, sector[fit], az[fit])
-    np.maximum.at(smax, sector[fit], az[fit])
-    sector_span = np.where(np.isfinite(smax - smin), smax - smin, 0.0)
+    sector_span = None
+    if config.compact_max_coverage > 0.0:
+        # azimuth span the sensor covers in each sector (a forward scanner's edge sectors)
+        smin = np.full(n_sectors, np.inf)
+        smax = np.full(n_sectors, -np.inf)
+        np.minimum.at(smin, s_all, az_all)
+        np.maximum.at(smax, s_all, az_all)
+        sector_span = np.where(np.isfinite(smax - smin), smax - smin, 0.0)
     for k in range(n_bands):
         r_k = edges[k]
-        sl = order[bounds[k]:bounds[k + 1]]
-        s = sector[sl]
-        dr_true = r[sl] - anchor_r[s]
-        dr = np.maximum(dr_true, 0.5)
-        dz = z[sl] - anchor_z[s]
+        sl = slice(bounds[k], bounds[k + 1])
+        s = s_all[sl]
+        dr_true = r_all[sl] - anchor_r.astype(ft)[s]
+        dr = np.maximum(dr_true, ft(0.5))
+        dz = z_all[sl] - anchor_z.astype(ft)[s]
         # height pre-filter: relative to the road line continued from the anchor
-        keep = (dz - dr * tan_prev[s]) < config.prefilter_height_m + dr * prefilter_growth
-        if bright is not None:
-            keep |= bright[sl]
+        keep = ((dz - dr * tan_prev.astype(ft)[s])
+                < config.prefilter_height_m + dr * prefilter_growth)
+        if bright_all is not None:
+            keep |= bright_all[sl]
         s, dr, dr_true, dz = s[keep], dr[keep], dr_true[keep], dz[keep]
-        az_b = az[sl][keep]
         off = np.zeros(n_sectors)
         sec_r = np.zeros(n_sectors)
         best_tan = tan_prev.copy()
@@ -618,9 +831,7 @@ def line_sweep_ground(
         trusted = np.zeros(n_sectors, dtype=bool)
         if s.size:
             counts = _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors)
-            nb = counts.copy()
-            for j in range(1, config.neighbour_sectors + 1):
-                nb += np.roll(counts, j, axis=0) + np.roll(counts, -j, axis=0)
+            nb = counts[nbr].sum(axis=0)     # counts of the sector and its ±N neighbours
             theta_prev = np.arctan(tan_prev)
             # the road's pitch changes slowly: only lines near the previous band's pitch
             outside = np.abs(theta_bins[None, :] - theta_prev[:, None]) > max_change
@@ -664,10 +875,11 @@ def line_sweep_ground(
             # taken for road) takes the neighbours' median height instead
             best_tan, off, trusted = _sector_outliers(
                 anchor_r, anchor_z, off, best_tan, trusted, edges[k + 1],
-                config.neighbour_sectors, config.sector_outlier_deg)
+                config.neighbour_sectors, config.sector_outlier_deg, nbr)
         if config.compact_max_coverage > 0.0 and r_k >= config.compact_min_range_m and s.size:
             # a far line resting on a short arc (a car's ring) rather than on a ring
             # across the sector is no road: continue the road, mark the arc
+            az_b = az_all[sl][keep]
             inl = trusted[s] & (np.abs(dz - (off[s] + dr_true * best_tan[s])) <= half_w)
             amin = np.full(n_sectors, np.inf)
             amax = np.full(n_sectors, -np.inf)
@@ -676,7 +888,7 @@ def line_sweep_ground(
             cover = (amax - amin) / np.maximum(sector_span, 1e-6)
             compact = trusted & (cover < config.compact_max_coverage)
             if compact.any():
-                rr = r[sl][keep]
+                rr = r_all[sl][keep]
                 rmin = np.full(n_sectors, np.inf)
                 rmax = np.full(n_sectors, -np.inf)
                 np.minimum.at(rmin, s[inl], rr[inl])
@@ -699,22 +911,16 @@ def line_sweep_ground(
 
     # road height under every point from its sector's piecewise-linear profile
     sb = sector * n_bands + band
-    road = z0.ravel()[sb] + (r - edges[band]) * tan_pitch.ravel()[sb]
-    hv = z - road
+    hv = z - (z0.astype(ft).ravel()[sb]
+              + (r - edges.astype(ft)[band]) * tan_pitch.astype(ft).ravel()[sb])
     if np.isfinite(arcs[..., 0]).any():
         arc = arcs.reshape(-1, 4)[sb]
         on_arc = ((az >= arc[:, 0] - 1e-3) & (az <= arc[:, 1] + 1e-3)
                   & (r >= arc[:, 2] - 0.3) & (r <= arc[:, 3] + 0.3)
                   & (np.abs(hv) <= config.ground_tolerance_m))
         hv = np.where(on_arc, np.maximum(hv, config.ground_tolerance_m + 0.01), hv)
-    if all_valid:
-        height = hv
-        is_ground = hv <= config.ground_tolerance_m
-    else:
-        height[vidx] = hv
-        is_ground[vidx] = hv <= config.ground_tolerance_m
-    return GroundResult(is_ground, height, valid, h, "line_sweep",
-                        {"tan_pitch": tan_pitch, "z0": z0, "support": support})
+    return GroundResult(hv <= config.ground_tolerance_m, hv, np.ones(n, dtype=bool), h,
+                        "line_sweep", {"tan_pitch": tan_pitch, "z0": z0, "support": support})
 
 
 def _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors) -> np.ndarray:
@@ -724,20 +930,34 @@ def _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors) -> n
     ``tan θ`` when ``tan θ ∈ [(dz − w)/dr, (dz + w)/dr]``: an interval of pitch bins.
     Each point adds +1 at its first bin and −1 past its last; a cumulative sum over
     the bins gives every line's count (O(N + S·bins), no per-line pass over points).
+    Works in the precision of ``dr``/``dz``, in place.
     """
-    lo = np.ceil((np.arctan((dz - half_w) / dr) - theta_min) / step)
-    hi = np.floor((np.arctan((dz + half_w) / dr) - theta_min) / step)
+    lo = dz - half_w
+    np.divide(lo, dr, out=lo)
+    np.arctan(lo, out=lo)
+    np.subtract(lo, theta_min, out=lo)
+    np.divide(lo, step, out=lo)
+    np.ceil(lo, out=lo)
+    hi = dz + half_w
+    np.divide(hi, dr, out=hi)
+    np.arctan(hi, out=hi)
+    np.subtract(hi, theta_min, out=hi)
+    np.divide(hi, step, out=hi)
+    np.floor(hi, out=hi)
     ok = (hi >= 0) & (lo <= n_bins - 1) & (lo <= hi)
-    lo = np.clip(lo[ok], 0, n_bins - 1).astype(np.int64)
-    hi = np.clip(hi[ok], 0, n_bins - 1).astype(np.int64)
-    so = s[ok]
+    # (hi >= 0 and lo <= n_bins - 1 hold already: clip the other side only)
     width = n_bins + 1
-    diff = np.bincount(so * width + lo, minlength=n_sectors * width)
-    diff -= np.bincount(so * width + hi + 1, minlength=n_sectors * width)
+    base = s[ok] * width
+    first = base + np.maximum(lo[ok], 0).astype(np.int64)
+    past = base + np.minimum(hi[ok], n_bins - 1).astype(np.int64)
+    past += 1
+    diff = np.bincount(first, minlength=n_sectors * width)
+    diff -= np.bincount(past, minlength=n_sectors * width)
     return np.cumsum(diff.reshape(n_sectors, width), axis=1)[:, :n_bins]
 
 
-def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_deg):
+def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_deg,
+                     nbr=None):
     """Replace sector lines whose pitch deviates from the median pitch of the trusted
     sectors within ``±nb`` by more than ``max_dev_deg`` (an object's lowest ring taken
     for road tilts one sector; a real slope or roll tilts its neighbours alike). The
@@ -745,16 +965,19 @@ def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_d
     anchor does not move)."""
     if nb < 1:
         return tan, off, trusted
-    win = np.stack([np.roll(np.where(trusted, tan, np.nan), j) for j in range(-nb, nb + 1)])
+    if nbr is None:
+        sec = np.arange(tan.size)
+        nbr = (sec[None, :] + np.arange(-nb, nb + 1)[:, None]) % tan.size
+    win = np.where(trusted, tan, np.nan)[nbr]     # (2 nb + 1, S)
     n_ok = np.sum(np.isfinite(win), axis=0)
     # median of the finite entries per sector (NaN sorts last)
     srt = np.sort(win, axis=0)
-    lo = np.clip((n_ok - 1) // 2, 0, win.shape[0] - 1)
-    hi = np.clip(n_ok // 2, 0, win.shape[0] - 1)
+    lo = np.maximum((n_ok - 1) // 2, 0)     # both below the window's length
+    hi = n_ok // 2
     cols = np.arange(win.shape[1])
     med = 0.5 * (srt[lo, cols] + srt[hi, cols])
     bad = trusted & (n_ok >= 3) & (np.abs(np.arctan(tan) - np.arctan(med))
-                                   > np.radians(max_dev_deg))
+                                   > math.radians(max_dev_deg))
     if not bad.any():
         return tan, off, trusted
     tan = np.where(bad, med, tan)
@@ -823,7 +1046,7 @@ def _refine(s, dr, dz, tan0, half_w, n_sectors, min_var=1.0
     two = (n >= 3) & (det >= n * n * min_var)
     slope[two] = (n[two] * sxy[two] - sx[two] * sy[two]) / det[two]
     off[two] = (sy[two] - slope[two] * sx[two]) / n[two]
-    off = np.clip(off, -half_w, half_w)
+    off = np.minimum(np.maximum(off, -half_w), half_w)
     mean_dr = np.divide(sx, n, out=np.zeros(n_sectors), where=n > 0)
     var_dr = np.divide(sxx, n, out=np.zeros(n_sectors), where=n > 0) - mean_dr ** 2
     return off, slope, mean_dr, np.sqrt(np.maximum(var_dr, 0.0))

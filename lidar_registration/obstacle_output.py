@@ -40,26 +40,39 @@ def _pose(x: float, y: float, z: float, yaw: float = 0.0) -> Any:
         orientation=_quat_yaw(float(yaw)))
 
 
+_EMPTY: dict[str, Any] = {}
+
+
+def _empty_parts() -> dict[str, Any]:
+    """The never-changing sub-messages every marker carries (built once, shared: a message
+    is only read when it is serialised)."""
+    if not _EMPTY:
+        T = msgs.get_type
+        _EMPTY["lifetime"] = T("builtin_interfaces/msg/Duration")(sec=0, nanosec=0)
+        _EMPTY["texture"] = T("sensor_msgs/msg/CompressedImage")(
+            header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8))
+        _EMPTY["mesh_file"] = T("visualization_msgs/msg/MeshFile")(
+            filename="", data=np.zeros(0, np.uint8))
+        _EMPTY["types"] = (T("visualization_msgs/msg/Marker"), T("geometry_msgs/msg/Vector3"),
+                           T("std_msgs/msg/ColorRGBA"))
+    return _EMPTY
+
+
 def make_marker(header: Any, ns: str, marker_id: int, marker_type: int, action: int,
                 pose: Any = None, scale: tuple[float, float, float] = (1.0, 1.0, 1.0),
                 rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0), text: str = "",
                 points: list | None = None) -> Any:
     """A ``visualization_msgs/Marker`` with every field set (rosbags needs them all)."""
-    T = msgs.get_type
-    return T("visualization_msgs/msg/Marker")(
+    e = _empty_parts()
+    marker_t, vector_t, color_t = e["types"]
+    return marker_t(
         header=header, ns=ns, id=int(marker_id), type=int(marker_type), action=int(action),
         pose=pose if pose is not None else _pose(0.0, 0.0, 0.0),
-        scale=T("geometry_msgs/msg/Vector3")(x=float(scale[0]), y=float(scale[1]),
-                                             z=float(scale[2])),
-        color=T("std_msgs/msg/ColorRGBA")(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]),
-                                          a=float(rgba[3])),
-        lifetime=T("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
-        frame_locked=False, points=points or [], colors=[], texture_resource="",
-        texture=T("sensor_msgs/msg/CompressedImage")(
-            header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8)),
-        uv_coordinates=[], text=text, mesh_resource="",
-        mesh_file=T("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, np.uint8)),
-        mesh_use_embedded_materials=False)
+        scale=vector_t(x=float(scale[0]), y=float(scale[1]), z=float(scale[2])),
+        color=color_t(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]), a=float(rgba[3])),
+        lifetime=e["lifetime"], frame_locked=False, points=points or [], colors=[],
+        texture_resource="", texture=e["texture"], uv_coordinates=[], text=text,
+        mesh_resource="", mesh_file=e["mesh_file"], mesh_use_embedded_materials=False)
 
 
 def markers_message(header: Any, det: Detection, det_track: np.ndarray,
@@ -119,16 +132,21 @@ def grid_message(header: Any, det: Detection, config: ObstacleDetectionConfig,
         header=header, info=info, data=np.ascontiguousarray(up, dtype=np.int8).reshape(-1))
 
 
-def subset_cloud(header: Any, array: np.ndarray, mask: np.ndarray) -> Any:
+def subset_cloud(header: Any, array: np.ndarray, mask: np.ndarray,
+                 is_dense: bool | None = None) -> Any:
     """PointCloud2 of the points of structured ``array`` selected by ``mask`` (all fields
-    of the input kept)."""
-    return create_cloud_from_array(header, np.ascontiguousarray(array[mask]))
+    of the input kept). ``is_dense``: the caller knows the selected points are all finite
+    (True) or not; None: tested."""
+    return create_cloud_from_array(header, np.ascontiguousarray(array[mask]),
+                                   is_dense=is_dense)
 
 
 def cluster_cloud(header: Any, points: np.ndarray, cluster: np.ndarray, track_id: np.ndarray,
-                  extra: dict[str, np.ndarray] | None = None) -> Any:
+                  extra: dict[str, np.ndarray] | None = None,
+                  is_dense: bool | None = None) -> Any:
     """PointCloud2 of obstacle points: x, y, z float32, ``cluster`` int32 (object index in
-    this frame), ``track_id`` int32 (stable tracker id), plus ``extra`` float32 fields."""
+    this frame), ``track_id`` int32 (stable tracker id), plus ``extra`` float32 fields
+    (``is_dense`` as in :func:`subset_cloud`)."""
     extra = extra or {}
     dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("cluster", "<i4"), ("track_id", "<i4")]
     dt += [(k, "<f4") for k in extra]
@@ -138,4 +156,4 @@ def cluster_cloud(header: Any, points: np.ndarray, cluster: np.ndarray, track_id
     arr["track_id"] = track_id
     for k, v in extra.items():
         arr[k] = v
-    return create_cloud_from_array(header, arr)
+    return create_cloud_from_array(header, arr, is_dense=is_dense)

@@ -69,7 +69,9 @@ class Scan:
 class Scene:
     """Road surface + boxes. ``slope_start_m``/``slope_grade``: a ramp ahead in x, its
     grade reached over ``slope_transition_m`` (a vertical curve);
-    ``curb_y_m``: sidewalks at ``|y| > curb_y_m`` raised by ``curb_height_m``."""
+    ``curb_y_m``: sidewalks at ``|y| > curb_y_m`` raised by ``curb_height_m``; the vertical
+    curb face between road and sidewalk is labelled static structure (``LABEL_STATIC``),
+    as the simulator labels it, the road and the sidewalk ground."""
 
     boxes: list[Box] = field(default_factory=list)
     slope_start_m: float | None = None
@@ -168,5 +170,13 @@ class Scene:
             lut[g] = lab
         gid = np.where(hit, gid, max(ids) + 1).astype(np.int64)
         labels = lut[np.clip(gid, 0, lut.size - 1)]
+        if self.curb_y_m is not None:
+            # returns on the curb face (the ground mesh's vertical strip at |y| = curb_y_m,
+            # from the noise-free hit): static structure
+            hw = origin + d * np.where(hit, ans["t_hit"].numpy().astype(float), 0.0)[:, None]
+            above = hw[:, 2] - self.road_z(hw[:, 0], 0.0 * hw[:, 1])
+            face = ((labels == LABEL_GROUND) & (np.abs(np.abs(hw[:, 1]) - self.curb_y_m) < 3e-3)
+                    & (above > 2e-3) & (above < self.curb_height_m - 2e-3))
+            labels = np.where(face, LABEL_STATIC, labels)
         ring = np.broadcast_to(np.arange(len(el), dtype=np.uint16), A.shape).reshape(-1)
         return Scan(points=pts[hit], labels=labels[hit], ring=ring[hit])

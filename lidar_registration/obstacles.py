@@ -38,7 +38,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from lidar_registration.ground import GroundConfig, GroundResult, classify_ground
+from lidar_registration.ground import (
+    GroundConfig,
+    GroundResult,
+    _as_points,
+    _columns,
+    _finite_rows,
+    classify_subset,
+)
 from lidar_registration.tracking import TrackingConfig
 
 __all__ = [
@@ -224,52 +231,69 @@ def detect_obstacles(
     (default ``config.ground.sensor_height_m``). ``point_age`` (N,): source frame of
     each fused point (0 newest), used by ``box_max_age``; ``point_ring`` (N,): the scan
     line of each point (the ground's occluder test). Non-finite points are ignored.
+    The work is done in the points' precision (single precision clouds: faster).
     """
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = _as_points(points)
     n = pts.shape[0]
-    roi = None
+    valid = _finite_rows(pts)
+    keep = valid
     if config.ground_roi_margin_m >= 0.0:
         # the road profile is chained outward from the vehicle: points beyond the grid
-        # (plus a margin) change nothing inside it; only these are classified
+        # (plus a margin) change nothing inside it; only these are classified, and all
+        # the grid's work is on them (the grid lies inside)
         m = config.ground_roi_margin_m
         with np.errstate(invalid="ignore"):
-            roi = ((pts[:, 0] >= config.x_min_m - m) & (pts[:, 0] <= config.range_ahead_m + m)
-                   & (np.abs(pts[:, 1]) <= config.lateral_m + m))
-    ground = classify_ground(pts, config.ground, reflectance=reflectance,
-                             sensor_height_m=sensor_height_m, roi=roi, ring=point_ring,
-                             frame_index=point_age)
+            keep = (valid & (pts[:, 0] >= config.x_min_m - m)
+                    & (pts[:, 0] <= config.range_ahead_m + m)
+                    & (np.abs(pts[:, 1]) <= config.lateral_m + m))
+    sub = None if keep.all() else np.flatnonzero(keep)
+    x, y, z = _columns(pts, sub)
+    ground_sub = classify_subset(pts, valid, sub, config.ground, reflectance=reflectance,
+                                 sensor_height_m=sensor_height_m, ring=point_ring,
+                                 frame_index=point_age, columns=(x, y, z))
+    is_ground, hgt = ground_sub.is_ground, ground_sub.height_m
+    ground = _full_ground(ground_sub, n, sub, valid)
+    age = None
+    if point_age is not None:
+        age = np.asarray(point_age).reshape(-1)
+        age = age if sub is None else age[sub]
     thr = density_threshold_for(config, n_frames)
     nx, ny = config.grid_shape
     grid = np.full((nx, ny), GRID_UNKNOWN, dtype=np.int8)
     point_cluster = np.full(n, -1, dtype=np.int32)
+    empty = _empty(n, grid, ground, thr, point_cluster)
 
-    # every valid point inside the grid marks its cell as seen
-    valid = ground.valid
-    with np.errstate(invalid="ignore"):   # NaN rows fail every comparison
-        fx = np.floor((pts[:, 0] - config.x_min_m) / config.cell_length_m)
-        fy = np.floor((pts[:, 1] + config.lateral_m) / config.cell_width_m)
-        inside = valid & (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)
-    flat = np.where(inside, fx * ny + fy, -1.0).astype(np.int64)
-    seen = np.bincount(flat[inside], minlength=nx * ny) > 0
+    # every classified point inside the grid marks its cell as seen (truncation is floor
+    # for the non-negative cell coordinates)
+    ft = x.dtype.type
+    fx = (x - ft(config.x_min_m)) / ft(config.cell_length_m)
+    fy = (y + ft(config.lateral_m)) / ft(config.cell_width_m)
+    ii = np.flatnonzero((fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny))
+    if ii.size == 0:
+        return empty
+    flat = fx[ii].astype(np.int64) * ny + fy[ii].astype(np.int64)
+    seen = np.bincount(flat, minlength=nx * ny) > 0
     grid.reshape(-1)[seen] = GRID_FREE
 
     # A cell whose structure rises continuously past max_height_m (a wall, a pole, a
     # tree) is no obstacle cell. Points at or above max_height_m over a gap (a tunnel
     # ceiling or a canopy over a car) are overhead structure: they are ignored.
-    ng = inside & ~ground.is_ground
-    hgt = ground.height_m
-    low = ng & (hgt < config.max_height_m)
-    top = np.bincount(flat[ng & (hgt >= config.max_height_m)], minlength=nx * ny) > 0
-    upper = np.bincount(flat[low & (hgt >= config.max_height_m - config.tall_band_m)],
+    ng = ~is_ground[ii]
+    h_in = hgt[ii]
+    low = ng & (h_in < config.max_height_m)
+    top = np.bincount(flat[ng & (h_in >= config.max_height_m)], minlength=nx * ny) > 0
+    upper = np.bincount(flat[low & (h_in >= config.max_height_m - config.tall_band_m)],
                         minlength=nx * ny) > 0
-    ci = np.flatnonzero(low)
-    count = np.bincount(flat[ci], minlength=nx * ny)
+    ci = ii[low]                 # non-ground points below max_height_m in the grid
+    flat_ci = flat[low]
+    count = np.bincount(flat_ci, minlength=nx * ny)
     dense = count >= thr
-    if config.recent_frames > 0 and point_age is not None and n_frames > config.recent_frames:
+    age_ci = None if age is None else age[ci]
+    if config.recent_frames > 0 and age_ci is not None and n_frames > config.recent_frames:
         # a moving object smears over the fused frames: its cells of the newest frames
         # alone, at the threshold of that many frames, count as well
-        recent = np.asarray(point_age).reshape(-1)[ci] < config.recent_frames
-        count_recent = np.bincount(flat[ci[recent]], minlength=nx * ny)
+        recent = age_ci < config.recent_frames
+        count_recent = np.bincount(flat_ci[recent], minlength=nx * ny)
         dense |= count_recent >= density_threshold_for(config, config.recent_frames)
     obstacle = (dense & ~(top & upper)).reshape(nx, ny)
     eight = np.ones((3, 3), bool)
@@ -301,51 +325,46 @@ def detect_obstacles(
             split = big[np.maximum(labels, 1) - 1] & (labels > 0)
             labels = np.where(split, raw + n_comp, labels)
             labels, n_comp = _compact_labels(labels)
-    empty = _empty(n, grid, ground, thr, point_cluster)
     if n_comp == 0:
-        empty.grid = grid
         return empty
     labels_flat = labels.reshape(-1)
-    comp_of_pt = labels_flat[flat[ci]] - 1  # -1: point not in an obstacle cell
+    comp_of_pt = labels_flat[flat_ci] - 1  # -1: point not in an obstacle cell
     in_comp = comp_of_pt >= 0
     pidx = ci[in_comp]
     comp = comp_of_pt[in_comp]
     n_cells = np.bincount(labels_flat, minlength=n_comp + 1)[1:]
+    age_p = None if age_ci is None else age_ci[in_comp]
 
     # components that no box within the size limits can hold (axis-aligned extent beyond
     # the limits' diagonal: façades, walls) are dropped before fitting boxes
     possible = _possible(_extents(labels, n_comp, config), config)
     fit = possible[comp]
-    pidx_all, comp_all = pidx, comp
-    pidx, comp = pidx[fit], comp[fit]
-    centers, sizes, yaws = _oriented_boxes(pts[pidx], ground.height_m[pidx], comp, n_comp,
-                                           config.box_angle_steps)
-    sizes[~possible] = np.inf
-    n_pts = np.bincount(comp_all, minlength=n_comp)
-    out_c, out_s, out_y = centers, sizes, yaws
-    if config.box_max_age >= 0 and point_age is not None:
-        # report the box of the newest frames (a moving object smears over the fused
+    newest = None
+    if config.box_max_age >= 0 and age_p is not None:
+        # also the box of the newest frames (a moving object smears over the fused
         # frames); the size filter still judges the whole object
-        age = np.asarray(point_age).reshape(-1)[pidx]
-        new = age <= config.box_max_age
-        n_new = np.bincount(comp[new], minlength=n_comp)
-        if new.any():
-            c2, s2, y2 = _oriented_boxes(pts[pidx[new]], ground.height_m[pidx[new]],
-                                         comp[new], n_comp, config.box_angle_steps)
-            use = (n_new >= config.box_min_points)[:, None]
-            out_c = np.where(use, c2, centers)
-            out_s = np.where(use, s2, sizes)
-            out_y = np.where(use[:, 0], y2, yaws)
+        newest = age_p[fit] <= config.box_max_age
+    pf = pidx[fit]
+    (centers, sizes, yaws), new_boxes = _oriented_boxes(
+        x[pf], y[pf], z[pf], hgt[pf], comp[fit], n_comp, config.box_angle_steps, newest)
+    sizes[~possible] = np.inf
+    n_pts = np.bincount(comp, minlength=n_comp)
+    out_c, out_s, out_y = centers, sizes, yaws
+    if new_boxes is not None:
+        c2, s2, y2, n_new = new_boxes
+        use = (n_new >= config.box_min_points)[:, None]
+        out_c = np.where(use, c2, centers)
+        out_s = np.where(use, s2, sizes)
+        out_y = np.where(use[:, 0], y2, yaws)
     keep = ((sizes[:, 1] <= config.max_width_m) & (sizes[:, 0] <= config.max_length_m)
             & (n_cells >= config.min_cells))
-    if config.min_newest_points > 0 and point_age is not None and n_frames > 1:
+    if config.min_newest_points > 0 and age_p is not None and n_frames > 1:
         # an object without points in the newest frame is a ghost: where a moving object
         # was (its old positions in the fused window), or what is no longer seen
-        newest = np.asarray(point_age).reshape(-1)[pidx_all] == 0
-        keep &= np.bincount(comp_all[newest], minlength=n_comp) >= config.min_newest_points
+        keep &= np.bincount(comp[age_p == 0], minlength=n_comp) >= config.min_newest_points
     new_id = np.full(n_comp, -1, dtype=np.int32)
     new_id[keep] = np.arange(np.count_nonzero(keep), dtype=np.int32)
-    point_cluster[pidx_all] = new_id[comp_all]
+    point_cluster[pidx if sub is None else sub[pidx]] = new_id[comp]
     cell_comp = labels_flat - 1
     is_obj = cell_comp >= 0
     gflat = grid.reshape(-1)
@@ -355,6 +374,21 @@ def detect_obstacles(
         n_cells=n_cells[keep], point_cluster=point_cluster, grid=grid, ground=ground,
         density_threshold=thr, n_rejected=int(n_comp - np.count_nonzero(keep)),
     )
+
+
+def _full_ground(res: GroundResult, n: int, sub: np.ndarray | None, valid: np.ndarray
+                 ) -> GroundResult:
+    """The ground result of the classified points ``sub`` (None: all) over all ``n``
+    points (the others: not ground, NaN height)."""
+    if sub is None:
+        return GroundResult(res.is_ground, res.height_m, valid, res.sensor_height_m,
+                            res.method, res.profile)
+    is_ground = np.zeros(n, dtype=bool)
+    height = np.full(n, np.nan, dtype=res.height_m.dtype)
+    is_ground[sub] = res.is_ground
+    height[sub] = res.height_m
+    profile = dict(res.profile, n_classified=int(sub.size))
+    return GroundResult(is_ground, height, valid, res.sensor_height_m, res.method, profile)
 
 
 def _extents(labels, n_comp, config) -> np.ndarray:
@@ -374,10 +408,11 @@ def _possible(ext, config) -> np.ndarray:
 
 def _compact_labels(labels) -> tuple[np.ndarray, int]:
     """Renumber the labels in use to 1..K (0 stays background)."""
-    used, inv = np.unique(labels, return_inverse=True)
-    if used[0] != 0:
-        return (inv + 1).reshape(labels.shape).astype(labels.dtype), int(used.size)
-    return inv.reshape(labels.shape).astype(labels.dtype), int(used.size - 1)
+    used = np.bincount(labels.reshape(-1)) > 0
+    used[0] = False
+    new = np.cumsum(used).astype(labels.dtype)   # label -> its rank among those in use
+    new[0] = 0
+    return new[labels], int(np.count_nonzero(used))
 
 
 def _empty(n, grid, ground, thr, point_cluster) -> Detection:
@@ -385,43 +420,86 @@ def _empty(n, grid, ground, thr, point_cluster) -> Detection:
                      np.zeros(0, np.int64), point_cluster, grid, ground, thr)
 
 
-def _oriented_boxes(pts, height, comp, n_comp, n_angles):
+def _oriented_boxes(x, y, z, height, comp, n_comp, n_angles, newest=None):
     """Minimum-area oriented rectangles per component, with height above the road.
 
     Every component's points are rotated by ``n_angles`` orientations in [0, 90°);
     per component and orientation the extents come from one sort by component and
     ``minimum/maximum.reduceat``: no per-object Python loop over points. Returns
-    ``centers`` (K, 3), ``sizes`` (K, 3) = (length, width, height), ``yaws`` (K,)
-    with the length along ``yaw`` in (-90°, 90°].
+    ``(centers (K, 3), sizes (K, 3) = (length, width, height), yaws (K,))`` with the
+    length along ``yaw`` in (-90°, 90°], and, when ``newest`` (bool per point) is given,
+    the same boxes of each component's ``newest`` points plus their count
+    ``(centers, sizes, yaws, n_newest)`` (else None), from the same rotated points (the
+    sort puts each component's newest points first: their extents are a sub-range).
     """
     centers = np.zeros((n_comp, 3))
     sizes = np.zeros((n_comp, 3))
     yaws = np.zeros(n_comp)
     if comp.size == 0:
-        return centers, sizes, yaws
-    order = np.argsort(comp, kind="stable")
-    c = comp[order]
-    p = pts[order]
-    h = height[order]
-    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
-    ids = c[starts]
+        return (centers, sizes, yaws), None
+    if newest is not None and not newest.any():
+        newest = None
+    key = comp.astype(np.int64) if newest is None else 2 * comp.astype(np.int64) + ~newest
+    if int(key.max()) < 32767:
+        key = key.astype(np.int16)        # a radix sort
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
     ang = np.arange(n_angles) * (0.5 * np.pi / n_angles)
     ca, sa = np.cos(ang), np.sin(ang)
-    u = p[:, :1] * ca + p[:, 1:2] * sa           # (n, A) along the axis at angle a
-    v = -p[:, :1] * sa + p[:, 1:2] * ca          # (n, A) across
-    umin = np.minimum.reduceat(u, starts, axis=0)
-    umax = np.maximum.reduceat(u, starts, axis=0)
-    vmin = np.minimum.reduceat(v, starts, axis=0)
-    vmax = np.maximum.reduceat(v, starts, axis=0)
-    area = (umax - umin) * (vmax - vmin)
+    # rows 0..A-1: along the axis at angle a (u); rows A..2A-1: across (v); one product
+    # (numpy's own loops: a BLAS product may start threads, which a loaded machine
+    # punishes; a broadcast (n, 1) * (A,) product is several times slower), reduced along
+    # the points
+    rot = np.concatenate([np.stack([ca, sa], axis=1), np.stack([-sa, ca], axis=1)])
+    uv = np.einsum("ij,jk->ik", rot.astype(x.dtype), np.stack([x[order], y[order]]))
+    lo = np.minimum.reduceat(uv, starts, axis=1).T      # (G, 2A)
+    hi = np.maximum.reduceat(uv, starts, axis=1).T
+    h = height[order]
+    zo = z[order]
+    ext = [lo[:, :n_angles], hi[:, :n_angles], lo[:, n_angles:], hi[:, n_angles:],
+           np.maximum.reduceat(h, starts), np.minimum.reduceat(zo - h, starts),
+           np.maximum.reduceat(zo, starts)]
+    new_out = None
+    if newest is None:
+        ids = k[starts].astype(np.int64)
+    else:
+        # sub-groups (component, newest first): the component's extents combine them
+        gk = k[starts].astype(np.int64)
+        is_new = gk % 2 == 0
+        if is_new.any():
+            cn = gk[is_new] // 2
+            c2 = np.zeros((n_comp, 3))
+            s2 = np.zeros((n_comp, 3))
+            y2 = np.zeros(n_comp)
+            _fill_boxes(c2, s2, y2, cn, [e[is_new] for e in ext], ang)
+            n_new = np.bincount(comp[newest], minlength=n_comp)
+            new_out = (c2, s2, y2, n_new)
+        ids_g = gk // 2
+        first = np.flatnonzero(np.r_[True, ids_g[1:] != ids_g[:-1]])
+        red = (np.minimum, np.maximum, np.minimum, np.maximum, np.maximum, np.minimum,
+               np.maximum)
+        ext = [f.reduceat(e, first, axis=0) for f, e in zip(red, ext)]
+        ids = ids_g[first]
+    _fill_boxes(centers, sizes, yaws, ids, ext, ang)
+    return (centers, sizes, yaws), new_out
+
+
+def _fill_boxes(centers, sizes, yaws, ids, ext, ang) -> None:
+    """Write the minimum-area box of each group ``ids`` from its rotated extents ``ext``
+    (umin, umax, vmin, vmax (G, A); hmax, base (lowest z - height), zmax (G,))."""
+    umin, umax, vmin, vmax, hmax, base, zmax = ext
+    du_all = (umax - umin).astype(np.float64)
+    dv_all = (vmax - vmin).astype(np.float64)
+    area = du_all * dv_all
     # prefer the perimeter-smaller box among equal areas (degenerate thin objects)
-    area = area + 1e-6 * ((umax - umin) + (vmax - vmin))
+    area = area + 1e-6 * (du_all + dv_all)
     best = np.argmin(area, axis=1)
     rows = np.arange(ids.size)
-    du = (umax - umin)[rows, best]
-    dv = (vmax - vmin)[rows, best]
-    uc = 0.5 * (umax + umin)[rows, best]
-    vc = 0.5 * (vmax + vmin)[rows, best]
+    du = du_all[rows, best]
+    dv = dv_all[rows, best]
+    uc = 0.5 * (umax[rows, best].astype(np.float64) + umin[rows, best])
+    vc = 0.5 * (vmax[rows, best].astype(np.float64) + vmin[rows, best])
     a = ang[best]
     cx = uc * np.cos(a) - vc * np.sin(a)
     cy = uc * np.sin(a) + vc * np.cos(a)
@@ -430,11 +508,8 @@ def _oriented_boxes(pts, height, comp, n_comp, n_angles):
     width = np.where(long_u, dv, du)
     yaw = np.where(long_u, a, a + 0.5 * np.pi)
     yaw = np.where(yaw > 0.5 * np.pi, yaw - np.pi, yaw)
-    hmax = np.maximum.reduceat(h, starts)
-    base = np.minimum.reduceat(p[:, 2] - h, starts)   # road height under the object
-    zmax = np.maximum.reduceat(p[:, 2], starts)
-    base = np.minimum(base, zmax - hmax)
+    hmax = hmax.astype(np.float64)
+    base = np.minimum(base.astype(np.float64), zmax - hmax)   # road height under it
     centers[ids] = np.stack([cx, cy, base + 0.5 * hmax], axis=1)
     sizes[ids] = np.stack([length, width, hmax], axis=1)
     yaws[ids] = yaw
-    return centers, sizes, yaws

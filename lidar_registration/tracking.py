@@ -153,13 +153,14 @@ class Tracker:
         xy = centers[:, :2]
         matched_tracks: set[int] = set()
         if self.tracks and k:
-            cost = np.full((len(self.tracks), k), 1e6)
-            for i, t in enumerate(self.tracks):
-                S = t.kf.H @ t.kf.P @ t.kf.H.T + t.kf.R
-                d = xy - t.kf.x[:2, 0]
-                m2 = np.einsum("kj,jl,kl->k", d, np.linalg.inv(S), d)
-                ok = (m2 <= cfg.gate_chi2) & (np.hypot(d[:, 0], d[:, 1]) <= cfg.gate_distance_m)
-                cost[i, ok] = m2[ok]
+            # all tracks at once: innovation covariance S = H P H^T + R (H picks x, y),
+            # squared Mahalanobis distance of every detection to every track
+            pos = np.array([t.kf.x[:2, 0] for t in self.tracks])               # (T, 2)
+            S = np.array([t.kf.P[:2, :2] + t.kf.R for t in self.tracks])        # (T, 2, 2)
+            d = xy[None, :, :] - pos[:, None, :]                                # (T, K, 2)
+            m2 = np.einsum("tki,tij,tkj->tk", d, np.linalg.inv(S), d)
+            ok = (m2 <= cfg.gate_chi2) & (np.hypot(d[..., 0], d[..., 1]) <= cfg.gate_distance_m)
+            cost = np.where(ok, m2, 1e6)
             rows, cols = linear_sum_assignment(cost)
             for i, j in zip(rows, cols):
                 if cost[i, j] >= 1e6:

@@ -136,7 +136,10 @@ class ObstacleDetectionNode(Node):
         stamp_ns = msgs.stamp_to_ns(msg.header.stamp)
         frame = msg.header.frame_id.lstrip("/")
         cfg = self.config
-        xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+        # single precision (the detector's own): one strided copy per coordinate
+        xyz = np.empty((arr.size, 3), dtype=np.float32)
+        for k, name in enumerate("xyz"):
+            xyz[:, k] = arr[name]
         n_frames = 1
         age = None
         if cfg.age_field in dtype.names and arr.size:
@@ -197,12 +200,13 @@ class ObstacleDetectionNode(Node):
         self.prev_marker_ids = ids_now
         self.pub_markers.publish(markers_message(header, det, det_track, vel_cloud, confirmed,
                                                  stale))
-        self.pub_ground.publish(subset_cloud(header, arr, det.ground.is_ground))
+        # (ground points are finite: no is_dense pass over them)
+        self.pub_ground.publish(subset_cloud(header, arr, det.ground.is_ground, is_dense=True))
         in_obj = det.point_cluster >= 0
         track_of_pt = np.where(in_obj, det_track[np.maximum(det.point_cluster, 0)]
                                if det.n_objects else -1, -1)
         self.pub_obstacles.publish(cluster_cloud(header, xyz[in_obj], det.point_cluster[in_obj],
-                                                 track_of_pt[in_obj]))
+                                                 track_of_pt[in_obj], is_dense=True))
         self.pub_grid.publish(grid_message(header, det, cfg, -det.ground.sensor_height_m))
         self.last_ms = (time.perf_counter() - t0) * 1e3
         self.n_frames_seen += 1
@@ -214,21 +218,25 @@ class ObstacleDetectionNode(Node):
                 centers_fixed, yaw_off) -> None:
         if len(self.records) >= MAX_RECORDS:
             return
-        dets = [{
-            "track_id": int(det_track[k]),
-            "center": [round(float(v), 3) for v in det.centers[k]],
-            "size_lwh": [round(float(v), 3) for v in det.sizes[k]],
-            "yaw_rad": round(float(det.yaws[k]), 4),
-            "center_fixed": [round(float(v), 3) for v in centers_fixed[k]],
-            "yaw_fixed_rad": round(float(det.yaws[k] + yaw_off), 4),
-            "n_points": int(det.n_points[k]), "n_cells": int(det.n_cells[k]),
-        } for k in range(det.n_objects)]
+        # rounded as arrays, then plain Python lists (no per-value round())
+        cols = zip(det_track.tolist(), np.round(det.centers, 3).tolist(),
+                   np.round(det.sizes, 3).tolist(), np.round(det.yaws, 4).tolist(),
+                   np.round(centers_fixed, 3).tolist(), np.round(det.yaws + yaw_off, 4).tolist(),
+                   det.n_points.tolist(), det.n_cells.tolist())
+        dets = [{"track_id": int(tid), "center": c, "size_lwh": sz, "yaw_rad": yw,
+                 "center_fixed": cf, "yaw_fixed_rad": yf, "n_points": int(npt),
+                 "n_cells": int(nc)}
+                for tid, c, sz, yw, cf, yf, npt, nc in cols]
+        trs = self.tracker.tracks
+        # (x, y, vx, vy, z, l, w, h) of every track, rounded at once
+        tab = np.round(np.array([[*t.kf.x[:, 0], t.z, *t.size] for t in trs]).reshape(-1, 8),
+                       3).tolist()
+        yaws = np.round(np.array([t.yaw for t in trs], dtype=float), 4).tolist()
         tracks = [{
-            "id": t.id, "position": [round(float(v), 3) for v in t.position],
-            "velocity": [round(float(v), 3) for v in t.velocity], "z": round(t.z, 3),
-            "size_lwh": [round(float(v), 3) for v in t.size], "yaw_rad": round(t.yaw, 4),
-            "confirmed": bool(t.confirmed), "hits": t.hits, "misses": t.misses,
-        } for t in self.tracker.tracks]
+            "id": t.id, "position": row[0:2], "velocity": row[2:4], "z": row[4],
+            "size_lwh": row[5:8], "yaw_rad": yw, "confirmed": bool(t.confirmed),
+            "hits": t.hits, "misses": t.misses,
+        } for t, row, yw in zip(trs, tab, yaws)]
         self.records.append({
             "stamp_ns": int(stamp_ns), "frame_id": frame, "tracking_frame": track_frame,
             "tracking_fixed": bool(fixed_ok), "n_fused_frames": int(n_frames),

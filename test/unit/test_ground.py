@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -56,12 +58,16 @@ def test_flat_single_line_fails_on_slope_reference():
 
 @pytest.mark.parametrize("pattern", ["4layer", "vlp16"])
 def test_curb_and_sidewalk_are_ground(pattern):
+    """The road and the sidewalk beyond a 0.15 m curb are ground (the curb face between
+    them is static structure: within the tolerance, and without a ring field nothing
+    tells it from the road)."""
     scan = Scene(curb_y_m=4.0, curb_height_m=0.15).scan(pattern, noise_m=0.02)
     res = classify_ground(scan.points, _cfg(pattern))
-    side = np.abs(scan.points[:, 1]) > 4.2
+    ground = scan.labels == 0
+    side = (np.abs(scan.points[:, 1]) > 4.2) & ground
     assert side.sum() > 50
     assert np.mean(res.is_ground[side]) >= 0.97
-    assert _accuracy(scan, res) >= 0.97
+    assert np.mean(res.is_ground[ground]) >= 0.97
 
 
 @pytest.mark.parametrize("pattern", ["vlp16", "hdl64"])
@@ -143,7 +149,7 @@ def test_reflectance_keeps_bright_points_in_the_histogram():
 
 @pytest.mark.parametrize("kw", [{"method": "hough"}, {"pitch_min_deg": 5.0, "pitch_max_deg": 1.0},
                                 {"band_edges_m": [1.0, 5.0]}, {"band_m": 0.0},
-                                {"sector_deg": 0.0}])
+                                {"sector_deg": 0.0}, {"face_min_m": 0.1, "face_max_m": 0.05}])
 def test_config_rejects_bad_values(kw):
     with pytest.raises(ValueError):
         GroundConfig(**kw)
@@ -225,7 +231,7 @@ def test_ring_occluder_keeps_a_flat_street_with_curbs(pattern):
     scene = Scene(boxes=[Box(30.0, -4.0, 4.5, 1.8, 1.5, label=1001),
                          Box(45.0, 0.0, 4.5, 1.8, 1.5, label=1002)], curb_y_m=5.5)
     scan = scene.scan(pattern, noise_m=0.02)
-    cfg = GroundConfig(sensor_height_m=PATTERNS[pattern].height_m)
+    cfg = GroundConfig(sensor_height_m=PATTERNS[pattern].height_m, face_min_m=0.0)
     plain = classify_ground(scan.points, cfg)
     res = classify_ground(scan.points, cfg, ring=scan.ring)
     ground = scan.labels == 0
@@ -261,3 +267,87 @@ def test_ring_field_of_any_kind_never_crashes():
                  -scan.ring.astype(np.int32), scan.ring[:10]):
         res = classify_ground(scan.points, cfg, ring=ring)
         assert res.is_ground[scan.labels == 0].mean() > 0.98
+
+
+def test_single_precision_azimuth_matches_arctan2():
+    """The classifier's float32 azimuth (numpy's arctan of y/x plus the quadrant) agrees
+    with np.arctan2 in every quadrant, on the axes (also -0.0) and at the origin."""
+    from lidar_registration.ground import _atan2
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.normal(0, 30, 5000), [0, 0, 0, -0.0, -0.0, 1, -1, -1, 5, -5]])
+    y = np.concatenate([rng.normal(0, 30, 5000), [1, -1, 0, 2, -2, 0, 0, -0.0, 1e-9, -1e-9]])
+    x, y = x.astype(np.float32), y.astype(np.float32)
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    got = _atan2(y, x)
+    assert got.dtype == np.float32
+    d = np.abs(got - ref)
+    d = np.minimum(d, 2 * np.pi - d)      # +-pi on the negative x axis
+    assert d.max() < 1e-6
+
+
+def test_band_index_matches_searchsorted():
+    from lidar_registration.ground import _band_index
+
+    edges = np.asarray(GroundConfig().band_edges_m)
+    r = np.concatenate([np.linspace(0, 130, 2001), edges, edges - 1e-4]).astype(np.float32)
+    ref = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, edges.size - 2)
+    assert np.array_equal(_band_index(r, edges), ref)
+
+
+def test_column_test_matches_local_structure_points():
+    """The column test on single columns (the default path) flags the same candidates as
+    the general local_structure_points (which also does the step test)."""
+    from lidar_registration.ground import _column_points, local_structure_points
+
+    scene = Scene(boxes=[CAR, Box(20.0, -5.0, 0.2, 0.2, 6.0, label=1)], curb_y_m=5.0)
+    scan = scene.scan("vlp16", noise_m=0.02)
+    cfg = _cfg("vlp16")
+    res = classify_ground(scan.points, dataclasses.replace(cfg, column_height_m=0.0))
+    h = res.height_m.astype(np.float64)
+    x, y = (scan.points[:, k].astype(np.float32) for k in range(2))
+    got = _column_points(x, y, res.height_m.astype(np.float32), res.is_ground, cfg)
+    ref = local_structure_points(scan.points[:, :2], np.where(h < cfg.column_top_m, h, np.nan),
+                                 res.is_ground, cfg.step_cell_m, cfg.step_extent_m, 0.0,
+                                 cfg.column_height_m, cand_top=cfg.ground_tolerance_m)
+    assert ref.sum() > 10
+    assert (got != ref).sum() <= 2       # cell edges in single vs double precision
+
+
+@pytest.mark.parametrize("pattern", ["4layer", "vlp16"])
+def test_single_and_double_precision_input_agree(pattern):
+    """A float32 cloud is classified in single precision, a float64 one in double: the
+    labels agree (up to a few points on a threshold)."""
+    scan = Scene(boxes=[CAR], curb_y_m=5.0).scan(pattern, noise_m=0.02)
+    cfg = _cfg(pattern)
+    a = classify_ground(scan.points.astype(np.float64), cfg, ring=scan.ring)
+    b = classify_ground(scan.points.astype(np.float32), cfg, ring=scan.ring)
+    assert a.height_m.dtype == np.float64 and b.height_m.dtype == np.float32
+    assert np.mean(a.is_ground != b.is_ground) < 1e-3
+
+
+@pytest.mark.parametrize("pattern", ["vlp16", "hdl64"])
+def test_curb_faces_by_their_ring(pattern):
+    """The face test (ring field): most returns on the curb face (static structure) are
+    no longer ground, few road or sidewalk returns are lost (sidewalk returns just behind
+    a curb that a ring crosses at a grazing angle), accuracy does not drop; the faces'
+    heights are NaN (no obstacle cells along the curb), and objects are unchanged."""
+    scene = Scene(boxes=[Box(12.0, 1.0, 4.5, 1.8, 1.5, label=1001)], curb_y_m=4.0)
+    scan = scene.scan(pattern, noise_m=0.02)
+    cfg = _cfg(pattern)
+    off = classify_ground(scan.points, dataclasses.replace(cfg, face_min_m=0.0), ring=scan.ring)
+    on = classify_ground(scan.points, cfg, ring=scan.ring)
+    face, ground = scan.labels == 1, scan.labels == 0
+    assert face.sum() > 100 and off.is_ground[face].mean() > 0.9
+    assert on.is_ground[face].mean() < 0.5
+    assert on.is_ground[ground].mean() > off.is_ground[ground].mean() - 0.03
+    assert _accuracy(scan, on) >= _accuracy(scan, off)
+    flagged = off.is_ground & ~on.is_ground
+    assert np.isnan(on.height_m[flagged]).all() and on.profile["n_face_points"] > 0
+    from lidar_registration.obstacles import ObstacleDetectionConfig, detect_obstacles
+
+    det = [detect_obstacles(scan.points, ObstacleDetectionConfig(mode="360", ground=c),
+                            point_ring=scan.ring)
+           for c in (cfg, dataclasses.replace(cfg, face_min_m=0.0))]
+    assert det[0].n_objects == det[1].n_objects >= 1
+    np.testing.assert_allclose(det[0].centers, det[1].centers, atol=1e-6)

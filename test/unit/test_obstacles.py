@@ -315,3 +315,55 @@ def test_weak_cells_bridge_a_sparse_car_side():
     assert off.n_objects == 0
     assert on.n_objects == 1
     assert abs(on.centers[0, 0] - 42.0) < 1.0 and on.sizes[0, 0] > 3.5
+
+
+def test_boxes_of_the_newest_points_from_one_sort():
+    """_oriented_boxes returns the boxes of all points and, from the same rotated points,
+    those of each component's newest points: both as fitted on those points alone."""
+    from lidar_registration.obstacles import _oriented_boxes
+
+    rng = np.random.default_rng(5)
+    comp = rng.integers(0, 6, 3000)
+    comp[comp == 4] = 3                   # component 4 has no point at all
+    yaw = comp * 0.4
+    u, v = rng.uniform(-2.2, 2.2, comp.size), rng.uniform(-0.8, 0.8, comp.size)
+    x = (10.0 * comp + u * np.cos(yaw) - v * np.sin(yaw)).astype(np.float32)
+    y = (u * np.sin(yaw) + v * np.cos(yaw)).astype(np.float32)
+    h = rng.uniform(0.0, 1.5, comp.size).astype(np.float32)
+    z = (h - 1.8).astype(np.float32)
+    newest = rng.random(comp.size) < 0.3
+    newest[comp == 5] = False             # component 5: no newest point
+    (c, s, w), new = _oriented_boxes(x, y, z, h, comp, 6, 18, newest)
+    (c1, s1, w1), none = _oriented_boxes(x, y, z, h, comp, 6, 18)
+    assert none is None
+    np.testing.assert_allclose(c, c1, atol=1e-5)
+    np.testing.assert_allclose(s, s1, atol=1e-5)
+    (c2, s2, w2), _ = _oriented_boxes(x[newest], y[newest], z[newest], h[newest],
+                                      comp[newest], 6, 18)
+    cn, sn, wn, n_new = new
+    assert np.array_equal(n_new, np.bincount(comp[newest], minlength=6))
+    np.testing.assert_allclose(cn, c2, atol=1e-5)
+    np.testing.assert_allclose(sn, s2, atol=1e-5)
+    np.testing.assert_allclose(wn, w2, atol=1e-6)
+    assert np.all(s[[0, 1, 2, 3], 0] > 4.0) and np.all(s[4] == 0)   # lengths ~4.4 m
+
+
+def test_compact_labels_renumbers_in_order():
+    from lidar_registration.obstacles import _compact_labels
+
+    labels = np.array([[0, 7, 7], [3, 0, 12], [12, 0, 3]], dtype=np.int32)
+    out, n = _compact_labels(labels)
+    assert n == 3 and out.dtype == labels.dtype
+    assert np.array_equal(out, [[0, 2, 2], [1, 0, 3], [3, 0, 1]])
+
+
+def test_single_and_double_precision_detections_agree():
+    """A float32 cloud (the node's) and the same cloud in float64 give the same objects."""
+    scene = Scene(boxes=[Box(14.0, 0.5, 4.5, 1.8, 1.5, yaw=0.2, label=1000),
+                         Box(25.0, -4.0, 0.6, 0.6, 1.7, label=1200)], curb_y_m=5.5)
+    pts = _fused(scene, "4layer", 6)
+    cfg = _cfg("4layer")
+    a = detect_obstacles(pts.astype(np.float64), cfg, n_frames=6)
+    b = detect_obstacles(pts.astype(np.float32), cfg, n_frames=6)
+    assert a.n_objects == b.n_objects >= 1
+    np.testing.assert_allclose(a.centers, b.centers, atol=0.01)

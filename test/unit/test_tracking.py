@@ -100,3 +100,18 @@ def test_empty_updates_are_fine():
 def test_config_rejects_bad_values(kw):
     with pytest.raises(ValueError):
         TrackingConfig(**kw)
+
+
+def test_gate_uses_each_tracks_own_covariance():
+    """The gate (all tracks at once) is the squared Mahalanobis distance with each track's
+    own innovation covariance: a detection 2.5 m from a confirmed, settled track is out of
+    its gate (a new track), the same offset from a new track (8 m/s velocity prior:
+    wide covariance after one predict) is in it."""
+    tr = Tracker(TrackingConfig(measurement_noise_m=0.1, accel_noise_mps2=0.5))
+    for i in range(15):                              # settled, at rest, at (0, 0)
+        tr.update(i * DT_NS, np.array([[0.0, 0.0], [20.0, 0.0]]) if i == 14
+                  else np.array([[0.0, 0.0]]))
+    settled, fresh = sorted(tr.tracks, key=lambda t: t.id)
+    ids = tr.update(15 * DT_NS, np.array([[2.5, 0.0], [22.5, 0.0]]))
+    assert ids[1] == fresh.id                       # in the wide gate of the new track
+    assert ids[0] != settled.id                     # out of the settled track's gate
