@@ -21,6 +21,7 @@ georeference:
     fix_covariance_floor: true   # published position covariance >= the last fix's (GNSS errors are correlated)
     publish_tf: true
     offline_smoothing: false     # true: RTS-smoothed trajectory, clouds published at the end
+    spool_memory_mb: 1024.0      # offline: clouds held in memory up to this, beyond on disk (.npy)
     output_dir: ""
     calibration:
       lever_arm_m: [0.0, 0.0, 0.0]
@@ -55,6 +56,9 @@ georeference:
       odometry_mode: outage      # always | outage | never
       odom_sigma_mps: 0.05
       nonholonomic_sigma_mps: 0.1
+      zupt_speed_mps: 0.0        # > 0: zero-velocity + zero-rate update when odometry speed <= this (stationary)
+      zupt_sigma_mps: 0.005
+      zupt_max_rate_radps: 0.005 # IMU still: mean |rate - bias| since the last odometry <= this
       outage_after_s: 1.5
       max_imu_gap_s: 0.5
       max_measurement_delay_s: 1.0

@@ -156,6 +156,9 @@ class GeoreferenceConfig:
     fix_covariance_floor: bool = True
     publish_tf: bool = True
     offline_smoothing: bool = False        # finalize(): RTS-smoothed trajectory products
+    #: offline mode: clouds wait for finalize() in memory up to this many MB (as decoded
+    #: point arrays), beyond it on disk (.npy in a temporary folder)
+    spool_memory_mb: float = 1024.0
     output_dir: str = ""
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -169,6 +172,8 @@ class GeoreferenceConfig:
             raise ValueError("max_waiting_clouds / max_wait_s must be >= 0")
         if not self.odometry_rate_hz >= 0:
             raise ValueError("odometry_rate_hz must be >= 0")
+        if not self.spool_memory_mb >= 0:
+            raise ValueError("spool_memory_mb must be >= 0")
         given = [math.isfinite(v) for v in (self.datum_lat_deg, self.datum_lon_deg)]
         if any(given) and not all(given):
             raise ValueError("datum_lat_deg and datum_lon_deg go together")

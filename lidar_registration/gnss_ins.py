@@ -20,7 +20,9 @@ biases random walks.
 Updates: GNSS fix at the antenna (``p + R l_gnss``; NavSatFix covariance when
 given, a status-dependent default when unknown, chi-square gate), GNSS velocity
 (``v + R (w x l_gnss)``), wheel odometry as body-frame forward speed with the
-non-holonomic constraint (lateral / vertical body velocity ~ 0).
+non-holonomic constraint (lateral / vertical body velocity ~ 0); optionally, while the
+odometry says the vehicle is stopped and the IMU is still, a zero-velocity update and a
+zero-angular-rate update (the mean gyro rate is the gyro bias).
 
 Initialisation: roll/pitch from the mean specific force of the first samples
 (static alignment), heading from the first metres of GNSS track (chord direction
@@ -74,6 +76,8 @@ NX = 15
 _P, _V, _TH, _BA, _BG = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
 #: the GNSS error state (``gnss_error_tau_s > 0``): 18 states instead of 15
 _GB = slice(15, 18)
+#: the pose block (position, attitude) of the error covariance
+_POSE_IX = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,13 @@ class FusionConfig:
     odometry_mode: str = "outage"          # forward speed used: always | outage | never
     odom_sigma_mps: float = 0.05           # when the message covariance is unknown
     nonholonomic_sigma_mps: float = 0.1    # lateral / vertical body speed (0 disables)
+    #: zero-velocity / zero-angular-rate update while stationary: an odometry speed
+    #: <= zupt_speed_mps with a still IMU (mean rate since the last one <= zupt_max_rate_radps)
+    #: -> v = 0 (sigma zupt_sigma_mps) and b_g = mean gyro rate (sigma gyro_noise/sqrt(T));
+    #: 0 disables
+    zupt_speed_mps: float = 0.0
+    zupt_sigma_mps: float = 0.005
+    zupt_max_rate_radps: float = 0.005
     outage_after_s: float = 1.5            # no fix for this long = outage
     max_imu_gap_s: float = 0.5
     max_measurement_delay_s: float = 1.0
@@ -129,7 +140,8 @@ class FusionConfig:
                 raise ValueError(f"fusion.{name} must be > 0")
         for name in ("accel_bias_rw", "gyro_bias_rw", "init_accel_bias_sigma",
                      "init_gyro_bias_sigma", "fix_gate_chi2", "nonholonomic_sigma_mps",
-                     "max_measurement_delay_s", "max_pending_s", "heading_init_min_speed_mps"):
+                     "max_measurement_delay_s", "max_pending_s", "heading_init_min_speed_mps",
+                     "zupt_speed_mps", "zupt_sigma_mps", "zupt_max_rate_radps"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"fusion.{name} must be >= 0")
         if not self.gnss_error_tau_s >= 0:
@@ -253,8 +265,7 @@ class _History:
         self.p[i] = p
         self.v[i] = v
         self.R[i] = R
-        idx = [0, 1, 2, 6, 7, 8]
-        cov = P[np.ix_(idx, idx)]
+        cov = P[_POSE_IX]
         self.cov[i] = cov
         self.sig[i] = np.sqrt(np.maximum(np.diag(cov), 0.0))
 
@@ -284,7 +295,7 @@ class _History:
 @dataclass
 class _Meas:
     stamp_ns: int
-    kind: str  # "fix" | "vel" | "odom"
+    kind: str  # "fix" | "vel" | "odom" | "zupt"
     z: np.ndarray
     cov: np.ndarray
     lever: np.ndarray
@@ -338,7 +349,14 @@ class GnssInsFusion:
         self.outages: list[list[int]] = []  # [start_ns, end_ns] of detected outages
         self.rejoin_jumps: list[dict] = []
         self.stats: dict[str, int] = {"imu": 0, "fix": 0, "vel": 0, "odom": 0, "imu_gap": 0,
-                                      "fix_covariance_defaulted": 0, "fix_2d": 0}
+                                      "fix_covariance_defaulted": 0, "fix_2d": 0, "zupt": 0}
+        # gyro integral since the last odometry update (zero-angular-rate update): sum of
+        # w_m dt (rad, base frame) and of dt (s)
+        self._gyro_sum = np.zeros(3)
+        self._gyro_t = 0.0
+        self._eye_nx = np.eye(self.nx)
+        self._q_key: object = None         # _Q of the last IMU interval, reused
+        self._q_last: np.ndarray | None = None
         self.init_info: dict = {}
         self._gated_in_row = 0
         self.gate_resets_ns: list[int] = []
@@ -421,6 +439,10 @@ class GnssInsFusion:
         nh = self.cfg.nonholonomic_sigma_mps
         if self.cfg.odometry_mode == "never" and nh <= 0:
             return Rejection("odometry_disabled", "fusion.odometry_mode is off")
+        if self.cfg.zupt_speed_mps > 0 and abs(s) <= self.cfg.zupt_speed_mps:
+            zs = self.cfg.zupt_sigma_mps
+            return self._submit(_Meas(int(stamp_ns), "zupt", np.zeros(3), np.eye(3) * zs * zs,
+                                      np.zeros(3)))
         z = np.array([s * self.odom_scale, 0.0, 0.0])
         C = np.diag([var, nh * nh, nh * nh])
         return self._submit(_Meas(int(stamp_ns), "odom", z, C, np.zeros(3)))
@@ -663,6 +685,8 @@ class GnssInsFusion:
             a_m, w_m = a_prev, w_prev
         else:
             a_m, w_m = 0.5 * (a + a_prev), 0.5 * (w + w_prev)
+        self._gyro_sum += w_m * dt_all
+        self._gyro_t += dt_all
         while self._pending and self._pending[0].stamp_ns <= t:
             m = self._pending.pop(0)
             self._propagate(m.stamp_ns, a_m, w_m)
@@ -681,8 +705,9 @@ class GnssInsFusion:
             return
         w = w_m - self.bg
         a = a_m - self.ba
-        dR = _exp_so3(w * dt)
-        R_mid = self.R @ _exp_so3(w * (0.5 * dt))
+        dR_half = _exp_so3(w * (0.5 * dt))
+        dR = dR_half @ dR_half          # Exp(w dt) = Exp(w dt / 2)^2
+        R_mid = self.R @ dR_half
         Ra = R_mid @ a
         acc = Ra + self.g
         self.p = self.p + self.v * dt + 0.5 * dt * dt * acc
@@ -690,7 +715,7 @@ class GnssInsFusion:
         self.R = self.R @ dR
         # error-state transition
         S = _skew(Ra)
-        F = np.eye(self.nx)
+        F = self._eye_nx.copy()
         F[_P, _V] = _I3 * dt
         F[_P, _TH] = -0.5 * dt * dt * S
         F[_V, _TH] = -S * dt
@@ -703,7 +728,12 @@ class GnssInsFusion:
             self.gb = self.gb * phi            # the nominal error decays like the process
         kf = self.kf
         kf.F = F
-        kf.Q = self._Q(dt)
+        # the IMU interval is nearly always the same: reuse Q for an unchanged dt (and GNSS
+        # error variance)
+        key = (dt, self._gb_var.tobytes()) if self.gm else dt
+        if key != self._q_key:
+            self._q_key, self._q_last = key, self._Q(dt)
+        kf.Q = self._q_last
         kf.predict()
         self.t_ns = t
         self._record(Fb=(S, R_mid, dt))
@@ -723,6 +753,29 @@ class GnssInsFusion:
             q[15:18] = var * (1.0 - math.exp(-2.0 * dt / c.gnss_error_tau_s))
         Q = np.diag(q)
         Q[_P, _V] = Q[_V, _P] = _I3 * (qa * dt / 2.0)
+        return Q
+
+    def _Q_batch(self, dt: np.ndarray, gb_var: np.ndarray) -> np.ndarray:
+        """:meth:`_Q` for every epoch at once (n, nx, nx); zero where ``dt <= 0``."""
+        c = self.cfg
+        n = len(dt)
+        pos = dt > 0
+        d = np.where(pos, dt, 0.0)
+        qa = c.accel_noise ** 2 * d
+        qg = c.gyro_noise ** 2 * d
+        Q = np.zeros((n, self.nx, self.nx))
+        i3 = np.arange(3)
+        Q[:, i3, i3] = (qa * d * d / 3.0)[:, None]
+        Q[:, 3 + i3, 3 + i3] = qa[:, None]
+        Q[:, 6 + i3, 6 + i3] = qg[:, None]
+        Q[:, 9 + i3, 9 + i3] = (c.accel_bias_rw ** 2 * d)[:, None]
+        Q[:, 12 + i3, 12 + i3] = (c.gyro_bias_rw ** 2 * d)[:, None]
+        if self.gm:
+            decay = 1.0 - np.exp(-2.0 * d / c.gnss_error_tau_s)
+            Q[:, 15 + i3, 15 + i3] = gb_var * decay[:, None]
+        off = qa * d / 2.0
+        Q[:, i3, 3 + i3] = off[:, None]
+        Q[:, 3 + i3, i3] = off[:, None]
         return Q
 
     def _record(self, first: bool = False, Fb=None) -> None:
@@ -788,7 +841,26 @@ class GnssInsFusion:
             H[:, _TH] = -_skew(r)
             y = m.z - (v_then + r)
             C = m.cov
+        elif m.kind == "zupt":
+            # stationary (odometry speed ~ 0): v = 0 and, when the IMU was still over the
+            # interval since the last odometry, the mean gyro rate is the gyro bias (ZARU)
+            w_mean = self._gyro_sum / self._gyro_t if self._gyro_t > 0 else None
+            self._gyro_sum = np.zeros(3)
+            T_w, self._gyro_t = self._gyro_t, 0.0
+            if w_mean is None or float(np.linalg.norm(w_mean - self.bg)) > \
+                    self.cfg.zupt_max_rate_radps:
+                self.stats["zupt_not_still"] = self.stats.get("zupt_not_still", 0) + 1
+                return None
+            H = np.zeros((6, self.nx))
+            H[0:3, _V] = _I3
+            H[3:6, _BG] = _I3
+            y = np.r_[-v_then, w_mean - self.bg]
+            C = np.zeros((6, 6))
+            C[0:3, 0:3] = m.cov
+            C[3:6, 3:6] = _I3 * (self.cfg.gyro_noise ** 2 / T_w)
         else:  # odom: body-frame velocity (forward speed per mode, non-holonomic y/z)
+            self._gyro_sum = np.zeros(3)
+            self._gyro_t = 0.0
             Rt = R.T
             H = np.zeros((3, self.nx))
             H[:, _V] = Rt
@@ -890,21 +962,23 @@ class GnssInsFusion:
         P = np.asarray(s["P"])
         delta = np.asarray(s["delta"])
         nx = self.nx
+        # the per-epoch transition blocks and process noise, batched over the epochs (the
+        # same entries as _propagate / _Q build one step at a time)
+        S = np.array([fb[0] for fb in s["Fb"]])
+        R_mid = np.array([fb[1] for fb in s["Fb"]])
+        dt = np.array([fb[2] for fb in s["Fb"]], float)
+        dt[0] = 0.0  # the first epoch has no transition into it
+        dt3 = dt[:, None, None]
         Fs = np.repeat(np.eye(nx)[None], n, axis=0)
-        Qs = np.zeros((n, nx, nx))
-        gbv = np.asarray(s["gbv"])
-        for k in range(1, n):
-            S, R_mid, dt = s["Fb"][k]
-            F = Fs[k]
-            F[_P, _V] = _I3 * dt
-            F[_P, _TH] = -0.5 * dt * dt * S
-            F[_V, _TH] = -S * dt
-            F[_V, _BA] = -R_mid * dt
-            F[_P, _BA] = -0.5 * dt * dt * R_mid
-            F[_TH, _BG] = -R_mid * dt
-            if self.gm:
-                F[_GB, _GB] = _I3 * math.exp(-dt / self.cfg.gnss_error_tau_s)
-            Qs[k] = self._Q(dt, gbv[k]) if dt > 0 else 0.0
+        Fs[:, _P, _V] = _I3 * dt3
+        Fs[:, _P, _TH] = -0.5 * dt3 * dt3 * S
+        Fs[:, _V, _TH] = -S * dt3
+        Fs[:, _V, _BA] = -R_mid * dt3
+        Fs[:, _P, _BA] = -0.5 * dt3 * dt3 * R_mid
+        Fs[:, _TH, _BG] = -R_mid * dt3
+        Qs = self._Q_batch(dt, np.asarray(s["gbv"]))
+        if self.gm:
+            Fs[:, _GB, _GB] = _I3 * np.exp(-dt / self.cfg.gnss_error_tau_s)[:, None, None]
         # batched: P-_{k+1} and the gains
         Fn = Fs[1:]
         Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:] + np.asarray(s["Qx"])[1:]

@@ -20,6 +20,7 @@ import shutil
 import tempfile
 from collections import deque
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -78,10 +79,12 @@ class GeoreferenceNode(Node):
         self._products: dict[str, list] = {"t": [], "p": [], "R": [], "sig": []}
         self.clouds_out = 0
         self.clouds_without_times = 0
-        # offline mode: clouds are spooled to disk and georeferenced in finalize() with the
+        # offline mode: clouds are spooled (decoded point arrays, in memory up to
+        # spool_memory_mb, then .npy files) and georeferenced in finalize() with the
         # RTS-smoothed trajectory (one publication per cloud, at the end of the run)
         self._spool_dir: Path | None = None
-        self._spool: list[tuple[Path, int]] = []
+        self._spool: list[tuple] = []  # (header, arr | Path, stamps | Path, t_min, t_max)
+        self._spool_bytes = 0
 
         self.pub_points = self.create_publisher("sensor_msgs/msg/PointCloud2",
                                                 "points/georeferenced", QoS.default())
@@ -181,7 +184,7 @@ class GeoreferenceNode(Node):
                 self._publish_odometry()
             self._drain_waiting()
 
-    _TOPIC_OF = {"fix": "gnss/fix", "vel": "gnss/vel", "odom": "odom"}
+    _TOPIC_OF = {"fix": "gnss/fix", "vel": "gnss/vel", "odom": "odom", "zupt": "odom"}
 
     def _account(self, topic: str, rej: Any) -> None:
         """used / rejected / deferred (queued in the fusion until the IMU reaches it)."""
@@ -267,11 +270,7 @@ class GeoreferenceNode(Node):
             return
         item = (msg, arr, stamps, t_min, t_max, self.get_clock().now_ns())
         if self.cfg.offline_smoothing:
-            if self._spool_dir is None:
-                self._spool_dir = Path(tempfile.mkdtemp(prefix="georef_spool_"))
-            path = self._spool_dir / f"{len(self._spool):07d}.cdr"
-            path.write_bytes(msgs.serialize(msg, "sensor_msgs/msg/PointCloud2"))
-            self._spool.append((path, header_ns))
+            self._spool_cloud(msg, arr, stamps, t_min, t_max)
             self.inputs.deferred("points")
             return
         if self._ready(item):
@@ -497,31 +496,45 @@ class GeoreferenceNode(Node):
                                          source)
 
 
+    def _spool_cloud(self, msg: Any, arr: np.ndarray, stamps: np.ndarray, t_min: int,
+                     t_max: int) -> None:
+        """Offline mode: keep a cloud for finalize(): the decoded arrays (only the header of
+        the message), in memory up to ``spool_memory_mb``, beyond it as .npy files."""
+        header = msgs.make_header(msgs.stamp_to_ns(msg.header.stamp), msg.header.frame_id)
+        size = arr.nbytes + stamps.nbytes
+        if self._spool_bytes + size <= self.cfg.spool_memory_mb * 1e6:
+            self._spool_bytes += size
+            self._spool.append((header, arr, stamps, t_min, t_max))
+            return
+        if self._spool_dir is None:
+            self._spool_dir = Path(tempfile.mkdtemp(prefix="georef_spool_"))
+        base = self._spool_dir / f"{len(self._spool):07d}"
+        pa, ps = base.with_suffix(".pts.npy"), base.with_suffix(".t.npy")
+        np.save(pa, arr, allow_pickle=False)
+        np.save(ps, stamps, allow_pickle=False)
+        self._spool.append((header, pa, ps, t_min, t_max))
+
     def _georeference_spool(self, smoothed: Any) -> None:
         """Offline mode: georeference every spooled cloud with the smoothed trajectory."""
         spool, self._spool = self._spool, []
+        self._spool_bytes = 0
         self._smoothed_idx = 0
         self._smoothed_last_ns: int | None = None
         try:
-            for path, header_ns in spool:
+            for header, arr, stamps, t_min, t_max in spool:
                 if smoothed is None:
                     self.inputs.rejected("points", "no_trajectory",
-                                         f"cloud at {header_ns}: the fusion never initialised")
+                                         f"cloud at {msgs.stamp_to_ns(header.stamp)}: the "
+                                         "fusion never initialised")
                     continue
-                msg = msgs.deserialize(path.read_bytes(), "sensor_msgs/msg/PointCloud2")
-                path.unlink()
-                arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
-                times = pc2.point_stamps_ns(msg, arr)
-                if times.stamps_ns is None:
-                    self.clouds_without_times += 1
-                    stamps = np.full(len(arr), header_ns, np.int64)
-                else:
-                    stamps = np.where(times.valid, times.stamps_ns, header_ns).astype(np.int64)
-                off = int(round(self.calib.lidar_clock_offset_s * 1e9))
-                t_min = int(stamps.min()) + off if len(stamps) else header_ns + off
-                t_max = int(stamps.max()) + off if len(stamps) else header_ns + off
+                if isinstance(arr, Path):
+                    arr_path, arr = arr, np.load(arr, allow_pickle=False)
+                    stamps_path, stamps = stamps, np.load(stamps, allow_pickle=False)
+                    arr_path.unlink()
+                    stamps_path.unlink()
                 self._publish_smoothed_until(smoothed, t_max + 200_000_000)
-                self._georeference((msg, arr, stamps, t_min, t_max, 0), smoothed)
+                self._georeference((SimpleNamespace(header=header), arr, stamps, t_min, t_max,
+                                    0), smoothed)
             if smoothed is not None and len(smoothed):
                 self._publish_smoothed_until(smoothed, int(smoothed.stamps_ns[-1]))
         finally:

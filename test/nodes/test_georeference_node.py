@@ -319,3 +319,21 @@ def test_real_husky_recording_runs_through_the_fusion(tmp_path):
     assert rms["east"] < 2.0 and rms["north"] < 2.0 and rms["up"] < 4.0
     assert acc["gnss/fix"]["used"] >= 0.95 * acc["gnss/fix"]["received"]
     assert products["trajectory_csv"] == "trajectory.csv"
+
+
+def test_offline_spool_on_disk_equals_in_memory(tmp_path):
+    # spool_memory_mb 0: every cloud goes to .npy files; the output must not change
+    outs = []
+    for mb in (1024.0, 0.0):
+        node, ctx, out, _, expected = _run(params={"offline_smoothing": True,
+                                                   "spool_memory_mb": mb}, tf=False,
+                                           drive=_Drive(duration=6.0))
+        if mb == 0.0:
+            assert node._spool_dir is not None and any(node._spool_dir.iterdir())
+        node.finalize(tmp_path / str(mb))
+        assert node._spool_dir is None and node.inputs.balanced()
+        assert len(out) == len(expected)
+        outs.append({msgs.stamp_to_ns(c.header.stamp): pc2.read_points(c) for c in out})
+    assert outs[0].keys() == outs[1].keys()
+    for k, arr in outs[0].items():
+        np.testing.assert_array_equal(arr, outs[1][k])

@@ -337,3 +337,46 @@ def test_gauss_markov_error_estimate_decays_between_fixes():
         FusionConfig(gnss_error_tau_s=-1.0)
     with pytest.raises(ValueError):
         FusionConfig(gnss_error_correlated_fraction=1.0)
+
+
+@pytest.mark.parametrize("zupt", [0.0, 0.01])
+def test_zero_velocity_update_learns_gyro_bias_at_rest(zupt):
+    # at rest with a known heading: without ZUPT/ZARU the gyro bias is unobservable (it
+    # stays at its prior); with them the odometry's zero speed gives v = 0 and the mean
+    # gyro rate gives the bias of all three axes
+    cfg = FusionConfig(**CFG, initial_yaw_deg=40.0, zupt_speed_mps=zupt)
+    sy = gs.make(gs.static(), duration_s=20.0, gnss_lever=(0, 0, 1.2), seed=3,
+                 yaw0=math.radians(40.0),
+                 odom_hz=20.0, **NOISY)
+    f = GnssInsFusion(cfg, gnss_lever_arm_m=(0, 0, 1.2))
+    assert not gs.feed(f, sy, odom=True)
+    err = np.abs(f.bg - np.asarray(NOISY["gyro_bias"]))
+    if zupt:
+        assert f.stats["zupt"] > 300
+        # sigma of the mean rate over ~19 s: gyro_noise / sqrt(T) ~ 2.3e-5 rad/s
+        assert np.all(err < 1e-4 / 2)
+        assert np.linalg.norm(f.v) < 0.005
+    else:
+        assert f.stats["zupt"] == 0
+        assert np.all(err[2] > 1e-4)   # heading-axis bias: no information without motion
+
+
+def test_zupt_skipped_when_imu_is_not_still():
+    # odometry says 0 while the IMU turns (wheel slip, a turntable): no zero-rate update
+    cfg = FusionConfig(**CFG, zupt_speed_mps=0.01)
+    sy = gs.make(gs.turning(), duration_s=12.0, gnss_lever=LEVER, seed=3, odom_hz=20.0)
+    sy.odom_speed[:] = 0.0
+    f = GnssInsFusion(cfg, gnss_lever_arm_m=LEVER)
+    gs.feed(f, sy, odom=True)
+    assert f.stats.get("zupt_not_still", 0) > 0
+
+
+def test_batched_process_noise_equals_the_per_step_one():
+    for tau in (0.0, 2.0):
+        f = GnssInsFusion(FusionConfig(**CFG, gnss_error_tau_s=tau))
+        dt = np.array([0.0, 0.005, 0.0025, -1.0, 0.3])
+        gbv = np.abs(np.random.default_rng(0).standard_normal((5, 3))) * 1e-4
+        Qb = f._Q_batch(dt, gbv)
+        for k, d in enumerate(dt):
+            ref = f._Q(d, gbv[k]) if d > 0 else np.zeros((f.nx, f.nx))
+            np.testing.assert_array_equal(Qb[k], ref)
