@@ -17,12 +17,14 @@ converts messages.
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from lidar_registration import motion, se3
+from lidar_registration.msgs import pointcloud2 as pc2
 
 __all__ = ["FusedCloud", "PoseBuffer", "TemporalFusion", "TemporalFusionConfig"]
 
@@ -92,7 +94,7 @@ class PoseBuffer:
         self.max_extrapolation_ns = int(max_extrapolation_s * 1e9)
         self._stamps: deque[int] = deque()
         self._poses: deque[np.ndarray] = deque()
-        self._traj: se3.PoseTrajectory | None = None
+        self._stamps_arr: np.ndarray | None = None     # self._stamps as an array (cached)
 
     def __len__(self) -> int:
         return len(self._stamps)
@@ -113,14 +115,14 @@ class PoseBuffer:
         while len(self._stamps) > 2 and self._stamps[0] < stamp_ns - self.buffer_ns:
             self._stamps.popleft()
             self._poses.popleft()
-        self._traj = None
+        self._stamps_arr = None
         return True
 
     def clear(self) -> None:
         """Forget all poses."""
         self._stamps.clear()
         self._poses.clear()
-        self._traj = None
+        self._stamps_arr = None
 
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """``T_odom_base`` at ``stamp_ns``, or None outside the (extrapolation-extended) span."""
@@ -130,14 +132,34 @@ class PoseBuffer:
             return None
         if len(self._stamps) == 1:
             return self._poses[0].copy() if stamp_ns == self._stamps[0] else None
-        if self._traj is None:
-            self._traj = se3.PoseTrajectory.from_matrices(
-                np.fromiter(self._stamps, np.int64, len(self._stamps)), np.array(self._poses))
         if stamp_ns <= self._stamps[-1]:
-            return self._traj.pose_T(stamp_ns)
+            # the bracketing pair only: the interpolation of the whole buffer at this stamp
+            # uses just these two samples, and gives the same numbers (per-sample quaternions
+            # and per-segment deltas are computed independently of the others)
+            if self._stamps_arr is None:
+                self._stamps_arr = np.fromiter(self._stamps, np.int64, len(self._stamps))
+            k = int(np.searchsorted(self._stamps_arr, stamp_ns, side="right")) - 1
+            k = min(max(k, 0), len(self._stamps_arr) - 2)
+            traj = se3.PoseTrajectory.from_matrices(
+                self._stamps_arr[k:k + 2], np.array([self._poses[k], self._poses[k + 1]]))
+            return traj.pose_T(stamp_ns)
         T_a, T_b = self._poses[-2], self._poses[-1]
         rate = se3.se3_log(se3.invert_T(T_a) @ T_b) / (self._stamps[-1] - self._stamps[-2])
         return T_b @ se3.se3_exp(rate * (stamp_ns - self._stamps[-1]))
+
+
+def _transform_rows(T: np.ndarray, xyz: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
+    """``out = T[:3, :3] @ xyz + T[:3, 3]`` for (3, n) rows, element-wise on the rows: a BLAS
+    product of this shape is no faster single-threaded, and with its threads on a loaded
+    machine it costs ~10x the CPU time."""
+    for i in range(3):
+        o = out[i]
+        np.multiply(xyz[0], T[i, 0], out=o)
+        np.multiply(xyz[1], T[i, 1], out=tmp)
+        o += tmp
+        np.multiply(xyz[2], T[i, 2], out=tmp)
+        o += tmp
+        o += T[i, 3]
 
 
 @dataclass
@@ -149,6 +171,8 @@ class FusedCloud:
     frame_id: str
     n_frames: int
     stamps_ns: list[int] = field(default_factory=list)   # per age, newest first
+    #: every point's x, y, z finite (PointCloud2 ``is_dense``); None: not known
+    is_dense: bool | None = None
 
 
 @dataclass
@@ -160,6 +184,52 @@ class _Entry:
     time_field: str | None
     time_convention: str | None
     point_stamps_ns: np.ndarray | None
+    _xyz: np.ndarray | None = None          # (3, n) float64 x, y, z rows (built once)
+    _template: np.ndarray | None = None     # the array in the fused dtype (built once)
+    _dense: bool | None = None              # all x, y, z finite (checked once)
+
+    _max_abs: float | None = None           # max |x|, |y|, |z| of a dense cloud (once)
+
+    def dense(self) -> bool:
+        """Whether every x, y, z of the cloud is finite (checked once per cloud)."""
+        if self._dense is None:
+            self._dense = bool(len(self.array) == 0 or pc2._all_finite_xyz(self.array))
+        return self._dense
+
+    def moved_stays_finite(self, T: np.ndarray) -> bool:
+        """A dense cloud moved by ``T`` is certainly finite in float32 (``|R p + t| <=
+        sqrt(3) max|p| + |t|`` well below the float32 range): no pass over the points."""
+        if not self.dense():
+            return False
+        if self._max_abs is None:
+            self._max_abs = float(np.abs(self.xyz_rows()).max()) if len(self.array) else 0.0
+        return math.sqrt(3.0) * self._max_abs + float(np.linalg.norm(T[:3, 3])) < 1e38
+
+    def xyz_rows(self) -> np.ndarray:
+        """x, y, z as (3, n) float64 rows (the cloud's own frame), converted once per cloud."""
+        if self._xyz is None:
+            xyz = np.empty((3, len(self.array)))
+            xyz[0] = self.array["x"]
+            xyz[1] = self.array["y"]
+            xyz[2] = self.array["z"]
+            self._xyz = xyz
+        return self._xyz
+
+    def template(self, out_dtype: np.dtype, names: list[str]) -> np.ndarray:
+        """The cloud's fields in the fused dtype (the added age field zero), built once."""
+        if self._template is None or self._template.dtype != out_dtype:
+            a = self.array
+            tmpl = np.zeros(len(a), dtype=out_dtype)
+            if (a.flags.c_contiguous and len(a)
+                    and all(out_dtype.fields[n][:2] == a.dtype.fields[n][:2] for n in names)):
+                # same fields at the same offsets, the fused ones appended: the bytes
+                tmpl.view(np.uint8).reshape(len(a), -1)[:, :a.dtype.itemsize] = \
+                    a.view(np.uint8).reshape(len(a), -1)
+            else:
+                for name in names:
+                    tmpl[name] = a[name]
+            self._template = tmpl
+        return self._template
 
 
 class TemporalFusion:
@@ -201,7 +271,7 @@ class TemporalFusion:
             elif last.frame_id != frame_id or last.array.dtype != array.dtype:
                 events.append("layout_changed: frame or fields differ, window reset")
                 self.reset("layout_changed")
-        self._window.append(_Entry(int(stamp_ns), frame_id, np.array(array, copy=True),
+        self._window.append(_Entry(int(stamp_ns), frame_id, pc2.copy_points(array),
                                    np.asarray(T_odom_sensor, float).copy(), time_field,
                                    time_convention, point_stamps_ns))
         max_age_ns = cfg.max_age_s * 1e9
@@ -248,23 +318,37 @@ class TemporalFusion:
             entries = entries[:keep]
         sizes = [len(e.array) for e in entries]
         out = np.empty(sum(sizes), dtype=out_dtype)
+        # chunks are filled by a raw byte copy of each cloud's cached template (a structured
+        # assignment, even between equal dtypes, is ~20x slower than the bytes)
+        out_bytes = out.view(np.uint8)
         T_new_odom = se3.invert_T(newest.T_odom_sensor)
+        n_max = max(sizes[1:], default=0)
+        moved = np.empty((3, n_max))        # scratch for the moved x, y, z of one cloud
+        tmp = np.empty(n_max)
         pos = 0
         stamps = []
+        dense = True
+        xyz_types = [out_dtype.fields[c][0] for c in "xyz"]
         for age, (entry, n) in enumerate(zip(entries, sizes, strict=True)):
             arr = entry.array
             if arr.dtype != base:                          # (reset on layout change)
                 continue
+            out_bytes[pos * itemsize:(pos + n) * itemsize] = \
+                entry.template(out_dtype, names).view(np.uint8)
             chunk = out[pos:pos + n]
-            for name in names:
-                chunk[name] = arr[name]
             if age:
                 T = T_new_odom @ entry.T_odom_sensor
-                xyz = np.column_stack((arr["x"], arr["y"], arr["z"])).astype(np.float64)
-                moved = xyz @ T[:3, :3].T + T[:3, 3]
-                chunk["x"] = moved[:, 0]
-                chunk["y"] = moved[:, 1]
-                chunk["z"] = moved[:, 2]
+                _transform_rows(T, entry.xyz_rows(), moved[:, :n], tmp[:n])
+                chunk["x"] = moved[0, :n]
+                chunk["y"] = moved[1, :n]
+                chunk["z"] = moved[2, :n]
+                # finite as stored: the extremes of each row (NaN propagates) in the field type
+                if dense and n and not entry.moved_stays_finite(T):
+                    # not dense (a NaN propagates) or huge coordinates: the stored extremes
+                    with np.errstate(over="ignore", invalid="ignore"):
+                        dense = all(bool(np.isfinite(np.array(
+                            [moved[i, :n].max(), moved[i, :n].min()]).astype(xyz_types[i])).all())
+                            for i in range(3))
                 if tf and entry.time_field == tf and entry.point_stamps_ns is not None:
                     rel_ns = entry.point_stamps_ns - newest.stamp_ns
                     ftype = out_dtype.fields[tf][0]
@@ -273,7 +357,10 @@ class TemporalFusion:
                     else:
                         info = np.iinfo(ftype)
                         chunk[tf] = np.clip(rel_ns, info.min, info.max)
+            else:
+                dense = dense and entry.dense()
             chunk[cfg.age_field] = age
             stamps.append(entry.stamp_ns)
             pos += n
-        return FusedCloud(out[:pos], newest.stamp_ns, newest.frame_id, len(stamps), stamps)
+        return FusedCloud(out[:pos], newest.stamp_ns, newest.frame_id, len(stamps), stamps,
+                          is_dense=dense)

@@ -209,6 +209,16 @@ def target_stamp_ns(stamps_ns: np.ndarray, header_ns: int, target_time: str,
 
 # --------------------------------------------------------------------------- deskew cores
 
+def _left_right_factors(trajectory: se3.PoseTrajectory, target_ns: int,
+                        T_base_lidar: np.ndarray | None, T_out_lidar: np.ndarray | None,
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """``(L, T_bl)``: ``T_out_L(t) = L T_ob(t) T_bl``, ``L = T_out_L T_bl^-1 T_ob(tgt)^-1``."""
+    T_bl = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
+    T_out = np.eye(4) if T_out_lidar is None else np.asarray(T_out_lidar, float)
+    T_ob_target = trajectory.pose_T(int(target_ns))
+    return T_out @ se3.invert_T(T_bl) @ se3.invert_T(T_ob_target), T_bl
+
+
 def relative_sweep_poses(trajectory: se3.PoseTrajectory, stamps_ns: np.ndarray, target_ns: int,
                          T_base_lidar: np.ndarray | None = None,
                          T_out_lidar: np.ndarray | None = None) -> np.ndarray:
@@ -217,50 +227,33 @@ def relative_sweep_poses(trajectory: se3.PoseTrajectory, stamps_ns: np.ndarray, 
     ``trajectory`` is ``T_odom_base(t)``; ``T_Lt_L(t) = T_bl^-1 T_ob(target)^-1 T_ob(t) T_bl``.
     ``T_out_lidar`` (default identity) expresses the result in another frame rigidly
     attached to the sensor at the target time (e.g. ``T_base_lidar`` for base_link output).
+    Evaluated by :meth:`lidar_registration.se3.PoseTrajectory.chain_T` (the constant
+    factors folded into the per-segment slerp quaternions).
     """
-    T_bl = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
-    T_out = np.eye(4) if T_out_lidar is None else np.asarray(T_out_lidar, float)
-    quat, trans, _ = trajectory.interpolate_quat(np.asarray(stamps_ns, np.int64))
-    T_ob_target = trajectory.pose_T(int(target_ns))
-    # left factor L = T_out_L T_bl^-1 T_ob(target)^-1, right factor T_bl
-    L = T_out @ se3.invert_T(T_bl) @ se3.invert_T(T_ob_target)
-    R = _quat_to_matrix(quat)
-    R_bl, t_bl = T_bl[:3, :3], T_bl[:3, 3]
-    # T_ob(t) T_bl = [R R_bl, R t_bl + t]
-    R_full = np.matmul(np.matmul(L[:3, :3], R), R_bl)
-    t_full = (R @ t_bl + trans) @ L[:3, :3].T + L[:3, 3]
-    out = np.empty((len(quat), 3, 4))
-    out[:, :, :3] = R_full
-    out[:, :, 3] = t_full
+    L, T_bl = _left_right_factors(trajectory, target_ns, T_base_lidar, T_out_lidar)
+    return trajectory.chain_T(np.asarray(stamps_ns, np.int64), L, T_bl)
+
+
+def _apply_rows(A_rows: np.ndarray, idx: np.ndarray | None, x: np.ndarray, y: np.ndarray,
+                z: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[i] = A[idx[i]] @ [x_i, y_i, z_i, 1]`` for ``A_rows`` (K, 12) row-major 3x4
+    transforms in the dtype of ``out`` (N, 3) (idx None: one transform per point).
+
+    One row gather, then per output coordinate three multiply-adds on columns, in the
+    order ``((a0 x + a1 y) + a2 z) + a3``, into a single scratch column.
+    """
+    G = A_rows if idx is None else np.take(A_rows, idx, axis=0)
+    tmp = np.empty(len(x), dtype=out.dtype)
+    for i in range(3):
+        r = 4 * i
+        o = out[:, i]
+        np.multiply(G[:, r], x, out=o)
+        np.multiply(G[:, r + 1], y, out=tmp)
+        o += tmp
+        np.multiply(G[:, r + 2], z, out=tmp)
+        o += tmp
+        o += G[:, r + 3]
     return out
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit scalar-last quaternions (K, 4) -> rotation matrices (K, 3, 3)."""
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def _apply_per_point(A: np.ndarray, idx: np.ndarray | None, points: np.ndarray,
-                     dtype: np.dtype) -> np.ndarray:
-    """``A[idx[i]] @ [p_i, 1]`` for (K, 3, 4) ``A`` (idx None: one matrix per point)."""
-    n = len(points)
-    ph = np.empty((n, 4), dtype=dtype)
-    ph[:, :3] = points
-    ph[:, 3] = 1.0
-    A = A.astype(dtype, copy=False)
-    G = A if idx is None else np.take(A.reshape(-1, 12), idx, axis=0).reshape(n, 3, 4)
-    return np.einsum("nij,nj->ni", G, ph)
 
 
 def deskew_points(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: int,
@@ -276,24 +269,33 @@ def deskew_points(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: in
     time (at 10 us and 15 m/s, 30 deg/s: < 0.1 mm at 1 m, < 0.3 mm at 100 m), which
     keeps a 130k-point sweep within a few milliseconds. NaN points stay NaN.
     Returns (N, 3) in the dtype of the input (float32 stays float32).
+
+    Precision: the poses are float64; a float32 cloud is moved in float32 (as it is
+    stored), ``|error| <= 4 * 2^-24 * (|p| + |t|)``, i.e. <= 25 um at 100 m, the order
+    of the float32 spacing of the coordinates themselves (7.6 um at 100 m).
     """
     pts = np.asarray(points_lidar)
-    dtype = np.float32 if pts.dtype == np.float32 else np.float64
+    dtype = np.dtype(np.float32 if pts.dtype == np.float32 else np.float64)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     n = len(pts)
     if n == 0:
         return pts.astype(dtype, copy=True)
+    p = pts if pts.dtype == dtype else pts.astype(dtype)
+    out = np.empty((3, n), dtype=dtype).T      # (N, 3), each coordinate one contiguous column
+    L, T_bl = _left_right_factors(trajectory, target_ns, T_base_lidar, T_out_lidar)
     if time_quantum_ns <= 0:
-        A = relative_sweep_poses(trajectory, stamps, target_ns, T_base_lidar, T_out_lidar)
-        return _apply_per_point(A, None, pts, dtype)
+        rows = trajectory.chain_cols(stamps, L, T_bl).T.astype(dtype, order="C")
+        return _apply_rows(rows, None, p[:, 0], p[:, 1], p[:, 2], out)
     t_lo = int(stamps.min())
     span = int(stamps.max()) - t_lo
     quantum = max(int(time_quantum_ns), span // 200_000 + 1)  # bounded knot count
     n_knots = span // quantum + 2
     knots = t_lo + np.arange(n_knots, dtype=np.int64) * quantum
-    A = relative_sweep_poses(trajectory, knots, target_ns, T_base_lidar, T_out_lidar)
-    idx = (stamps - t_lo + quantum // 2) // quantum
-    return _apply_per_point(A, idx, pts, dtype)
+    rows = trajectory.chain_cols(knots, L, T_bl).T.astype(dtype, order="C")
+    idx = stamps - t_lo
+    idx += quantum // 2
+    idx //= quantum
+    return _apply_rows(rows, idx, p[:, 0], p[:, 1], p[:, 2], out)
 
 
 def deskew_twist(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: int,
@@ -442,10 +444,17 @@ class EgoMotion:
             w = np.vstack([w, w[-1:]])
         dt = np.diff(st) * 1e-9
         steps = Rotation.from_rotvec(0.5 * (w[:-1] + w[1:]) * dt[:, None])
-        quats = [np.array([0.0, 0.0, 0.0, 1.0])]
-        # sequential composition of a few dozen increments (per sample, not per point)
-        for dq in steps.as_quat():
-            quats.append(se3.quat_multiply(quats[-1], dq))
+        # sequential composition of a few dozen increments (per sample, not per point), on
+        # Python floats: the arithmetic of se3.quat_multiply, term for term, without the
+        # per-sample array overhead
+        x1, y1, z1, w1 = 0.0, 0.0, 0.0, 1.0
+        quats = [(x1, y1, z1, w1)]
+        for x2, y2, z2, w2 in steps.as_quat().tolist():
+            x1, y1, z1, w1 = (w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                              w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                              w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+                              w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2)
+            quats.append((x1, y1, z1, w1))
         return st, Rotation.from_quat(np.array(quats))
 
     def _odom_trajectory(self, start_ns: int, end_ns: int) -> se3.PoseTrajectory | None:
@@ -669,11 +678,16 @@ class MotionCorrector:
 
     def correct(self, points_lidar: np.ndarray, stamps_ns: np.ndarray, valid: np.ndarray,
                 header_ns: int, time_source: str,
-                T_base_lidar: np.ndarray | None = None) -> DeskewResult:
-        """Deskew one sweep with known per-point times; raises :class:`MotionUnavailable`."""
+                T_base_lidar: np.ndarray | None = None, *,
+                finite: np.ndarray | None = None) -> DeskewResult:
+        """Deskew one sweep with known per-point times; raises :class:`MotionUnavailable`.
+
+        ``finite``: ``np.isfinite(points_lidar).all(axis=1)`` when the caller has it already.
+        """
         cfg = self.config
         warnings: list[str] = []
-        use = np.isfinite(points_lidar).all(axis=1)
+        use = (np.isfinite(points_lidar).all(axis=1) if finite is None
+               else np.array(finite, dtype=bool))
         use &= valid
         all_used = bool(use.all())
         if not all_used and not use.any():
@@ -735,8 +749,9 @@ def _signed_like(dt: np.dtype) -> np.dtype:
 
 def rewrite_time_field(array: np.ndarray, field_name: str, convention: str | None,
                        stamps_ns: np.ndarray, valid: np.ndarray, header_ns: int,
-                       ) -> np.ndarray:
-    """Rewrite a per-point time field for a new header stamp; returns a (maybe re-typed) copy.
+                       copy: bool = True) -> np.ndarray:
+    """Rewrite a per-point time field for a new header stamp; returns a (maybe re-typed) copy
+    (``copy=False``: rewritten in place, the result may be a re-typed view of ``array``).
 
     Relative fields get ``t_i - header_ns`` in their own unit (float: seconds, integer:
     nanoseconds), so that ``point_stamps_ns`` of the new cloud yields the same
@@ -746,13 +761,16 @@ def rewrite_time_field(array: np.ndarray, field_name: str, convention: str | Non
     point step are unchanged. Absolute fields are left as they are. Points without
     a valid time keep their value.
     """
-    arr = np.array(array, copy=True)
+    arr = np.array(array, copy=True) if copy else array
     if convention != "relative" or field_name not in (arr.dtype.names or ()):
         return arr
     ftype = arr.dtype.fields[field_name][0]
     rel_ns = np.asarray(stamps_ns, np.int64) - int(header_ns)
     if ftype.kind == "f":
-        vals = np.where(valid, rel_ns * 1e-9, arr[field_name].astype(float))
+        vals = rel_ns * 1e-9
+        valid = np.asarray(valid, dtype=bool)
+        if not valid.all():
+            vals = np.where(valid, vals, arr[field_name].astype(float))
         arr[field_name] = vals.astype(ftype)
         return arr
     if ftype.kind == "u" and np.any(rel_ns[valid] < 0):

@@ -11,6 +11,7 @@ Rotations are scipy ``Rotation`` objects; attitude is interpolated on SO(3)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,7 @@ __all__ = [
     "make_T",
     "quat_apply",
     "quat_multiply",
+    "quat_to_matrix",
     "rotation_angle_deg",
     "se3_exp",
     "se3_fraction",
@@ -162,6 +164,88 @@ def quat_apply(quat: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """Unit scalar-last quaternions ``(N, 4)`` -> rotation matrices ``(N, 3, 3)``, vectorised.
+
+    The closed form on columns (no ``Rotation`` object); for unit quaternions it
+    equals ``Rotation.from_quat(q).as_matrix()`` to float64 round-off.
+    """
+    q = np.asarray(quat, dtype=float).reshape(-1, 4)
+    out = np.empty((12, len(q)))
+    _quat_to_matrix_rows(q[:, 0], q[:, 1], q[:, 2], q[:, 3], out)
+    return np.ascontiguousarray(out.reshape(3, 4, -1)[:, :3].transpose(2, 0, 1))
+
+
+def _quat_to_matrix_rows(x: np.ndarray, y: np.ndarray, z: np.ndarray, w: np.ndarray,
+                         out: np.ndarray, work: np.ndarray | None = None) -> None:
+    """Rotation matrices of unit quaternions into ``out`` (12, N): row ``4 i + j`` gets
+    element ``(i, j)`` (the rotation block of component-major 3x4 transforms).
+
+    ``work`` (>= (9, N)) holds the products (one allocation instead of a dozen
+    temporaries: many short-lived large temporaries make glibc trim and re-fault the
+    heap, several times slower than the arithmetic)."""
+    n = len(x)
+    if work is None:
+        work = np.empty((9, n))
+    x2, y2, z2, xx, yy, zz, xy, xz, yz = work[:9, :n]
+    np.add(x, x, out=x2)
+    np.add(y, y, out=y2)
+    np.add(z, z, out=z2)
+    np.multiply(x, x2, out=xx)
+    np.multiply(y, y2, out=yy)
+    np.multiply(z, z2, out=zz)
+    np.multiply(x, y2, out=xy)
+    np.multiply(x, z2, out=xz)
+    np.multiply(y, z2, out=yz)
+    # the w products go into the still free diagonal rows of out
+    wx, wy, wz = out[0], out[5], out[10]
+    np.multiply(w, x2, out=wx)
+    np.multiply(w, y2, out=wy)
+    np.multiply(w, z2, out=wz)
+    np.subtract(xy, wz, out=out[1])
+    np.add(xy, wz, out=out[4])
+    np.add(xz, wy, out=out[2])
+    np.subtract(xz, wy, out=out[8])
+    np.subtract(yz, wx, out=out[6])
+    np.add(yz, wx, out=out[9])
+    np.add(yy, zz, out=out[0])
+    np.subtract(1.0, out[0], out=out[0])
+    np.add(xx, zz, out=out[5])
+    np.subtract(1.0, out[5], out=out[5])
+    np.add(xx, yy, out=out[10])
+    np.subtract(1.0, out[10], out=out[10])
+
+
+def _quat_of_matrix(R: np.ndarray) -> np.ndarray:
+    """Scalar-last unit quaternion (4,) of one rotation matrix (Shepperd's method, as scipy,
+    on Python floats: a single matrix costs microseconds instead of a ``Rotation``)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = \
+        np.asarray(R, dtype=float)[:3, :3].tolist()
+    tr = m00 + m11 + m22
+    if tr >= m00 and tr >= m11 and tr >= m22:
+        q = (m21 - m12, m02 - m20, m10 - m01, 1.0 + tr)
+    elif m00 >= m11 and m00 >= m22:
+        q = (1.0 + m00 - m11 - m22, m01 + m10, m02 + m20, m21 - m12)
+    elif m11 >= m22:
+        q = (m01 + m10, 1.0 + m11 - m00 - m22, m12 + m21, m02 - m20)
+    else:
+        q = (m02 + m20, m12 + m21, 1.0 + m22 - m00 - m11, m10 - m01)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array(q) / norm
+
+
+def _quat_mul_cols(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Hamilton product of (K, 4) and (4,) or (K, 4) quaternions (scalar-last)."""
+    x1, y1, z1, w1 = q1[..., 0], q1[..., 1], q1[..., 2], q1[..., 3]
+    x2, y2, z2, w2 = q2[..., 0], q2[..., 1], q2[..., 2], q2[..., 3]
+    out = np.empty(np.broadcast_shapes(q1.shape, q2.shape))
+    out[..., 0] = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
+    out[..., 1] = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
+    out[..., 2] = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
+    out[..., 3] = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
+    return out
+
+
 def _rotvec_to_quat(rotvec: np.ndarray) -> np.ndarray:
     """Exact rotation-vector -> scalar-last quaternion, vectorised, stable near zero."""
     rv = np.asarray(rotvec, dtype=float)
@@ -260,6 +344,7 @@ class PoseTrajectory:
         self._seg_angle = np.linalg.norm(self._seg_rotvec, axis=1)
         self._seg_axis = self._seg_rotvec / np.where(self._seg_angle > 0, self._seg_angle,
                                                      1.0)[:, None]
+        self._chain_key: tuple[bytes, bytes] | None = None   # chain_T's per-segment cache
 
     @classmethod
     def from_matrices(cls, stamps_ns: np.ndarray, T_ref_body: np.ndarray) -> PoseTrajectory:
@@ -319,6 +404,86 @@ class PoseTrajectory:
         t0 = self.translations[idx]
         trans = t0 + (self.translations[idx + 1] - t0) * w[:, None]
         return quat, trans, valid
+
+    def chain_T(self, query_ns: np.ndarray, T_left: np.ndarray | None = None,
+                T_right: np.ndarray | None = None) -> np.ndarray:
+        """``T_left @ T_ref_body(t) @ T_right`` at ``query_ns`` as (N, 3, 4) float64.
+
+        The same exact slerp + linear interpolation as :meth:`interpolate_quat`
+        (queries clamped to the span), with the constant factors folded into the
+        per-segment quaternions once: per query this is one ``cos``/``sin``, a linear
+        combination of two quaternions, the quaternion -> matrix formula and the
+        translation, all on columns. ``motion.relative_sweep_poses`` evaluates the
+        deskew poses on its time grid with it.
+
+        With ``q(t) = q_k * exp(w phi_k)`` and ``exp(w phi_k) = (sin(w a_k / 2) u_k,
+        cos(w a_k / 2))``: ``q_L q(t) q_R = cos(.) (q_L q_k q_R) + sin(.) (q_L q_k u_k q_R)``.
+        The translation is ``R_full R_R^T t_R + L_R (t_k + w (t_k+1 - t_k)) + t_L``.
+        """
+        m = len(np.atleast_1d(query_ns))
+        return np.ascontiguousarray(self.chain_cols(query_ns, T_left, T_right).T).reshape(m, 3, 4)
+
+    def chain_cols(self, query_ns: np.ndarray, T_left: np.ndarray | None = None,
+                   T_right: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`chain_T` component-major: (12, N) float64, row ``4 i + j`` = element (i, j)."""
+        L = np.eye(4) if T_left is None else np.asarray(T_left, dtype=float)
+        Rr = np.eye(4) if T_right is None else np.asarray(T_right, dtype=float)
+        q = np.atleast_1d(np.asarray(query_ns, dtype=np.int64))
+        m = len(q)
+        n = len(self.stamps_ns)
+        if n == 1 or m == 0:
+            T = L @ make_T(Rotation.from_quat(self._quats[0]), self.translations[0]) @ Rr
+            return np.repeat(T[:3, :4].reshape(12, 1), m, axis=1)
+        key = (L.tobytes(), Rr.tobytes())
+        if self._chain_key != key:
+            LR = L[:3, :3]
+            q_L = _quat_of_matrix(LR)
+            q_R = _quat_of_matrix(Rr[:3, :3])
+            qa = _quat_mul_cols(q_L[None, :], self._quats[:-1])
+            u = np.zeros((n - 1, 4))
+            u[:, :3] = self._seg_axis
+            A = _quat_mul_cols(qa, q_R)
+            B = _quat_mul_cols(_quat_mul_cols(qa, u), q_R)
+            t0 = self.translations[:-1] @ LR.T + L[:3, 3]
+            dt = (self.translations[1:] - self.translations[:-1]) @ LR.T
+            # per segment (component-major): A (4), B (4), t0 (3), dt (3), half angle (1)
+            self._chain_seg = np.ascontiguousarray(
+                np.column_stack((A, B, t0, dt, 0.5 * self._seg_angle)).T)
+            self._chain_u = Rr[:3, :3].T @ Rr[:3, 3]
+            self._chain_key = key
+        qc = np.clip(q, self.stamps_ns[0], self.stamps_ns[-1])
+        idx = np.searchsorted(self.stamps_ns, qc, side="right") - 1
+        np.clip(idx, 0, n - 2, out=idx)
+        if m > 1 and np.all(idx[1:] >= idx[:-1]):     # sorted queries: runs per segment
+            seg = np.repeat(self._chain_seg, np.bincount(idx, minlength=n - 1), axis=1)
+        else:
+            seg = np.take(self._chain_seg, idx, axis=1)
+        # one workspace for every temporary (see _quat_to_matrix_rows)
+        work = np.empty((16, m))
+        w, half, c, s, qx, qy, qz = work[9:16]
+        np.subtract(qc, self.stamps_ns[idx], out=w, casting="unsafe")
+        w /= self._seg_dt_ns[idx]
+        np.multiply(seg[14], w, out=half)
+        np.cos(half, out=c)
+        np.sin(half, out=s)
+        out = np.empty((12, m))
+        qw = out[3]                                    # free until the translation
+        for qi, k in ((qx, 0), (qy, 1), (qz, 2), (qw, 3)):
+            np.multiply(c, seg[k], out=qi)
+            np.multiply(s, seg[4 + k], out=half)
+            qi += half
+        _quat_to_matrix_rows(qx, qy, qz, qw, out, work)
+        u = self._chain_u
+        for i in range(3):
+            r = 4 * i
+            t = out[r + 3]
+            np.multiply(w, seg[11 + i], out=t)
+            t += seg[8 + i]
+            for j in range(3):
+                if u[j]:
+                    np.multiply(out[r + j], u[j], out=half)
+                    t += half
+        return out
 
     def interpolate(self, query_ns: np.ndarray) -> tuple[Rotation, np.ndarray, np.ndarray]:
         """Poses at ``query_ns``: ``(rotations, translations (N, 3), valid (N,) bool)``.

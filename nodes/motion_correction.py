@@ -36,12 +36,30 @@ MAX_PENDING = 8
 
 
 class _Pending:
-    __slots__ = ("array", "header_ns", "frame_id", "stamps_ns", "valid", "times", "source",
-                 "t_hi_ns", "height", "width")
+    __slots__ = ("array", "xyz", "finite", "header_ns", "frame_id", "stamps_ns", "valid",
+                 "times", "source", "t_hi_ns", "height", "width")
 
     def __init__(self, **kw: Any) -> None:
         for k, v in kw.items():
             setattr(self, k, v)
+
+
+def _xyz_columns(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(xyz (N, 3), finite (N,))``: the x, y, z of a structured array (the values of
+    ``np.column_stack`` of the fields) as a column-major array, so that each coordinate is
+    one contiguous column for the column-wise deskew; and which points are finite."""
+    x, y, z = arr["x"], arr["y"], arr["z"]
+    rows = np.empty((3, len(arr)), dtype=np.result_type(x, y, z))
+    rows[0] = x
+    rows[1] = y
+    rows[2] = z
+    # x + y + z is finite iff all three are, unless the sum overflows: decide those exactly
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = np.isfinite(rows[0] + rows[1] + rows[2])
+    if not finite.all():
+        bad = ~finite
+        finite[bad] = np.isfinite(rows[:, bad]).all(axis=0)
+    return rows.T, finite
 
 
 class MotionCorrectionNode(Node):
@@ -129,7 +147,7 @@ class MotionCorrectionNode(Node):
         except pc2.CloudError as exc:
             self.inputs.rejected("points", exc.reason, exc.detail)
             return
-        arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+        arr = pc2.copy_points(pc2.read_points(msg, dtype=dtype)).reshape(-1)
         if not arr.dtype.isnative:  # native byte order: a time field appended later must
             arr = arr.astype(arr.dtype.newbyteorder("="))  # not mix byte orders
         header_ns = msgs.stamp_to_ns(msg.header.stamp)
@@ -139,7 +157,7 @@ class MotionCorrectionNode(Node):
         if not all(c in (dtype.names or ()) for c in "xyz"):
             self.inputs.rejected("points", "no_xyz", "cloud has no x/y/z fields")
             return
-        xyz = np.column_stack([arr["x"], arr["y"], arr["z"]])
+        xyz, finite = _xyz_columns(arr)
         times = pc2.point_stamps_ns(msg, arr)
         columns = None
         if self.config.column_field:
@@ -158,15 +176,17 @@ class MotionCorrectionNode(Node):
         if times.stamps_ns is None:
             self.get_logger().info(f"no time field in the cloud: per-point times from {source}",
                                    throttle_duration_sec=30.0)
-        usable = valid & np.all(np.isfinite(xyz), axis=1)
-        span_s = float(np.ptp(stamps[usable])) * 1e-9 if usable.any() else 0.0
+        usable = valid & finite
+        all_usable = bool(usable.all())
+        s_use = stamps if all_usable else stamps[usable]
+        span_s = float(np.ptp(s_use)) * 1e-9 if len(s_use) else 0.0
         if span_s > self.config.max_sweep_s:  # said now, not after waiting for ego-motion
             self.inputs.rejected("points", "sweep_too_long", f"per-point times span "
                                  f"{span_s:.3f} s > max_sweep_s {self.config.max_sweep_s}")
             return
-        t_hi = int(stamps[usable].max()) if usable.any() else header_ns
+        t_hi = int(s_use.max()) if len(s_use) else header_ns
         t_hi = max(t_hi, header_ns) + round(self.config.lidar_clock_offset_s * 1e9)
-        self.pending.append(_Pending(array=arr, header_ns=header_ns,
+        self.pending.append(_Pending(array=arr, xyz=xyz, finite=finite, header_ns=header_ns,
                                      frame_id=msg.header.frame_id, stamps_ns=stamps,
                                      valid=valid, times=times, source=source, t_hi_ns=t_hi,
                                      height=int(msg.height), width=int(msg.width)))
@@ -206,11 +226,10 @@ class MotionCorrectionNode(Node):
                 f"no transform {cfg.base_frame} <- {p.frame_id}: lever arm taken as zero",
                 throttle_duration_sec=10.0)
             self.diagnostics.set("extrinsics", "missing (identity used)")
-        xyz = np.column_stack([p.array["x"], p.array["y"], p.array["z"]])
         t0 = time.perf_counter()
         try:
-            res = self.corrector.correct(xyz, p.stamps_ns, p.valid, p.header_ns, p.source,
-                                         T_bl)
+            res = self.corrector.correct(p.xyz, p.stamps_ns, p.valid, p.header_ns, p.source,
+                                         T_bl, finite=p.finite)
         except MotionUnavailable as exc:
             self.inputs.rejected("points", exc.reason, exc.detail)
             self.diagnostics.level(WARN, f"sweep rejected: {exc.reason}")
@@ -219,18 +238,23 @@ class MotionCorrectionNode(Node):
         source = p.source
         out = p.array
         pts = res.points
-        finite = np.isfinite(xyz).all(axis=1)
-        pts = np.where(finite[:, None], pts, np.nan)
+        if not p.finite.all():      # a non-finite input point goes out as NaN
+            pts = np.where(p.finite[:, None], pts, np.nan)
         out["x"], out["y"], out["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
         if p.times.stamps_ns is not None:
             out = rewrite_time_field(out, p.times.field, p.times.convention, res.stamps_ns,
-                                     res.valid, res.target_ns)
+                                     res.valid, res.target_ns, copy=False)
         elif cfg.add_time_field:
             out = append_time_field(out, res.stamps_ns, res.target_ns)
+        # is_dense from the coordinates just written (what create_cloud_from_array would
+        # compute from the fields, when the fields hold them exactly)
+        dense = (bool(np.isfinite(pts).all())
+                 if all(out.dtype.fields[c][0] == pts.dtype for c in "xyz") else None)
         frame = cfg.output_frame or p.frame_id
         header = msgs.make_header(res.target_ns, frame)
         cloud = pc2.create_cloud_from_array(header, out.reshape(p.height, p.width)
-                                            if p.height * p.width == len(out) else out)
+                                            if p.height * p.width == len(out) else out,
+                                            is_dense=dense)
         self.pub.publish(cloud)
         self.inputs.used("points")
         self.time_sources[source] = self.time_sources.get(source, 0) + 1

@@ -46,7 +46,7 @@ class TemporalFusionNode(Node):
         self.create_subscription("nav_msgs/msg/Odometry", "odom", self.on_odom,
                                  QoS.sensor_data(depth=50))
         self.tf = self.tf_buffer()
-        self.pending: deque[tuple[Any, int]] = deque()
+        self.pending: deque[tuple[Any, int, np.dtype]] = deque()   # (msg, stamp, point dtype)
         self.events: dict[str, int] = {}
         self.n_published = 0
         self.fuse_ms: list[float] = []
@@ -76,34 +76,34 @@ class TemporalFusionNode(Node):
 
     def on_points(self, msg: Any) -> None:
         try:
-            pc2.validate_cloud(msg)
+            dtype = pc2.validate_cloud(msg)
         except pc2.CloudError as exc:
             self.inputs.rejected("points/deskewed", exc.reason, exc.detail)
             return
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        self.pending.append((msg, stamp))
+        self.pending.append((msg, stamp, dtype))
         self.inputs.deferred("points/deskewed")
         while len(self.pending) > MAX_PENDING:
-            _old, old_stamp = self.pending.popleft()
+            _old, old_stamp, _ = self.pending.popleft()
             self.inputs.rejected("points/deskewed", "no_odometry",
                                  f"no odometry covering the cloud at {old_stamp}")
         self._process_pending(self.poses.last_ns or stamp)
 
     def _process_pending(self, now_ns: int) -> None:
         while self.pending:
-            msg, stamp = self.pending[0]
+            msg, stamp, dtype = self.pending[0]
             last = self.poses.last_ns
             covered = last is not None and last >= stamp
             waited = now_ns - stamp > self.config.max_wait_s * 1e9
             if not covered and not waited:
                 return
             self.pending.popleft()
-            self._fuse(msg, stamp)
+            self._fuse(msg, stamp, dtype)
 
     def _count(self, key: str) -> None:
         self.events[key] = self.events.get(key, 0) + 1
 
-    def _fuse(self, msg: Any, stamp: int) -> None:
+    def _fuse(self, msg: Any, stamp: int, dtype: np.dtype) -> None:
         cfg = self.config
         T_ob = self.poses.pose_at(stamp)
         if T_ob is None:
@@ -117,7 +117,7 @@ class TemporalFusionNode(Node):
         if T_bs is None:
             T_bs = np.eye(4)
             self.diagnostics.set("extrinsics", f"missing {cfg.base_frame} <- {frame}: identity")
-        arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+        arr = pc2.read_points(msg, dtype=dtype)   # a view (validated): fusion.add keeps a copy
         times = pc2.point_stamps_ns(msg, arr)
         t0 = time.perf_counter()
         events = self.fusion.add(stamp, frame, arr, T_ob @ T_bs, times.field, times.convention,
@@ -129,7 +129,7 @@ class TemporalFusionNode(Node):
         self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
         self.inputs.used("points/deskewed")
         cloud = pc2.create_cloud_from_array(msgs.make_header(fused.stamp_ns, fused.frame_id),
-                                            fused.points)
+                                            fused.points, is_dense=fused.is_dense)
         self.pub.publish(cloud)
         self.n_published += 1
         self.frames_fused.append(fused.n_frames)
@@ -157,8 +157,8 @@ class TemporalFusionNode(Node):
     def finalize(self, output_dir: Any) -> dict[str, str]:
         """Fuse what is still waiting (end of data); no product files."""
         while self.pending:
-            msg, stamp = self.pending.popleft()
-            self._fuse(msg, stamp)
+            msg, stamp, dtype = self.pending.popleft()
+            self._fuse(msg, stamp, dtype)
         return {}
 
     def destroy_node(self) -> None:

@@ -33,6 +33,7 @@ __all__ = [
     "read_points",
     "read_points_numpy",
     "read_xyz",
+    "copy_points",
     "create_cloud",
     "create_cloud_from_array",
     "create_cloud_xyz32",
@@ -232,17 +233,32 @@ def _finite_xyz_mask(arr: np.ndarray) -> np.ndarray:
     return np.isfinite(arr["x"]) & np.isfinite(arr["y"]) & np.isfinite(arr["z"])
 
 
+def _all_finite_xyz(arr: np.ndarray) -> bool:
+    """``_finite_xyz_mask(arr).all()`` in one pass: the sum ``x + y + z`` is finite when all
+    three are (only a sum overflowing from huge finite values, or a NaN/inf, is not: then the
+    exact per-field check decides)."""
+    x, y, z = arr["x"], arr["y"], arr["z"]
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.add(x, y)
+        total += z
+    if np.isfinite(total).all():
+        return True
+    return bool(_finite_xyz_mask(arr).all())
+
+
 def read_points(cloud: Any, field_names: Sequence[str] | None = None, skip_nans: bool = False,
                 reshape_organized_cloud: bool = False, validate: bool = True,
-                **caps: int) -> np.ndarray:
+                dtype: np.dtype | None = None, **caps: int) -> np.ndarray:
     """Structured array of a cloud's points (a view of the buffer where possible).
 
     ``field_names`` selects fields (a view keeping the itemsize); ``skip_nans``
     drops points with a non-finite x, y or z (this copies); organised clouds come
-    back flat unless ``reshape_organized_cloud``.
+    back flat unless ``reshape_organized_cloud``. ``dtype``: the point dtype that
+    :func:`validate_cloud` already returned for this cloud (it is not validated again).
     """
-    dtype = validate_cloud(cloud, require_xyz=skip_nans, **caps) if validate else \
-        dtype_from_fields(cloud.fields, cloud.point_step, bool(cloud.is_bigendian))
+    if dtype is None:
+        dtype = validate_cloud(cloud, require_xyz=skip_nans, **caps) if validate else \
+            dtype_from_fields(cloud.fields, cloud.point_step, bool(cloud.is_bigendian))
     arr = _structured_view(cloud, dtype)
     if field_names is not None:
         missing = [n for n in field_names if n not in dtype.names]
@@ -257,6 +273,21 @@ def read_points(cloud: Any, field_names: Sequence[str] | None = None, skip_nans:
     if field_names is not None:
         arr = arr[list(field_names)]
     return arr if reshape_organized_cloud else arr.reshape(-1)
+
+
+def copy_points(points: np.ndarray) -> np.ndarray:
+    """C-contiguous copy of a structured point array (e.g. of :func:`read_points`' view).
+
+    Copied as raw bytes when the source is contiguous: numpy's structured-array copy
+    (``np.array(a)``, ``a.copy()``), even between equal dtypes, goes field by field
+    and is ~40x slower than the bytes.
+    """
+    a = np.asarray(points)
+    if a.dtype.names is None or not a.flags.c_contiguous or a.ndim == 0 or a.size == 0:
+        return np.array(a, copy=True, order="C")
+    out = np.empty(a.shape, dtype=a.dtype)
+    out.view(np.uint8)[...] = a.view(np.uint8)
+    return out
 
 
 def read_points_numpy(cloud: Any, field_names: Sequence[str] | None = None,
@@ -316,7 +347,7 @@ def create_cloud_from_array(header: Any, points: np.ndarray, is_dense: bool | No
     bigendian = big == {True}
     if is_dense is None:
         is_dense = bool(all(c in arr.dtype.names for c in "xyz") and
-                        (n == 0 or _finite_xyz_mask(flat).all()))
+                        (n == 0 or _all_finite_xyz(flat)))
     data = flat.view(np.uint8).reshape(-1) if n else np.zeros(0, np.uint8)
     return msgs.PointCloud2(
         header=header, height=h, width=w, fields=fields_from_dtype(arr.dtype),
@@ -362,6 +393,21 @@ def create_cloud_xyz32(header: Any, points: np.ndarray) -> Any:
 _TIME_FIELDS = ("time_stamp", "offset_time", "t", "time", "timestamp", "stamps", "time_offset")
 
 
+def _median_abs_above(values: np.ndarray, threshold: float) -> bool:
+    """``np.median(np.abs(values)) > threshold`` (False when empty) by counting: more than
+    half the values above it decide without the partial sort; only the tie case (about
+    half above) takes the exact median."""
+    m = len(values)
+    if m == 0:
+        return False
+    above = int(np.count_nonzero(np.abs(values) > threshold))
+    if 2 * above >= m + 2:      # both middle values above (m even) / the middle one (m odd)
+        return True
+    if 2 * above <= m - 1:      # the upper middle value not above: nor their mean
+        return False
+    return float(np.median(np.abs(values))) > threshold
+
+
 def _time_from_field(values: np.ndarray, name: str, header_ns: int
                      ) -> tuple[np.ndarray, np.ndarray, str]:
     v = np.asarray(values)
@@ -373,11 +419,11 @@ def _time_from_field(values: np.ndarray, name: str, header_ns: int
         return header_ns + ints, np.ones(len(v), bool), "relative"  # relative ns
     f = v.astype(np.float64)
     valid = np.isfinite(f)
-    med = float(np.median(np.abs(f[valid]))) if valid.any() else 0.0
-    fz = np.where(valid, f, 0.0)
-    if med > 1e15:  # absolute ns in a float (Livox timestamp)
+    all_valid = bool(valid.all())
+    fz = f if all_valid else np.where(valid, f, 0.0)
+    if _median_abs_above(f if all_valid else f[valid], 1e15):  # absolute ns in a float (Livox)
         return fz.astype(np.int64), valid, "absolute"
-    if med > 1e8:  # absolute seconds (Hesai timestamp)
+    if _median_abs_above(f if all_valid else f[valid], 1e8):  # absolute s (Hesai timestamp)
         sec = np.floor(fz)
         return (sec.astype(np.int64) * 1_000_000_000 +
                 np.round((fz - sec) * 1e9).astype(np.int64)), valid, "absolute"

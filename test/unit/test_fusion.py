@@ -165,3 +165,127 @@ def test_point_budget_fuses_fewer_dense_frames():
         assert len(fused.points) == frames * n
     with pytest.raises(ValueError):
         fusion.TemporalFusionConfig(max_points=-1)
+
+
+def _reference_fuse(tf):
+    """The fusion written plainly: every cloud's fields copied and re-transformed per call."""
+    from lidar_registration import motion
+    cfg, window = tf.config, list(tf._window)
+    newest = window[-1]
+    base = newest.array.dtype
+    names = list(base.names)
+    tfield = newest.time_field if newest.time_convention == "relative" else None
+    formats = [base.fields[n][0] for n in names]
+    if tfield in names and formats[names.index(tfield)].kind == "u" and len(window) > 1:
+        formats[names.index(tfield)] = motion._signed_like(formats[names.index(tfield)])
+    out_dtype = np.dtype({"names": names + [cfg.age_field],
+                          "formats": formats + [np.dtype(cfg.age_dtype)],
+                          "offsets": [base.fields[n][1] for n in names] + [base.itemsize],
+                          "itemsize": base.itemsize + np.dtype(cfg.age_dtype).itemsize})
+    entries = list(reversed(window))
+    if cfg.max_points:
+        total, keep = 0, 0
+        for e in entries:
+            total += len(e.array)
+            if keep and total > cfg.max_points:
+                break
+            keep += 1
+        entries = entries[:keep]
+    chunks = []
+    for age, e in enumerate(entries):
+        chunk = np.zeros(len(e.array), out_dtype)
+        for name in names:
+            chunk[name] = e.array[name]
+        if age:
+            T = np.linalg.inv(newest.T_odom_sensor) @ e.T_odom_sensor
+            xyz = np.column_stack([e.array[c] for c in "xyz"]).astype(float)
+            moved = xyz @ T[:3, :3].T + T[:3, 3]
+            for i, c in enumerate("xyz"):
+                chunk[c] = moved[:, i]
+            if tfield and e.time_field == tfield:
+                rel = e.point_stamps_ns - newest.stamp_ns
+                ft = out_dtype.fields[tfield][0]
+                chunk[tfield] = rel * 1e-9 if ft.kind == "f" else np.clip(
+                    rel, np.iinfo(ft).min, np.iinfo(ft).max)
+        chunk[cfg.age_field] = age
+        chunks.append(chunk)
+    out = np.zeros(sum(len(c) for c in chunks), out_dtype)   # (concatenate drops padding)
+    out[:] = np.concatenate(chunks)
+    return out
+
+
+@pytest.mark.parametrize("layout", ["velodyne", "uint_time_padded"])
+@pytest.mark.parametrize("max_points", [0, 7000])
+def test_fuse_equals_the_plain_reference(layout, max_points):
+    """Cached templates, byte copies and row-wise transforms give the plain fusion's cloud:
+    all fields identical, x y z to float32 round-off, is_dense right."""
+    _, _, clouds = _clouds(n_clouds=10)
+    padded = np.dtype({"names": ["x", "y", "z", "intensity", "t"],
+                       "formats": ["<f4", "<f4", "<f4", "u1", "<u4"],
+                       "offsets": [0, 4, 8, 13, 16], "itemsize": 24})
+    tf = fusion.TemporalFusion(fusion.TemporalFusionConfig(window_size=6,
+                                                           max_points=max_points))
+    for k, (stamp, arr, T_wl, st) in enumerate(clouds):
+        if layout == "uint_time_padded":
+            a = np.zeros(len(arr), padded)
+            for c in "xyz":
+                a[c] = arr[c]
+            a["intensity"] = k
+            a["t"] = np.arange(len(a)) * 30
+            st = stamp + a["t"].astype(np.int64)
+            arr, field = a, "t"
+        else:
+            field = "time"
+        if k == 7:                              # a NaN point in an older cloud
+            arr = arr.copy()
+            arr["y"][10] = np.nan
+        tf.add(stamp, "lidar", arr, T_wl, field, "relative", st)
+        fused = tf.fuse()
+        ref = _reference_fuse(tf)
+        assert fused.points.dtype == ref.dtype and len(fused.points) == len(ref)
+        for name in ref.dtype.names:
+            if name in "xyz":
+                mag = np.abs(ref[name]).astype(float) + 1.0
+                d = np.abs(fused.points[name].astype(float) - ref[name])
+                assert np.all((d <= 2 * mag * 2.0**-24) | (np.isnan(d) & np.isnan(ref[name])))
+            else:
+                assert np.array_equal(fused.points[name], ref[name]), name
+        dense = bool(np.isfinite(np.column_stack([ref[c] for c in "xyz"])).all())
+        assert fused.is_dense is dense
+        # the budget (2 clouds of 3000) drops the NaN cloud after two more
+        assert dense is (k < 7 or bool(max_points and k >= 9))
+    # the padding bytes of the fused cloud are zero (deterministic messages)
+    if layout == "uint_time_padded":
+        raw = fused.points.view(np.uint8).reshape(len(fused.points), -1)
+        assert not raw[:, 12].any() and not raw[:, 14:16].any()
+
+
+def test_pose_buffer_equals_the_whole_buffer_interpolation():
+    rng = np.random.default_rng(5)
+    buf = fusion.PoseBuffer(buffer_s=5.0)
+    stamps = T0 + np.cumsum(rng.integers(15_000_000, 25_000_000, 60))
+    from scipy.spatial.transform import Rotation
+    poses = se3.make_T(Rotation.from_rotvec(rng.normal(size=(60, 3))), rng.normal(size=(60, 3)))
+    for s, T in zip(stamps, poses, strict=True):
+        buf.add(int(s), T)
+    full = se3.PoseTrajectory.from_matrices(stamps, poses)
+    for q in list(rng.integers(stamps[0], stamps[-1], 50)) + [stamps[0], stamps[7],
+                                                              stamps[-1]]:
+        assert np.array_equal(buf.pose_at(int(q)), full.pose_T(int(q)))
+
+
+def test_is_dense_when_moving_overflows_float32():
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    a = np.zeros(10, dt)
+    a["x"][3] = 3.0e38                          # finite, near the float32 limit
+    tf = fusion.TemporalFusion()
+    T_old = np.eye(4)
+    T_new = np.eye(4)
+    T_new[0, 3] = -1.0e38                       # the old cloud moves +1e38 in x: inf
+    tf.add(T0, "lidar", a, T_old)
+    assert tf.fuse().is_dense is True
+    tf.add(T0 + 100_000_000, "lidar", np.zeros(10, dt), T_new)
+    with np.errstate(over="ignore"):        # (the cast to float32 overflows, as it should)
+        fused = tf.fuse()
+    assert not np.isfinite(fused.points["x"]).all()
+    assert fused.is_dense is False

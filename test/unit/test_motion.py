@@ -281,3 +281,81 @@ def test_odom_scale_corrects_a_scaled_odometer(scene):
         return _rmse(res.points, drive.truth_at(pts, st, res.target_ns))
 
     assert run(1.05) < 2e-3 < run(1.0)
+
+
+def _reference_deskew(points, stamps, target, traj, T_bl, T_out, quantum):
+    """The deskew written out with per-knot 4x4 matrix products, float64 throughout."""
+    t_lo = int(stamps.min())
+    q = max(quantum, (int(stamps.max()) - t_lo) // 200_000 + 1)
+    knots = t_lo + np.arange((int(stamps.max()) - t_lo) // q + 2, dtype=np.int64) * q
+    T_ob, _ = traj.interpolate_T(knots)
+    L = T_out @ np.linalg.inv(T_bl) @ np.linalg.inv(traj.pose_T(target))
+    A = L @ T_ob @ T_bl
+    G = A[(stamps - t_lo + q // 2) // q]
+    return np.einsum("nij,nj->ni", G[:, :3, :3], points.astype(float)) + G[:, :3, 3]
+
+
+@pytest.mark.parametrize("output_base", [False, True])
+def test_deskew_points_equals_the_matrix_reference(scene, output_base):
+    """The column-wise float32 deskew is the per-knot matrix deskew to float32 round-off."""
+    drive = _drive((15, 0.5, 0.2), (3, -2, 30))
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(2))
+    pts = pts.astype(np.float32)
+    mc = _corrector(drive, start)
+    traj, _ = mc.ego.trajectory(int(st.min()), int(st.max()))
+    T_bl = drive.T_base_lidar
+    T_out = T_bl if output_base else np.eye(4)
+    target = int(st.max())
+    ref = _reference_deskew(pts, st, target, traj, T_bl, T_out, 10000)
+    for p in (pts, np.asfortranarray(pts)):      # C or column-major input
+        out = motion.deskew_points(p, st, target, traj, T_bl, T_out if output_base else None)
+        assert out.dtype == np.float32 and out.shape == pts.shape
+        bound = 4 * 2.0**-24 * (np.abs(pts).max(axis=1) + 5.0)[:, None]
+        assert np.all(np.abs(out - ref) <= bound)
+    out64 = motion.deskew_points(pts.astype(float), st, target, traj, T_bl,
+                                 T_out if output_base else None)
+    assert out64.dtype == np.float64
+    np.testing.assert_allclose(out64, ref, atol=1e-9)
+    # exact mode (one pose per point) against the same matrices per point
+    exact = motion.deskew_points(pts.astype(float), st, target, traj, T_bl,
+                                 T_out if output_base else None, time_quantum_ns=0)
+    A = motion.relative_sweep_poses(traj, st, target, T_bl, T_out if output_base else None)
+    T_ob, _ = traj.interpolate_T(st)
+    L = T_out @ np.linalg.inv(T_bl) @ np.linalg.inv(traj.pose_T(target))
+    np.testing.assert_allclose(A, (L @ T_ob @ T_bl)[:, :3, :4], atol=1e-12)
+    np.testing.assert_allclose(
+        exact, np.einsum("nij,nj->ni", A[:, :, :3], pts.astype(float)) + A[:, :, 3], atol=1e-9)
+
+
+def test_imu_integration_is_the_quaternion_product_chain():
+    """The per-sample composition on floats is se3.quat_multiply, bit for bit."""
+    from scipy.spatial.transform import Rotation
+
+    from lidar_registration import se3
+    mc = motion.MotionCorrector()
+    rng = np.random.default_rng(9)
+    st = T0 + np.arange(40) * 5_000_000
+    w = rng.normal(size=(40, 3))
+    for s, wi in zip(st, w, strict=True):
+        mc.ego.add_imu(int(s), wi)
+    stamps, rot = mc.ego._imu_rotation(int(st[0]), int(st[-1]))
+    steps = Rotation.from_rotvec(0.5 * (w[:-1] + w[1:]) * (np.diff(st) * 1e-9)[:, None])
+    q = [np.array([0.0, 0.0, 0.0, 1.0])]
+    for dq in steps.as_quat():
+        q.append(se3.quat_multiply(q[-1], dq))
+    assert np.array_equal(rot.as_quat(), Rotation.from_quat(np.array(q)).as_quat())
+
+
+def test_rewrite_time_field_in_place_equals_the_copy():
+    dt = np.dtype([("x", "<f4"), ("time", "<f4")])
+    arr = np.zeros(50, dt)
+    arr["time"] = np.linspace(0, 0.1, 50)
+    stamps = 1_000 + np.arange(50, dtype=np.int64) * 2_000_000
+    valid = np.ones(50, bool)
+    valid[::7] = False
+    ref = motion.rewrite_time_field(arr, "time", "relative", stamps, valid, 60_000_000)
+    assert np.array_equal(arr["time"], np.linspace(0, 0.1, 50).astype(np.float32))  # copy
+    out = motion.rewrite_time_field(arr, "time", "relative", stamps, valid, 60_000_000,
+                                    copy=False)
+    assert out is arr and np.array_equal(out, ref)

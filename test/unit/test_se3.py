@@ -98,3 +98,50 @@ def test_invert_and_angle():
     T = se3.make_T(Rotation.from_euler("z", 30, degrees=True), [1.0, 2.0, 3.0])
     np.testing.assert_allclose(T @ se3.invert_T(T), np.eye(4), atol=1e-12)
     assert se3.rotation_angle_deg(T[:3, :3]) == pytest.approx(30.0)
+
+
+def _random_T(rng):
+    return se3.make_T(Rotation.from_rotvec(rng.normal(size=3)), rng.normal(size=3) * 3)
+
+
+@pytest.mark.parametrize("order", ["sorted", "unsorted"])
+def test_chain_T_equals_the_matrix_products(order):
+    rng = np.random.default_rng(3)
+    traj = _random_traj(rng)
+    q = rng.integers(traj.start_ns - 5_000_000, traj.end_ns + 5_000_000, 4000)  # + clamped
+    q = np.sort(q) if order == "sorted" else q
+    L, R = _random_T(rng), _random_T(rng)
+    T, _ = traj.interpolate_T(q)
+    ref = (L @ T @ R)[:, :3, :4]
+    out = traj.chain_T(q, L, R)
+    assert out.shape == (len(q), 3, 4)
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+    np.testing.assert_allclose(traj.chain_cols(q, L, R), ref.reshape(-1, 12).T, atol=1e-12)
+    # identity factors, a second call (cached per-segment factors) and another pair
+    np.testing.assert_allclose(traj.chain_T(q), T[:, :3, :4], atol=1e-12)
+    np.testing.assert_allclose(traj.chain_T(q, L, R), ref, atol=1e-12)
+    L2 = _random_T(rng)
+    np.testing.assert_allclose(traj.chain_T(q, L2, R), (L2 @ T @ R)[:, :3, :4], atol=1e-12)
+
+
+def test_chain_T_single_sample_and_empty():
+    rng = np.random.default_rng(4)
+    T0 = _random_T(rng)
+    traj = se3.PoseTrajectory.from_matrices(np.array([10**18]), T0[None])
+    L, R = _random_T(rng), _random_T(rng)
+    out = traj.chain_T(np.array([10**18 - 5, 10**18, 10**18 + 7]), L, R)
+    np.testing.assert_allclose(out, np.broadcast_to((L @ T0 @ R)[:3], (3, 3, 4)), atol=1e-12)
+    assert traj.chain_T(np.zeros(0, np.int64), L, R).shape == (0, 3, 4)
+    assert _random_traj(rng).chain_T(np.zeros(0, np.int64)).shape == (0, 3, 4)
+
+
+def test_quat_to_matrix_and_quat_of_matrix_match_scipy():
+    rot = Rotation.random(500, random_state=5)
+    np.testing.assert_allclose(se3.quat_to_matrix(rot.as_quat()), rot.as_matrix(), atol=1e-15)
+    # every branch of Shepperd's method, 180 degree turns included
+    mats = list(rot.as_matrix()) + [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
+                                    np.diag([-1.0, -1, 1])]
+    for m in mats:
+        q = se3._quat_of_matrix(m)
+        ref = Rotation.from_matrix(m).as_quat()
+        assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-15
