@@ -250,7 +250,7 @@ class GeoreferenceNode(Node):
         except pc2.CloudError as exc:
             self.inputs.rejected("points", exc.reason, exc.detail)
             return
-        arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+        arr = pc2.copy_points(pc2.read_points(msg)).reshape(-1)
         times = pc2.point_stamps_ns(msg, arr)
         header_ns = msgs.stamp_to_ns(msg.header.stamp)
         if times.stamps_ns is None:
