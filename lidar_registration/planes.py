@@ -36,8 +36,6 @@ import time
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 LOG = logging.getLogger(__name__)
 
@@ -165,10 +163,9 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point (the centroid) per occupied voxel."""
     if len(points) == 0:
         return points
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    k0, k1, k2 = (np.floor(points[:, k] / voxel_m).astype(np.int64) for k in range(3))
+    k0, k1, k2 = k0 - k0.min(), k1 - k1.min(), k2 - k2.min()
+    flat = (k0 * (k1.max() + 1) + k1) * (k2.max() + 1) + k2
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts))
                      for k in range(3)], axis=1)
@@ -184,15 +181,22 @@ def _fit_scatter(W, S1, S2):
     return mu, np.maximum(vals, 0.0), vecs
 
 
-def _outer_sums(weights, P: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) sum_i w_ik p_i p_i^T for weights (N, K) (dense or scipy.sparse)."""
-    pp = (P[:, :, None] * P[:, None, :]).reshape(len(P), 9)
-    return np.asarray(weights.T @ pp).reshape(-1, 3, 3)
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
-def _sums(R, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-column (W (K,), S1 (K, 3), S2 (K, 3, 3)) of responsibilities R (N, K), sparse."""
-    return (np.asarray(R.sum(axis=0)).ravel(), np.asarray(R.T @ P), _outer_sums(R, P))
+def _pair_sums(ii: np.ndarray, kk: np.ndarray, r: np.ndarray, P: np.ndarray, K: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-surface (W (K,), S1 (K, 3), S2 (K, 3, 3)) of the sparse responsibilities given as
+    pairs (point ii, surface kk, responsibility r): sum r, sum r p, sum r p p^T (bincounts,
+    O(pairs))."""
+    p = np.take(P, ii, axis=0)
+    rp = p * r[:, None]
+    W = np.bincount(kk, weights=r, minlength=K)
+    S1 = np.stack([np.bincount(kk, weights=rp[:, a], minlength=K) for a in range(3)], axis=1)
+    S2 = np.empty((K, 3, 3))
+    for a, b in _UPPER:
+        S2[:, a, b] = S2[:, b, a] = np.bincount(kk, weights=rp[:, a] * p[:, b], minlength=K)
+    return W, S1, S2
 
 
 class OnlinePlanarMap:
@@ -234,6 +238,7 @@ class OnlinePlanarMap:
         self._ml_id = np.zeros(0, np.int64)   # most likely surface id, -1 non-flat
         self._count = np.zeros(0, np.int64)
         self._age = np.zeros(0, np.int64)
+        self._bounds = (np.zeros(3), np.zeros(3))   # of the active set (set per update)
         self.last_timing: dict = {}
         self.merged_into: dict[int, int] = {}   # id of a merged surface -> id it joined
 
@@ -313,7 +318,7 @@ class OnlinePlanarMap:
                 self._skipped += 1
                 return False
         self._skipped = 0
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        pts = np.compress(np.isfinite(pts @ np.ones(3)), pts, axis=0)   # finite rows
         if len(pts) == 0 and len(self._P) == 0:
             return False
         self._last_key = origin.copy()
@@ -326,6 +331,11 @@ class OnlinePlanarMap:
         self._ml_id = np.concatenate([self._ml_id, np.full(len(new), -2, np.int64)])
         self._count = np.concatenate([self._count, np.zeros(len(new), np.int64)])
         self._age = np.concatenate([self._age, np.zeros(len(new), np.int64)])
+        # bounds of the active set for the candidate test (retirement only shrinks the set:
+        # stale bounds give a superset of the candidates, which the pair test then narrows)
+        self._bounds = (np.array([self._P[:, k].min() for k in range(3)]),
+                        np.array([self._P[:, k].max() for k in range(3)])) if len(self._P) \
+            else (np.zeros(3), np.zeros(3))
         t1 = time.perf_counter()
         prev_ml = self._ml_id.copy()
         for _ in range(self.config.em_iterations):
@@ -378,15 +388,16 @@ class OnlinePlanarMap:
         J = len(self._ids)
         if J == 0 or len(self._P) == 0:
             return np.zeros(0, np.int64)
-        lo, hi = self._P.min(axis=0), self._P.max(axis=0)
+        lo, hi = self._bounds
         reach = np.linalg.norm(self._half, axis=1) + self.config.extent_margin_m
         reach += 6 * self.config.sigma_m
         gap = np.maximum(lo - self._center, 0) + np.maximum(self._center - hi, 0)
         return np.flatnonzero(np.linalg.norm(gap, axis=1) <= reach)
 
-    def _pairs(self, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(point index, candidate position) pairs with the point inside the candidate's
-        bounding box grown by the reach of the likelihood (a sparse E-step)."""
+    def _pairs(self, cand: np.ndarray):
+        """(point index, candidate position, x, y, z of the point) of the pairs with the
+        point inside the candidate's bounding box grown by the reach of the likelihood (a
+        sparse E-step). 1-D arrays throughout (2-D gathers are several times slower)."""
         c = self.config
         P = self._P
         reach = c.extent_margin_m + 6.0 * c.sigma_m
@@ -394,36 +405,45 @@ class OnlinePlanarMap:
         lo = corners.min(axis=1) - reach
         hi = corners.max(axis=1) + reach
         order = np.argsort(P[:, 0], kind="stable")
-        xs = P[order, 0]
+        xs, ys, zs = (P[:, k][order] for k in range(3))   # sorted 1-D copies
         start = np.searchsorted(xs, lo[:, 0], side="left")
         stop = np.searchsorted(xs, hi[:, 0], side="right")
         # all (point, surface) pairs of the x-slabs at once, then the y / z test
         lengths = np.maximum(stop - start, 0)
         kk = np.repeat(np.arange(len(cand)), lengths)
-        first = np.repeat(start - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-        ii = order[first + np.arange(len(kk))]
-        q = P[ii, 1:]
-        inside = np.all((q >= lo[kk, 1:]) & (q <= hi[kk, 1:]), axis=1)
-        return ii[inside], kk[inside]
+        pos = np.arange(len(kk)) + np.repeat(
+            start - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        y, z = ys[pos], zs[pos]
+        inside = (y >= lo[:, 1][kk]) & (y <= hi[:, 1][kk])
+        inside &= (z >= lo[:, 2][kk]) & (z <= hi[:, 2][kk])
+        pos, kk = pos[inside], kk[inside]
+        return order[pos], kk, xs[pos], y[inside], z[inside]
 
     def _e_step(self):
-        """Soft correspondences of the active points: (candidates, R (N, K), ML index)."""
+        """Soft correspondences of the active points: (candidates, R, ML index); R is the
+        sparse (N, K) responsibility matrix as pairs (point, candidate position, value)."""
         cand = self._candidates()
         N = len(self._P)
         if len(cand) == 0:
             self._pbest = np.ones(N)
-            return cand, np.zeros((N, 0)), np.full(N, -1, np.int64)
+            empty = np.zeros(0, np.int64)
+            return cand, (empty, empty, np.zeros(0)), np.full(N, -1, np.int64)
         c = self.config
-        ii, kk = self._pairs(cand)
-        # squared distance of each pair to its (margin-grown) rectangle
-        j = cand[kk]
-        rel = self._P[ii] - self._center[j]
-        h = np.einsum("mc,mc->m", rel, self._n[j])
-        a = np.abs(np.einsum("mc,mc->m", rel, self._u[j]))
-        b = np.abs(np.einsum("mc,mc->m", rel, self._v[j]))
-        margin = np.where(self._closed[j], 0.0, c.extent_margin_m)
-        du = np.maximum(a - self._half[j, 0] - margin, 0.0)
-        dv = np.maximum(b - self._half[j, 1] - margin, 0.0)
+        ii, kk, x, y, z = self._pairs(cand)
+        # squared distance of each pair to its (margin-grown) rectangle: projections of the
+        # pair's point on the candidate's axes about its centre (per-candidate 1-D gathers)
+        ctr = self._center[cand]
+
+        def project(axes):
+            off = np.einsum("kc,kc->k", axes, ctr)
+            return x * axes[:, 0][kk] + y * axes[:, 1][kk] + z * axes[:, 2][kk] - off[kk]
+
+        h = project(self._n[cand])
+        a = np.abs(project(self._u[cand]))
+        b = np.abs(project(self._v[cand]))
+        margin = np.where(self._closed[cand], 0.0, c.extent_margin_m)
+        du = np.maximum(a - (self._half[cand, 0] + margin)[kk], 0.0)
+        dv = np.maximum(b - (self._half[cand, 1] + margin)[kk], 0.0)
         logl = -0.5 * (h * h + du * du + dv * dv) / c.sigma_m ** 2
         top = np.full(N, self._log_star)
         np.maximum.at(top, ii, logl)
@@ -431,7 +451,7 @@ class OnlinePlanarMap:
         L_star = np.exp(self._log_star - top)
         denom = L_star + np.bincount(ii, weights=L, minlength=N)
         r = L / denom[ii]
-        R = csr_matrix((r, (ii, kk)), shape=(N, len(cand)))   # sparse: few pairs per point
+        R = (ii, kk, r)   # sparse responsibilities as pairs: few surfaces per point
         pbest = np.zeros(N)
         np.maximum.at(pbest, ii, r)
         best = np.full(N, -1, np.int64)
@@ -460,7 +480,10 @@ class OnlinePlanarMap:
         if not np.any(sel):
             return
         k = cand[sel]
-        W, S1, S2 = _sums(R[:, np.flatnonzero(sel)] if not np.all(sel) else R, self._P)
+        ii, kk, r = R
+        use = sel[kk]
+        col = np.cumsum(sel) - 1                   # candidate position -> refit position
+        W, S1, S2 = _pair_sums(ii[use], col[kk[use]], r[use], self._P, len(k))
         W, S1, S2 = self._fW[k] + W, self._fS1[k] + S1, self._fS2[k] + S2
         ok = W > 3.0
         k, W, S1, S2 = k[ok], W[ok], S1[ok], S2[ok]
@@ -481,7 +504,8 @@ class OnlinePlanarMap:
         u = vecs[:, :, 2]
         n *= np.where(np.einsum("kc,kc->k", n, self._n[k]) < 0, -1.0, 1.0)[:, None]
         u *= np.where(np.einsum("kc,kc->k", u, self._u[k]) < 0, -1.0, 1.0)[:, None]
-        v = np.cross(n, u)
+        v = np.c_[n[:, 1] * u[:, 2] - n[:, 2] * u[:, 1], n[:, 2] * u[:, 0] - n[:, 0] * u[:, 2],
+                  n[:, 0] * u[:, 1] - n[:, 1] * u[:, 0]]             # n x u
         K = len(k)
         hull = self._hull[k]
         if extra_points is not None:
@@ -492,25 +516,31 @@ class OnlinePlanarMap:
         pos[k] = np.arange(K)
         if len(ml_idx):
             sup = np.flatnonzero((ml_idx >= 0) & (pos[np.maximum(ml_idx, 0)] >= 0))
-            pts = np.vstack([pts, self._P[sup]])
+            pts = np.vstack([pts, np.take(self._P, sup, axis=0)])
             grp = np.concatenate([grp, pos[ml_idx[sup]]])
-        rel = pts - mu[grp]
-        a = np.einsum("nc,nc->n", rel, u[grp])
-        b = np.einsum("nc,nc->n", rel, v[grp])
+        px, py, pz = (np.ascontiguousarray(pts[:, m]) for m in range(3))
+
+        def project(axes):      # (pts - mu[grp]) . axes[grp] with 1-D gathers
+            off = np.einsum("kc,kc->k", axes, mu)
+            return px * axes[:, 0][grp] + py * axes[:, 1][grp] + pz * axes[:, 2][grp] - off[grp]
+
+        a, b = project(u), project(v)
         amin, amax = np.full(K, np.inf), np.full(K, -np.inf)
         bmin, bmax = np.full(K, np.inf), np.full(K, -np.inf)
         np.minimum.at(amin, grp, a)
         np.maximum.at(amax, grp, a)
         np.minimum.at(bmin, grp, b)
         np.maximum.at(bmax, grp, b)
-        score = a[:, None] * _HULL_DIRS[:, 0] + b[:, None] * _HULL_DIRS[:, 1]   # (n, 8)
-        slot = (grp[:, None] * len(_HULL_DIRS) + np.arange(len(_HULL_DIRS))).ravel()
-        best = np.full(K * len(_HULL_DIRS), -np.inf)
-        np.maximum.at(best, slot, score.ravel())
-        hit = score.ravel() == best[slot]
-        new_hull = np.zeros((K * len(_HULL_DIRS), 3))
-        new_hull[slot[hit]] = np.repeat(pts, len(_HULL_DIRS), axis=0)[hit]
-        self._hull[k] = new_hull.reshape(K, len(_HULL_DIRS), 3)
+        # the extreme point of each surface in each hull direction (a per-direction argmax
+        # per group: the group maximum by maximum.at, then a point attaining it)
+        new_hull = np.zeros((K, len(_HULL_DIRS), 3))
+        for m, (du, dv) in enumerate(_HULL_DIRS):
+            score = a * du + b * dv if du and dv else (a * du if du else b * dv)
+            best = np.full(K, -np.inf)
+            np.maximum.at(best, grp, score)
+            hit = np.flatnonzero(score == best[grp])
+            new_hull[grp[hit], m] = np.take(pts, hit, axis=0)
+        self._hull[k] = new_hull
         self._n[k], self._u[k], self._v[k], self._mu[k] = n, u, v, mu
         self._center[k] = mu + 0.5 * (amin + amax)[:, None] * u + 0.5 * (bmin + bmax)[:, None] * v
         self._half[k] = np.c_[0.5 * (amax - amin), 0.5 * (bmax - bmin)]
@@ -553,27 +583,34 @@ class OnlinePlanarMap:
         c = self.config
         if len(P) < 3:
             return None
-        hyp = P if len(P) <= 1500 else P[self._rng.choice(len(P), 1500, replace=False)]
+        hyp = P if len(P) <= 1500 else np.take(
+            P, self._rng.choice(len(P), 1500, replace=False), axis=0)
         idx = self._rng.integers(0, len(P), (c.seed_ransac_iterations, 3))
-        a, b, cc = P[idx[:, 0]], P[idx[:, 1]], P[idx[:, 2]]
-        nrm = np.cross(b - a, cc - a)
-        norm = np.linalg.norm(nrm, axis=1)
+        a, b, cc = (np.take(P, idx[:, m], axis=0) for m in range(3))
+        e, f = b - a, cc - a
+        nrm = np.stack([e[:, 1] * f[:, 2] - e[:, 2] * f[:, 1],           # e x f
+                        e[:, 2] * f[:, 0] - e[:, 0] * f[:, 2],
+                        e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]], axis=1)
+        norm = np.sqrt(np.einsum("kc,kc->k", nrm, nrm))
         good = norm > 1e-6
         if not np.any(good):
             return None
-        nrm = nrm[good] / norm[good, None]
-        d = np.einsum("kc,kc->k", nrm, a[good])
-        counts = (np.abs(hyp @ nrm.T - d) < thresh).sum(axis=0)
-        best = int(np.argmax(counts))
+        nrm = np.compress(good, nrm, axis=0) / norm[good, None]
+        d = np.einsum("kc,kc->k", nrm, np.compress(good, a, axis=0))
+        dist = hyp @ nrm.T
+        dist -= d
+        np.abs(dist, out=dist)
+        best = int(np.argmax(np.count_nonzero(dist < thresh, axis=0)))
         n, d = nrm[best], d[best]
         for _ in range(2):
             inl = np.abs(P @ n - d) < thresh
-            if inl.sum() < 3:
+            if np.count_nonzero(inl) < 3:
                 return None
-            q = P[inl]
-            mu = q.mean(axis=0)
-            _, _, vt = np.linalg.svd(q - mu, full_matrices=False)
-            n = vt[2]
+            q = np.compress(inl, P, axis=0)
+            mu = np.ones(len(q)) @ q / len(q)
+            q -= mu
+            n_new = np.linalg.eigh(q.T @ q)[1][:, 0]    # the normal: least scatter
+            n = n_new if n_new @ n >= 0 else -n_new
             d = n @ mu
         return n, d, np.abs(P @ n - d) < thresh
 
@@ -584,21 +621,24 @@ class OnlinePlanarMap:
         connect.
         """
         c = self.config
-        rng_m = float(np.median(np.linalg.norm(Q - viewpoint, axis=1)))
+        ray = Q - viewpoint
+        rng_m = float(np.sqrt(np.median(np.einsum("nc,nc->n", ray, ray))))
         cell = max(c.seed_cell_m, c.seed_cell_per_m * rng_m)
-        ref = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
-        e1 = np.cross(n, ref)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        uv = np.c_[Q @ e1, Q @ e2]
-        ij = np.floor((uv - uv.min(axis=0)) / cell).astype(np.int64)
-        shape = ij.max(axis=0) + 1
+        # in-plane axes: n x ref, n x e1 (ref = x, or y for a normal near x)
+        e1 = np.array([0.0, n[2], -n[1]]) if abs(n[0]) < 0.9 else np.array([-n[2], 0.0, n[0]])
+        e1 /= np.sqrt(e1 @ e1)
+        e2 = np.array([n[1] * e1[2] - n[2] * e1[1], n[2] * e1[0] - n[0] * e1[2],
+                       n[0] * e1[1] - n[1] * e1[0]])
+        s1, s2 = Q @ e1, Q @ e2
+        i1 = np.floor((s1 - s1.min()) / cell).astype(np.int64)
+        i2 = np.floor((s2 - s2.min()) / cell).astype(np.int64)
+        shape = (int(i1.max()) + 1, int(i2.max()) + 1)
         if shape[0] * shape[1] > 4_000_000:
             return np.ones(len(Q), bool)
         grid = np.zeros(shape, bool)
-        grid[ij[:, 0], ij[:, 1]] = True
+        grid[i1, i2] = True
         labels, nlab = ndimage.label(grid, structure=np.ones((3, 3)))
-        lab = labels[ij[:, 0], ij[:, 1]]
+        lab = labels[i1, i2]
         best = np.argmax(np.bincount(lab, minlength=nlab + 1)[1:]) + 1
         return lab == best
 
@@ -611,6 +651,7 @@ class OnlinePlanarMap:
         """
         c = self.config
         pool = np.flatnonzero(ml_idx < 0)
+        Ppool = self._P[pool]                  # coordinates of the pool (kept in step)
         added = False
         thresh = 2.5 * c.sigma_m
         failures = 0
@@ -620,38 +661,44 @@ class OnlinePlanarMap:
                 break
             # a local neighbourhood of a random unexplained point: surfaces seed as tiles
             if centre is None:
-                centre, radius = self._P[pool[self._rng.integers(len(pool))]], c.seed_radius_m
-            near = np.sum((self._P[pool] - centre) ** 2, axis=1) <= radius ** 2
-            found = self._ransac(self._P[pool[near]], thresh)
+                centre, radius = Ppool[self._rng.integers(len(pool))], c.seed_radius_m
+            rel = Ppool - centre
+            near = np.einsum("nc,nc->n", rel, rel) <= radius ** 2
+            near_idx = np.flatnonzero(near)
+            found = self._ransac(np.take(Ppool, near_idx, axis=0), thresh)
             if found is None:
                 failures += 1
-                pool = pool[~near] if near.sum() < c.seed_min_points else pool
+                if len(near_idx) < c.seed_min_points:
+                    pool, Ppool = pool[~near], np.compress(~near, Ppool, axis=0)
                 centre = None
                 continue
             n, d, inl_near = found
-            inl = np.zeros(len(pool), bool)
-            inl[np.flatnonzero(near)[inl_near]] = True
-            members = pool[inl]
-            comp = self._component(self._P[members], n, viewpoint)
-            members = members[comp]
+            inl_idx = near_idx[inl_near]
+            comp = self._component(np.take(Ppool, inl_idx, axis=0), n, viewpoint)
+            members = pool[inl_idx[comp]]
             if len(members) < c.seed_min_points:
                 # not enough connected support: drop these hypothesis inliers from the pool
-                pool = pool[~inl]
+                drop = np.ones(len(pool), bool)
+                drop[inl_idx] = False
+                pool, Ppool = pool[drop], np.compress(drop, Ppool, axis=0)
                 failures += 1
                 centre = None
                 continue
-            Q = self._P[members]
+            Q = np.take(self._P, members, axis=0)
             W = np.full(1, float(len(Q)))
-            mu, vals, vecs = _fit_scatter(W, Q.sum(axis=0)[None], (Q.T @ Q)[None])
+            QS1, QS2 = np.ones(len(Q)) @ Q, Q.T @ Q
+            mu, vals, vecs = _fit_scatter(W, QS1[None], QS2[None])
             if np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m \
                     and 0.5 * radius >= c.seed_min_radius_m:
                 radius *= 0.5                       # curved? try a smaller tile here
                 continue
             centre = None
-            pool = np.setdiff1d(pool, members, assume_unique=True)
+            keep = np.ones(len(pool), bool)
+            keep[inl_idx[comp]] = False
+            pool, Ppool = pool[keep], np.compress(keep, Ppool, axis=0)
             ray = Q - viewpoint
-            incidence = np.abs(ray @ vecs[0, :, 0]) / np.maximum(np.linalg.norm(ray, axis=1),
-                                                                  1e-9)
+            incidence = np.abs(ray @ vecs[0, :, 0]) / np.maximum(
+                np.sqrt(np.einsum("nc,nc->n", ray, ray)), 1e-9)
             if np.sqrt(vals[0, 1]) < c.seed_min_width_m \
                     or np.sqrt(vals[0, 0]) > c.seed_max_rms_factor * c.sigma_m \
                     or np.median(incidence) < c.seed_min_incidence:
@@ -668,7 +715,7 @@ class OnlinePlanarMap:
             self._u[k] = vecs[0, :, 2]
             self._hull[k] = mu[0]
             self._set_geometry(k, mu, vals, vecs, np.zeros(0, np.int64), Q[None])
-            self._tW[k], self._tS1[k], self._tS2[k] = W, Q.sum(axis=0), Q.T @ Q
+            self._tW[k], self._tS1[k], self._tS2[k] = W, QS1, QS2
             added = True
         return added
 
@@ -714,9 +761,7 @@ class OnlinePlanarMap:
         ii, jj = ii[flat], jj[flat]
         if len(ii) == 0:
             return False
-        ncomp, lab = connected_components(
-            coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(len(cand), len(cand))),
-            directed=False)
+        lab = self._merge_groups(cand, ii, jj, vals[flat, 0])
         sizes = np.bincount(lab)
         groups = np.flatnonzero(sizes > 1)
         keep = np.ones(len(self._ids), bool)
@@ -744,6 +789,45 @@ class OnlinePlanarMap:
             keep[others] = False
         self._keep_planes(keep, remap_to=np.zeros(0))
         return True
+
+    def _merge_groups(self, cand, ii, jj, joint_var) -> np.ndarray:
+        """Group label per candidate: the flat pairs (ii, jj) are joined greedily, flattest
+        first, and a join of two groups is kept only if the fit of the *whole* union passes
+        the pair tests (flat, variance within ``merge_max_var_ratio`` of the pooled one):
+        chains of pairwise-flat merges (road piece - road piece - sidewalk across a kerb)
+        otherwise made one thick surface. A loop over the candidate pairs (tens), not
+        points."""
+        c = self.config
+        root = np.arange(len(cand))
+        gW, gS1, gS2 = self._tW[cand].copy(), self._tS1[cand].copy(), self._tS2[cand].copy()
+        gV = self._tW[cand] * self._rms[cand] ** 2           # sum of w * var of the parts
+
+        def find(x):
+            while root[x] != x:
+                root[x] = root[root[x]]
+                x = root[x]
+            return x
+
+        for p in np.argsort(joint_var, kind="stable"):
+            a, b = find(ii[p]), find(jj[p])
+            if a == b:
+                continue
+            W = gW[a] + gW[b]
+            S1, S2 = gS1[a] + gS1[b], gS2[a] + gS2[b]
+            mu, vals, vecs = _fit_scatter(np.array([W]), S1[None], S2[None])
+            var = vals[0, 0]
+            pooled = (gV[a] + gV[b]) / W
+            # each side's centroid must lie on the joint plane (within 2 sigma): a small road
+            # piece joined to large sidewalks across a kerb hardly moves the joint variance,
+            # but sits about a kerb height off the joint plane
+            n, beta = vecs[0, :, 0], vecs[0, :, 0] @ mu[0]
+            side = np.abs(np.array([n @ gS1[a] / gW[a], n @ gS1[b] / gW[b]]) - beta)
+            if np.sqrt(var) <= c.merge_max_rms_factor * c.sigma_m \
+                    and np.all(side <= 2.0 * c.sigma_m) \
+                    and var <= c.merge_max_var_ratio * max(pooled, (c.sigma_m / 3) ** 2):
+                root[b] = a
+                gW[a], gS1[a], gS2[a], gV[a] = W, S1, S2, gV[a] + gV[b]
+        return np.array([find(x) for x in range(len(cand))])
 
     def _remove_unsupported(self) -> bool:
         c = self.config
@@ -779,7 +863,9 @@ class OnlinePlanarMap:
             oldest = keep_idx[np.argsort(-self._age[keep_idx], kind="stable")]
             retire[oldest[: n_keep - c.max_active_points]] = True
         if np.any(retire) and len(cand):
-            W, S1, S2 = _sums(R[np.flatnonzero(retire)], self._P[retire])
+            ii, kk, r = R
+            use = retire[ii]
+            W, S1, S2 = _pair_sums(ii[use], kk[use], r[use], self._P, len(cand))
             self._fW[cand] += W
             self._fS1[cand] += S1
             self._fS2[cand] += S2
@@ -792,48 +878,55 @@ class OnlinePlanarMap:
 
 
 def planes_to_markers(planes: list[Plane], frame_id: str, stamp_ns: int):
-    """visualization_msgs/MarkerArray: a DELETEALL, then one thin CUBE per surface (id = id)."""
+    """visualization_msgs/MarkerArray: a DELETEALL, then one thin CUBE per surface (id = id).
+
+    Vectorised: the orientations (one ``Rotation.from_matrix`` on the stacked (u, v, n)
+    frames), colours and scales are computed for all surfaces at once, and the parts
+    every marker has alike (header, lifetime, the empty texture and mesh) are one shared
+    object each, so a marker costs one message constructor.
+    """
     from scipy.spatial.transform import Rotation
 
     from lidar_registration import msgs
 
     Marker = msgs.get_type("visualization_msgs/msg/Marker")
     MarkerArray = msgs.get_type("visualization_msgs/msg/MarkerArray")
-    header = msgs.make_header(stamp_ns, frame_id)
     Pose = msgs.get_type("geometry_msgs/msg/Pose")
     Point = msgs.get_type("geometry_msgs/msg/Point")
     Quaternion = msgs.get_type("geometry_msgs/msg/Quaternion")
     Vector3 = msgs.get_type("geometry_msgs/msg/Vector3")
     ColorRGBA = msgs.get_type("std_msgs/msg/ColorRGBA")
-    Duration = msgs.get_type("builtin_interfaces/msg/Duration")
+    header = msgs.make_header(stamp_ns, frame_id)
+    lifetime = msgs.get_type("builtin_interfaces/msg/Duration")(sec=0, nanosec=0)
+    texture = msgs.get_type("sensor_msgs/msg/CompressedImage")(
+        header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8))
+    mesh_file = msgs.get_type("visualization_msgs/msg/MeshFile")(
+        filename="", data=np.zeros(0, np.uint8))
 
-    def marker(mid, action, pose, scale, color, mtype=Marker.CUBE):
+    def marker(mid, action, pose, scale, color):
         return Marker(
-            header=header, ns="planes", id=int(mid), type=mtype, action=action, pose=pose,
-            scale=scale, color=color, lifetime=Duration(sec=0, nanosec=0),
-            frame_locked=False, points=[], colors=[], texture_resource="",
-            texture=msgs.get_type("sensor_msgs/msg/CompressedImage")(
-                header=msgs.make_header(0, ""), format="", data=np.zeros(0, np.uint8)),
-            uv_coordinates=[], text="", mesh_resource="",
-            mesh_file=msgs.get_type("visualization_msgs/msg/MeshFile")(
-                filename="", data=np.zeros(0, np.uint8)),
-            mesh_use_embedded_materials=False,
-        )
+            header=header, ns="planes", id=mid, type=Marker.CUBE, action=action, pose=pose,
+            scale=scale, color=color, lifetime=lifetime, frame_locked=False, points=[],
+            colors=[], texture_resource="", texture=texture, uv_coordinates=[], text="",
+            mesh_resource="", mesh_file=mesh_file, mesh_use_embedded_materials=False)
 
     identity = Pose(position=Point(x=0.0, y=0.0, z=0.0),
                     orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
     out = [marker(0, Marker.DELETEALL, identity, Vector3(x=1.0, y=1.0, z=1.0),
                   ColorRGBA(r=0.0, g=0.0, b=0.0, a=0.0))]
-    for p in planes:
-        q = Rotation.from_matrix(np.c_[p.axis_u, p.axis_v, p.normal]).as_quat()
-        hue = (p.id * 0.618034) % 1.0
-        r, g, b = (0.5 + 0.5 * np.cos(2 * np.pi * (hue + np.array([0, 1 / 3, 2 / 3]))))
-        pose = Pose(position=Point(x=float(p.center[0]), y=float(p.center[1]),
-                                   z=float(p.center[2])),
-                    orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                           w=float(q[3])))
-        out.append(marker(p.id, Marker.ADD, pose,
-                          Vector3(x=max(float(p.extent[0]), 1e-3),
-                                  y=max(float(p.extent[1]), 1e-3), z=0.02),
-                          ColorRGBA(r=float(r), g=float(g), b=float(b), a=0.6)))
+    if not planes:
+        return MarkerArray(markers=out)
+    ids = np.array([p.id for p in planes], np.int64)
+    centre = np.array([p.center for p in planes], float).tolist()
+    frames = np.stack([np.column_stack([p.axis_u, p.axis_v, p.normal]) for p in planes])
+    quat = Rotation.from_matrix(frames).as_quat().tolist()
+    scale = np.maximum(np.array([p.extent for p in planes], float), 1e-3).tolist()
+    hue = (ids * 0.618034) % 1.0
+    rgb = (0.5 + 0.5 * np.cos(2 * np.pi * (hue[:, None] + np.array([0, 1 / 3, 2 / 3])))
+           ).tolist()
+    for mid, c, q, sc, col in zip(ids.tolist(), centre, quat, scale, rgb, strict=True):
+        pose = Pose(position=Point(x=c[0], y=c[1], z=c[2]),
+                    orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+        out.append(marker(mid, Marker.ADD, pose, Vector3(x=sc[0], y=sc[1], z=0.02),
+                          ColorRGBA(r=col[0], g=col[1], b=col[2], a=0.6)))
     return MarkerArray(markers=out)
