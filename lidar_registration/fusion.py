@@ -57,7 +57,7 @@ class TemporalFusionConfig:
     #: point budget of the fused cloud: the newest clouds are fused while their total
     #: stays within it (the newest always), so a dense sensor fuses fewer frames than a
     #: sparse one (the `age` field tells how many); 0: no budget
-    max_points: int = 400_000
+    max_points: int = 180_000
 
     def __post_init__(self) -> None:
         if self.max_points < 0:
