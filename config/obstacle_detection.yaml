@@ -13,6 +13,8 @@ obstacle_detection:
     density_threshold: 4           # points per obstacle cell with density_reference_frames
     density_reference_frames: 6    # ... scaled linearly with the fused frame count
     min_density: 2                 # floor of the scaled threshold (one sparse frame)
+    density_range_m: 25.0          # beyond: threshold * (density_range_m / r)^power (0: off)
+    density_range_power: 2.0       # returns per cell fall ~1/r^2 (azimuth x elevation)
     max_height_m: 4.0              # obstacle cells stay below this (tall structure: no)
     tall_band_m: 1.5               # continuous points within this below max_height = tall
     max_width_m: 3.0               # size filter (oriented box)
@@ -21,6 +23,7 @@ obstacle_detection:
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     gap_fill_lateral: false        # ... also sideways (y); false: along x only
     gap_fill_weak: true            # ... also cells with non-ground points below the threshold
+    gap_fill_shadow_deg: 0.5       # ... only in an obstacle's shadow (bearing bins, deg; 0: any)
     split_oversize: true           # a too-large bridged component: its own cells' parts
     split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)

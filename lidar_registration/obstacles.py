@@ -8,7 +8,8 @@ Steps after motion correction and temporal fusion (done upstream):
    ``range_behind_m`` behind, for spinning sensors); each cell keeps the maximum
    height above the road and the count of non-ground points. A cell is an obstacle
    cell when its count is at least the density threshold, scaled with the number of
-   fused frames (``density_threshold`` at ``density_reference_frames``), and its
+   fused frames (``density_threshold`` at ``density_reference_frames``) and falling
+   with range beyond ``density_range_m`` (fewer returns per cell far away), and its
    maximum height is below ``max_height_m``: a cell whose points rise continuously
    past ``max_height_m`` (points in the ``tall_band_m`` below it and above it: walls,
    poles, trees) is not an obstacle cell, while points above ``max_height_m`` over a
@@ -17,7 +18,8 @@ Steps after motion correction and temporal fusion (done upstream):
 5. 8-connected components of obstacle cells (``scipy.ndimage.label``); cells without
    any point next to obstacle cells bridge them (``gap_fill_cells``: a sparse sensor
    leaves empty cells between its rings on one car roof; observed free cells, with
-   road points, never bridge, so a pedestrian next to a pole stays two objects);
+   road points, never bridge, so a pedestrian next to a pole stays two objects; with
+   ``gap_fill_shadow_deg`` only unobserved cells in an obstacle's shadow bridge);
 6. filtering: objects of at most ``max_width_m`` by ``max_length_m`` and at least
    ``min_cells`` cells, each reported as an oriented bounding box (minimum-area
    rectangle of its points, searched over ``box_angle_steps`` orientations) with its
@@ -31,6 +33,7 @@ no obstacle, ``50`` obstacle cell of a rejected (too large / too small) componen
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -88,6 +91,14 @@ class ObstacleDetectionConfig:
     density_reference_frames: int = 6
     min_density: int = 2
     """Floor of the scaled density threshold (a single sparse frame)."""
+    density_range_m: float = 25.0
+    """> 0: beyond this range (cell centre from the cloud origin) the density threshold
+    falls as ``(density_range_m / r) ** density_range_power`` (returns per cell fall with
+    range: fewer rings and fewer points per ring cross an object), floored at
+    ``min_density``; 0: one threshold everywhere (the method)."""
+    density_range_power: float = 2.0
+    """Exponent of the range scaling (2: a vertical surface's returns per cell fall as
+    1/r in azimuth times 1/r in elevation)."""
     max_height_m: float = 4.0
     """An obstacle cell's maximum height above the road is below this: a cell whose
     points rise continuously past it (within ``tall_band_m`` below it and above it) is
@@ -107,6 +118,11 @@ class ObstacleDetectionConfig:
     """Cells with non-ground points below the density threshold bridge like unobserved
     cells (a sparse ring along a car's side leaves obstacle cells and thinner cells
     between them); False: only unobserved cells bridge."""
+    gap_fill_shadow_deg: float = 0.5
+    """> 0: an unobserved cell bridges only in the shadow of an obstacle cell (one nearer to
+    the sensor covers its bearing, in bins of this many degrees): occlusion, ring gaps
+    behind an object's near face; a cell no beam reached over free road (a low forward
+    scanner sees no road near the vehicle) does not; 0: every unobserved cell bridges."""
     split_oversize: bool = True
     """A component joined through unobserved cells (``gap_fill_cells``) that no box within
     the size limits can hold is split into its obstacle cells' own components (a row of
@@ -162,6 +178,8 @@ class ObstacleDetectionConfig:
             raise ValueError("density_threshold and min_density must be >= 1")
         if self.gap_fill_cells < 0 or self.split_length_m < 0.0:
             raise ValueError("gap_fill_cells and split_length_m must be >= 0")
+        if self.density_range_m < 0.0 or self.density_range_power < 0.0:
+            raise ValueError("density_range_m and density_range_power must be >= 0")
         if self.density_reference_frames < 1 or self.min_cells < 1:
             raise ValueError("density_reference_frames and min_cells must be >= 1")
         if self.box_angle_steps < 1:
@@ -189,6 +207,30 @@ def density_threshold_for(config: ObstacleDetectionConfig, n_frames: int) -> int
     n = max(int(n_frames), 1)
     thr = math.ceil(config.density_threshold * n / config.density_reference_frames - 1e-9)
     return max(int(thr), config.min_density)
+
+
+def _cell_thresholds(config: ObstacleDetectionConfig, thr: int) -> np.ndarray | int:
+    """Per-cell density threshold (nx * ny,) for ``density_range_m`` > 0, else ``thr``:
+    ``max(min_density, ceil(thr * min(1, (density_range_m / r) ** power)))`` with ``r``
+    the range of the cell centre."""
+    if config.density_range_m <= 0.0 or thr <= config.min_density:
+        return thr
+    return _range_thresholds(config.x_min_m, config.cell_length_m, config.lateral_m,
+                             config.cell_width_m, config.grid_shape, config.density_range_m,
+                             config.density_range_power, thr, config.min_density)
+
+
+@functools.lru_cache(maxsize=16)
+def _range_thresholds(x_min, cell_l, lateral, cell_w, shape, r0, power, thr, floor
+                      ) -> np.ndarray:
+    nx, ny = shape
+    xc = x_min + (np.arange(nx) + 0.5) * cell_l
+    yc = -lateral + (np.arange(ny) + 0.5) * cell_w
+    r = np.hypot(xc[:, None], yc[None, :]).reshape(-1)
+    scale = np.minimum(1.0, (r0 / np.maximum(r, 1e-6)) ** power)
+    out = np.maximum(np.ceil(thr * scale - 1e-9), floor).astype(np.int64)
+    out.setflags(write=False)
+    return out
 
 
 @dataclass
@@ -287,14 +329,15 @@ def detect_obstacles(
     ci = ii[low]                 # non-ground points below max_height_m in the grid
     flat_ci = flat[low]
     count = np.bincount(flat_ci, minlength=nx * ny)
-    dense = count >= thr
+    dense = count >= _cell_thresholds(config, thr)
     age_ci = None if age is None else age[ci]
     if config.recent_frames > 0 and age_ci is not None and n_frames > config.recent_frames:
         # a moving object smears over the fused frames: its cells of the newest frames
         # alone, at the threshold of that many frames, count as well
         recent = age_ci < config.recent_frames
         count_recent = np.bincount(flat_ci[recent], minlength=nx * ny)
-        dense |= count_recent >= density_threshold_for(config, config.recent_frames)
+        dense |= count_recent >= _cell_thresholds(
+            config, density_threshold_for(config, config.recent_frames))
     obstacle = (dense & ~(top & upper)).reshape(nx, ny)
     eight = np.ones((3, 3), bool)
     connect = obstacle
@@ -303,6 +346,8 @@ def detect_obstacles(
         # roof, occluded by the object) connect its parts; observed free cells do not
         # geodesic dilation: grow only through unobserved cells
         unknown = ~seen.reshape(nx, ny)
+        if config.gap_fill_shadow_deg > 0.0:
+            unknown &= _shadowed(obstacle, config)
         if config.gap_fill_weak:
             unknown = unknown | (count > 0).reshape(nx, ny)
         grow = eight if config.gap_fill_lateral else np.array([[0, 1, 0]] * 3, bool)
@@ -397,6 +442,46 @@ def _extents(labels, n_comp, config) -> np.ndarray:
     return np.array([[(sl[0].stop - sl[0].start) * config.cell_length_m,
                       (sl[1].stop - sl[1].start) * config.cell_width_m] if sl is not None
                      else [0.0, 0.0] for sl in slices]).reshape(-1, 2)
+
+
+def _shadowed(obstacle: np.ndarray, config: ObstacleDetectionConfig) -> np.ndarray:
+    """(nx, ny) cells whose centre lies behind an obstacle cell as seen from the origin:
+    per bearing bin (``gap_fill_shadow_deg``) the nearest obstacle cell's range, from the
+    bearing span of its corners."""
+    nx, ny = obstacle.shape
+    step = math.radians(config.gap_fill_shadow_deg)
+    n_bins = int(math.ceil(2.0 * math.pi / step)) + 1
+    ix, iy = np.nonzero(obstacle)
+    x0 = config.x_min_m + ix * config.cell_length_m
+    y0 = -config.lateral_m + iy * config.cell_width_m
+    cx = x0[:, None] + np.array([0.0, 1.0, 0.0, 1.0]) * config.cell_length_m
+    cy = y0[:, None] + np.array([0.0, 0.0, 1.0, 1.0]) * config.cell_width_m
+    ang = np.arctan2(cy, cx)
+    amin, amax = ang.min(axis=1), ang.max(axis=1)
+    ok = (amax - amin) < 0.5 * np.pi          # a cell around the origin (360 mode): skip
+    rng = np.hypot(cx, cy).min(axis=1)[ok]
+    b0 = ((amin[ok] + np.pi) / step).astype(np.int64)
+    nb = ((amax[ok] + np.pi) / step).astype(np.int64) - b0 + 1
+    first = np.repeat(np.cumsum(nb) - nb, nb)
+    bins = np.repeat(b0, nb) + np.arange(int(nb.sum())) - first
+    nearest = np.full(n_bins, np.inf)
+    np.minimum.at(nearest, bins, np.repeat(rng, nb))
+    bc, rc = _cell_polar(config.x_min_m, config.cell_length_m, config.lateral_m,
+                         config.cell_width_m, (nx, ny), step)
+    return rc > nearest[bc]
+
+
+@functools.lru_cache(maxsize=16)
+def _cell_polar(x_min, cell_l, lateral, cell_w, shape, step) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing bin and range of every cell centre of a grid (constant per geometry)."""
+    nx, ny = shape
+    xc = x_min + (np.arange(nx) + 0.5) * cell_l
+    yc = -lateral + (np.arange(ny) + 0.5) * cell_w
+    bc = ((np.arctan2(yc[None, :], xc[:, None]) + np.pi) / step).astype(np.int64)
+    rc = np.hypot(xc[:, None], yc[None, :])
+    bc.setflags(write=False)
+    rc.setflags(write=False)
+    return bc, rc
 
 
 def _possible(ext, config) -> np.ndarray:

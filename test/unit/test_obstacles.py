@@ -174,6 +174,32 @@ def test_density_threshold_drops_sparse_clutter():
     assert det.n_objects == 0
 
 
+def _sparse_patch(x0: float) -> np.ndarray:
+    """Flat road plus 3 non-ground returns in each of 3 cells along y at x0 (a far car's
+    rear face in 6 fused frames)."""
+    gx, gy = np.meshgrid(np.arange(1.0, 50.0, 0.3), np.arange(-9.0, 9.0, 0.3))
+    road = np.c_[gx.ravel(), gy.ravel(), np.full(gx.size, -1.8)]
+    road = road[(np.abs(road[:, 0] - x0 - 0.3) > 0.6) | (np.abs(road[:, 1] - 0.6) > 0.8)]
+    cy = np.repeat([0.2, 0.6, 1.0], 3)
+    face = np.c_[np.full(cy.size, x0 + 0.3), cy, np.tile([-1.2, -0.9, -0.6], 3)]
+    return np.vstack([road, face])
+
+
+def test_density_threshold_falls_with_range():
+    g = GroundConfig(sensor_height_m=1.8)
+    cfg = ObstacleDetectionConfig(ground=g, density_range_m=25.0, density_range_power=2.0)
+    flat = ObstacleDetectionConfig(ground=g, density_range_m=0.0)
+    far, near = _sparse_patch(42.0), _sparse_patch(12.0)
+    # at 42 m the threshold is max(2, ceil(4 * (25/42)^2)) = 2: the 3-point cells count
+    det = detect_obstacles(far, cfg, n_frames=6)
+    assert det.n_objects == 1 and abs(det.centers[0, 0] - 42.3) < 0.5
+    assert detect_obstacles(far, flat, n_frames=6).n_objects == 0
+    # near the vehicle the full threshold (4) still rejects the same sparse cells
+    assert detect_obstacles(near, cfg, n_frames=6).n_objects == 0
+    with pytest.raises(ValueError):
+        ObstacleDetectionConfig(density_range_m=-1.0)
+
+
 @pytest.mark.parametrize("kw", [{"mode": "sideways"}, {"cell_length_m": 0.0},
                                 {"density_threshold": 0}, {"min_cells": 0}])
 def test_config_rejects_bad_values(kw):
@@ -199,7 +225,7 @@ def _face_frames(step_m: float, n: int = 6):
 def test_recent_frames_recover_a_moving_object():
     # the method as published: one threshold over all fused points
     cfg = ObstacleDetectionConfig(ground=GroundConfig(sensor_height_m=1.8), recent_frames=0,
-                                  min_newest_points=0, box_max_age=-1)
+                                  min_newest_points=0, box_max_age=-1, density_range_m=0.0)
     static, age_s = _face_frames(0.0)
     assert detect_obstacles(static, cfg, n_frames=6, point_age=age_s).n_objects == 1
     moving, age_m = _face_frames(1.3)
@@ -274,6 +300,22 @@ def test_pedestrian_beside_a_wall_is_not_joined_through_its_shadow():
     i, d = _nearest(dets[False], (14.0, -4.9))
     assert d < 0.5 and dets[False].sizes[i, 0] < 1.0
     assert d_joined > d
+
+
+def test_unobserved_road_beside_a_pedestrian_does_not_join_him_to_a_pole():
+    """The bumper scanner sees no road near the vehicle: the two cells between a pole and a
+    pedestrian 2 m beyond it are unobserved, and each side's gap filling reaches one of
+    them. Only cells in an obstacle's shadow bridge with ``gap_fill_shadow_deg``: the
+    cell in front of the pedestrian, at another bearing than the pole, is free road."""
+    ped = Box(14.4, -3.4, 0.5, 0.6, 1.75, label=1000)
+    pole = Box(12.3, -4.2, 0.2, 0.2, 1.2, label=1)
+    pts = _fused(Scene(boxes=[ped, pole]), BUMPER, 6)
+    joined = detect_obstacles(pts, _bumper_cfg(gap_fill_shadow_deg=0.0), n_frames=6)
+    apart = detect_obstacles(pts, _bumper_cfg(gap_fill_shadow_deg=1.0), n_frames=6)
+    i, d = _nearest(joined, (14.4, -3.4))
+    assert joined.sizes[i, 0] > 2.0 and d > 0.5            # pole and pedestrian as one
+    i, d = _nearest(apart, (14.4, -3.4))
+    assert d < 0.3 and apart.sizes[i, 0] < 1.0
 
 
 def test_two_bridged_parked_cars_longer_than_a_car_are_split():
