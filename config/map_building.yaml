@@ -15,6 +15,7 @@ map_building:
     output_dir: ''                   # products on shutdown / empty save_map request
     map_publish_period_s: 5.0        # `map` throttle (0: never)
     map_publish_points_per_voxel: 1
+    planes_publish_period_s: 1.0     # map/planes at most this often, on change (0: every update)
     odometry_buffer_s: 10.0
     max_wait_s: 1.0                  # bag time a cloud may wait for odometry
     voxel_map:
@@ -26,7 +27,9 @@ map_building:
       source_voxel_m: 0.6
       max_correspondence_m: 1.0
       max_iterations: 20
-      relative_rmse: 1.0e-05
+      relative_rmse: 1.0e-05          # gicp (open3d) stop
+      converge_translation_m: 0.001  # point_to_plane: stop once a step is below both
+      converge_rotation_deg: 0.01
       max_source_points: 1500
       kernel: tukey                  # tukey | huber | cauchy | gm | l2
       kernel_scale_m: 0.3

@@ -34,6 +34,7 @@ georeference:
     fix_covariance_floor: true   # published position covariance >= the last fix's (GNSS errors are correlated)
     publish_tf: true
     offline_smoothing: false     # true: RTS-smoothed trajectory, clouds published at the end
+    spool_memory_mb: 1024.0      # offline: clouds held in memory up to this, beyond on disk (.npy)
     output_dir: ""
     calibration:
       lever_arm_m: [0.0, 0.0, 0.0]
@@ -68,6 +69,9 @@ georeference:
       odometry_mode: outage      # always | outage | never
       odom_sigma_mps: 0.05
       nonholonomic_sigma_mps: 0.1
+      zupt_speed_mps: 0.0        # > 0: zero-velocity + zero-rate update when odometry speed <= this (stationary)
+      zupt_sigma_mps: 0.005
+      zupt_max_rate_radps: 0.005 # IMU still: mean |rate - bias| since the last odometry <= this
       outage_after_s: 1.5
       max_imu_gap_s: 0.5
       max_measurement_delay_s: 1.0
@@ -123,7 +127,7 @@ temporal_fusion:
     buffer_s: 5.0
     base_frame: base_link
     odom_scale: 1.0                # true distance = odom_scale x odometry distance (calibration)
-    max_points: 400000             # point budget of the fused cloud (dense sensors fuse fewer frames); 0: none
+    max_points: 180000             # point budget of the fused cloud (a VLP-16 fuses 6, an HDL-64 1); 0: none
 
 # obstacle_detection: road points, 2.5D elevation grid, objects, tracks (docs/OBSTACLES.md).
 # Topics: points/fused (any vehicle-frame cloud; its `age` field gives the number of fused
@@ -140,6 +144,8 @@ obstacle_detection:
     density_threshold: 4           # points per obstacle cell with density_reference_frames
     density_reference_frames: 6    # ... scaled linearly with the fused frame count
     min_density: 2                 # floor of the scaled threshold (one sparse frame)
+    density_range_m: 25.0          # beyond: threshold * (density_range_m / r)^power (0: off)
+    density_range_power: 2.0       # returns per cell fall ~1/r^2 (azimuth x elevation)
     max_height_m: 4.0              # obstacle cells stay below this (tall structure: no)
     tall_band_m: 1.5               # continuous points within this below max_height = tall
     max_width_m: 3.0               # size filter (oriented box)
@@ -148,6 +154,7 @@ obstacle_detection:
     gap_fill_cells: 1              # unobserved cells bridging one object's parts
     gap_fill_lateral: false        # ... also sideways (y); false: along x only
     gap_fill_weak: true            # ... also cells with non-ground points below the threshold
+    gap_fill_shadow_deg: 0.5       # ... only in an obstacle's shadow (bearing bins, deg; 0: any)
     split_oversize: true           # a too-large bridged component: its own cells' parts
     split_length_m: 7.0            # ... also when longer than this (two parked cars)
     box_angle_steps: 18            # orientations tried for the minimum-area box (90 deg)
@@ -205,6 +212,10 @@ obstacle_detection:
       occluder_gap_far: true       # ... azimuths without a return count as beyond range
       occluder_gap_window_deg: 5.0 # ... within +-this
       occluder_gap_range_m: 100.0  # ... taken as this range (about the sensor's range)
+      face_min_m: 0.03             # > 0: a candidate nearer than face_max_range_m that its
+      face_max_m: 0.12             # ... ring reaches the road this far below is on a curb
+      face_max_range_m: 20.0       # ... face: not ground, not in the grid; 0: off
+      face_window_deg: 3.0         # ... farthest return of the ring within +-this azimuth
       use_reflectance: false       # keep bright points (lane marks) in the histogram
       reflectance_threshold: 0.8
       zvar_cell_m: 0.5             # zvar method only
@@ -240,6 +251,7 @@ map_building:
     output_dir: ''                   # products on shutdown / empty save_map request
     map_publish_period_s: 5.0        # `map` throttle (0: never)
     map_publish_points_per_voxel: 1
+    planes_publish_period_s: 1.0     # map/planes at most this often, on change (0: every update)
     odometry_buffer_s: 10.0
     max_wait_s: 1.0                  # bag time a cloud may wait for odometry
     voxel_map:
@@ -251,7 +263,9 @@ map_building:
       source_voxel_m: 0.6
       max_correspondence_m: 1.0
       max_iterations: 20
-      relative_rmse: 1.0e-05
+      relative_rmse: 1.0e-05          # gicp (open3d) stop
+      converge_translation_m: 0.001  # point_to_plane: stop once a step is below both
+      converge_rotation_deg: 0.01
       max_source_points: 1500
       kernel: tukey                  # tukey | huber | cauchy | gm | l2
       kernel_scale_m: 0.3

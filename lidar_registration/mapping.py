@@ -58,7 +58,7 @@ from lidar_registration.registration import (
     icp,
 )
 from lidar_registration.se3 import invert_T, se3_exp, se3_fraction_apply, se3_log
-from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
+from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig, finite_rows
 
 try:  # the planar map (issue 8) is optional: the hook is used when the module exists
     from lidar_registration.planes import OnlinePlanarMap, PlanarMapConfig
@@ -96,6 +96,10 @@ class MapBuildingConfig:
     output_dir: str = ""
     map_publish_period_s: float = 5.0
     map_publish_points_per_voxel: int = 1
+    # map/planes (MarkerArray) at most this often, when the planar map changed (0: after
+    # every applied planar-map update); the markers and their serialisation cost as much
+    # as a scan's registration, and a viewer needs no 10 Hz
+    planes_publish_period_s: float = 1.0
     odometry_buffer_s: float = 10.0
     max_wait_s: float = 1.0
     voxel_map: VoxelMapConfig = VoxelMapConfig()
@@ -143,6 +147,8 @@ class MapBuildingConfig:
             raise ValueError("map_projection must be 'enu' or 'utm'")
         if self.map_publish_period_s < 0 or self.map_publish_points_per_voxel < 1:
             raise ValueError("map_publish_period_s must be >= 0, points_per_voxel >= 1")
+        if self.planes_publish_period_s < 0:
+            raise ValueError("planes_publish_period_s must be >= 0")
         if self.outage_prior not in ("constant_velocity", "georeferenced"):
             raise ValueError("outage_prior must be constant_velocity or georeferenced, got "
                              f"{self.outage_prior!r}")
@@ -182,6 +188,7 @@ class ScanRecord:
     fitness: float = 0.0
     inlier_rmse_m: float = float("nan")
     n_inliers: int = 0
+    icp_iterations: int = 0
     degenerate: bool = False
     min_eig_translation: float = float("nan")
     correction_m: float = 0.0  # |translation of C|: map vs prior
@@ -293,6 +300,7 @@ class Mapper:
         self._reacquired = False
         self._last_key_pos: np.ndarray | None = None
         self.planar_map = None
+        self.planes_version = 0  # planar-map updates applied (the node republishes on change)
         if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
             self.planar_map = OnlinePlanarMap(self.config.planes)
         self.distance_m = 0.0
@@ -349,10 +357,11 @@ class Mapper:
         t_start = time.perf_counter()
         cfg = self.config
         pts = np.asarray(points, float).reshape(-1, 3)
-        finite = np.isfinite(pts).all(axis=1)
+        finite = finite_rows(pts)
         if dynamic is not None:
             finite &= ~np.asarray(dynamic, bool)
-        pts = pts[finite]
+        if not finite.all():
+            pts = np.compress(finite, pts, axis=0)  # ~5x faster than pts[finite]
         if point_fractions is not None:
             point_fractions = np.asarray(point_fractions, float)[finite]
         have_prior = T_map_base_prior is not None
@@ -402,7 +411,8 @@ class Mapper:
         src = pts - p0
         rng2 = np.einsum("ij,ij->i", src, src)
         keep = (rng2 >= cfg.min_range_m ** 2) & (rng2 <= cfg.max_range_m ** 2)
-        src = src[keep]
+        if not keep.all():
+            src = np.compress(keep, src, axis=0)
 
         C_new = C_pred
         W_prior = np.diag([np.deg2rad(cfg.prior_step_sigma_deg) ** -2] * 3
@@ -427,7 +437,7 @@ class Mapper:
                       quality=(cfg.registration.quality_indexes
                                and self._n_scans % cfg.quality_every_scans == 0))
             rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
-            rec.n_inliers = res.n_inliers
+            rec.n_inliers, rec.icp_iterations = res.n_inliers, res.iterations
             rec.q_a_m, rec.q_r_rad, rec.quality_regime = res.q_a_m, res.q_r_rad, \
                 res.quality_regime
             rec.degenerate = res.degeneracy.degenerate
@@ -530,7 +540,8 @@ class Mapper:
         T_map_base = T_corr @ T_prior
         # the kept points are src + p0 (finite): M (src + p0) = R src + (R p0 + t)
         M = T_corr if have_prior else T_map_base
-        pts_map = src @ M[:3, :3].T + (M[:3, :3] @ p0 + M[:3, 3])
+        # (R src^T)^T: twice as fast as src @ R^T for (N, 3) (a column-major result)
+        pts_map = (M[:3, :3] @ src.T).T + (M[:3, :3] @ p0 + M[:3, 3])
         self.map.insert(pts_map, tag=self._n_scans, finite=True)
         pos = T_map_base[:3, 3]
         keyframe = (self._last_key_pos is None
@@ -539,8 +550,11 @@ class Mapper:
             self._last_key_pos = pos.copy()
             if len(self.path) < cfg.max_path_poses:
                 self.path.append((int(stamp_ns), T_map_base.copy()))
-            if self.planar_map is not None and len(pts_map):
-                self.planar_map.update(pts_map, pos)
+            # (row-major for the planar map: its row-wise passes are slower on the
+            # column-major transform result)
+            if self.planar_map is not None and len(pts_map) \
+                    and self.planar_map.update(np.ascontiguousarray(pts_map), pos):
+                self.planes_version += 1
         self._T_hist = (self._T_hist + [(int(stamp_ns), T_map_base.copy())])[-2:]
         self._n_scans += 1
         self._last_stamp = int(stamp_ns)
@@ -649,6 +663,7 @@ class Mapper:
             "degenerate_scans": sum(r.degenerate for r in recs),
             "mean_fitness": _mean([r.fitness for r in acc]),
             "mean_inlier_rmse_m": _mean([r.inlier_rmse_m for r in acc]),
+            "mean_icp_iterations": _mean([float(r.icp_iterations) for r in acc]),
             "max_correction_m": max((r.correction_m for r in recs), default=0.0),
             "mean_time_ms": _mean([r.time_ms for r in recs]),
             "distance_m": self.distance_m,

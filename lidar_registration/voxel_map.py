@@ -25,13 +25,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VoxelMapConfig", "VoxelHashMap"]
+__all__ = ["VoxelMapConfig", "VoxelHashMap", "finite_rows"]
 
 _log = logging.getLogger(__name__)
 
 _BITS = 21
 _HALF = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
+# insert(): a scan's voxel index relative to its own minimum, 13 bits per axis (2 km at
+# 0.25 m), packed above the point's index (24 bits): one int64 whose value sort (several
+# times faster than an argsort) groups the points by voxel and carries their order
+_LBITS = 13
+_IBITS = 63 - 3 * _LBITS
 
 
 @dataclass(frozen=True)
@@ -50,10 +55,24 @@ class VoxelMapConfig:
                 f"max_points_per_voxel must be in [1, 1024], got {self.max_points_per_voxel}")
 
 
+def finite_rows(points: np.ndarray) -> np.ndarray:
+    """(N,) mask of the rows of (N, 3) points whose three coordinates are finite.
+
+    The row sum is finite iff all three are (a NaN or inf stays; only absurd coordinates
+    above 1e307 m overflow, and are invalid); about 10x faster than
+    ``np.isfinite(points).all(axis=1)``, whose reduction over a length-3 axis is slow.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
+
+
 def _pack(ijk: np.ndarray) -> np.ndarray:
     """Pack (N, 3) int64 voxel indices into int64 keys."""
     u = ijk + _HALF
-    return (u[:, 0] << (2 * _BITS)) | (u[:, 1] << _BITS) | u[:, 2]
+    keys = u[:, 0] << (2 * _BITS)
+    keys |= u[:, 1] << _BITS
+    keys |= u[:, 2]
+    return keys
 
 
 def _unpack(keys: np.ndarray) -> np.ndarray:
@@ -111,11 +130,56 @@ class VoxelHashMap:
         per_slot = (self._points.itemsize * 3 * self._K + 4 + 4 * self._K + self._K + 24)
         return int(n * per_slot + self._keys.nbytes + self._slot_of.nbytes)
 
+    def _voxel_index(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) int64 voxel indices of points (the origin must be set)."""
+        f = points - self.origin
+        f *= 1.0 / self._vs
+        np.floor(f, out=f)
+        np.clip(f, -_HALF, _HALF - 1, out=f)
+        return f.astype(np.int64)
+
     def voxel_keys(self, points: np.ndarray) -> np.ndarray:
         """int64 voxel keys of (N, 3) points (the origin must be set)."""
-        ijk = np.floor((points - self.origin) / self._vs).astype(np.int64)
-        np.clip(ijk, -_HALF, _HALF - 1, out=ijk)
-        return _pack(ijk)
+        return _pack(self._voxel_index(points))
+
+    def _group_by_voxel(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(order, start, ukeys)``: the point order that groups the points by voxel
+        (voxels ascending by key), where each voxel's run starts, and its map key.
+
+        A scan spanning fewer than 2**13 voxels per axis sorts one int64 per point, its
+        voxel index relative to the scan's minimum packed above the point's index (a value
+        sort, several times faster than an argsort); the local packing orders voxels as
+        the map keys do. Larger extents fall back to an argsort of the map keys.
+        """
+        ijk = self._voxel_index(points)
+        n = len(ijk)
+        # per column: a min over axis 0 of an (N, 3) array is ~10x slower
+        lo = np.array([ijk[:, 0].min(), ijk[:, 1].min(), ijk[:, 2].min()])
+        ijk -= lo
+        if int(ijk.max()) < (1 << _LBITS) and n < (1 << _IBITS):
+            v = ijk[:, 0] << (2 * _LBITS + _IBITS)
+            v |= ijk[:, 1] << (_LBITS + _IBITS)
+            v |= ijk[:, 2] << _IBITS
+            v |= np.arange(n, dtype=np.int64)
+            v.sort()
+            order = v & ((1 << _IBITS) - 1)
+            v >>= _IBITS
+            first = np.empty(n, bool)
+            first[0] = True
+            np.not_equal(v[1:], v[:-1], out=first[1:])
+            start = np.flatnonzero(first)
+            u = v[start]
+            lmask = (1 << _LBITS) - 1
+            rows = np.stack([u >> (2 * _LBITS), (u >> _LBITS) & lmask, u & lmask], axis=1)
+            return order, start, _pack(rows + lo)
+        keys = _pack(ijk + lo)
+        order = np.argsort(keys)
+        keys = keys[order]
+        first = np.empty(n, bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        start = np.flatnonzero(first)
+        return order, start, keys[start]
 
     # ------------------------------------------------------------------ insert
     def insert(self, points: np.ndarray, tag: int = 0,
@@ -131,36 +195,27 @@ class VoxelHashMap:
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         if dynamic is None:
             if not finite:
-                points = points[np.isfinite(points).all(axis=1)]
+                points = np.compress(finite_rows(points), points, axis=0)
             dyn = None
         else:
             dyn = np.asarray(dynamic, bool).reshape(-1)
-            ok = np.isfinite(points).all(axis=1)
+            ok = finite_rows(points)
             if self.config.drop_dynamic:
                 ok &= ~dyn
-            points, dyn = points[ok], dyn[ok]
+            points, dyn = np.compress(ok, points, axis=0), dyn[ok]
         if len(points) == 0:
             return 0
         if self.origin is None:
             self.origin = np.floor(points[0] / self._vs) * self._vs
-        keys = self.voxel_keys(points)
-        # the order within a voxel is immaterial (any K of one scan's candidates): the
-        # default introsort is ~5x faster than a stable sort on int64 keys
-        order = np.argsort(keys)
-        keys = keys[order]
-        first = np.empty(len(keys), bool)
-        first[0] = True
-        np.not_equal(keys[1:], keys[:-1], out=first[1:])
-        start = np.flatnonzero(first)
-        group = np.cumsum(first) - 1
-        rank = np.arange(len(keys)) - start[group]
+        # the order within a voxel is immaterial (any K of one scan's candidates)
+        order, start, ukeys = self._group_by_voxel(points)
+        group = np.zeros(len(order), np.int64)
+        group[start[1:]] = 1
+        np.cumsum(group, out=group)
+        rank = np.arange(len(order)) - start[group]
         # at most K candidates per voxel go further
         cand = rank < self._K
         order, group, rank = order[cand], group[cand], rank[cand]
-        points = points[order]
-        if dyn is not None:
-            dyn = dyn[order]
-        ukeys = keys[start]
         pos = np.searchsorted(self._keys, ukeys)
         found = np.zeros(len(ukeys), bool)
         inb = pos < len(self._keys)
@@ -182,10 +237,11 @@ class VoxelHashMap:
         pslot = slot[group]
         dest = self._count[pslot] + rank
         keep = dest < self._K
-        pslot, dest = pslot[keep], dest[keep]
-        self._points[pslot, dest] = points[keep]
+        pslot, dest, order = pslot[keep], dest[keep], order[keep]
+        # only the points that are stored are gathered (most fall into full voxels)
+        self._points[pslot, dest] = np.take(points, order, axis=0)
         self._tag[pslot, dest] = tag
-        self._dynamic[pslot, dest] = False if dyn is None else dyn[keep]
+        self._dynamic[pslot, dest] = False if dyn is None else dyn[order]
         # the points of one voxel are contiguous (sorted by key): count per voxel from
         # the run lengths (no second sort)
         if len(pslot):
@@ -219,8 +275,24 @@ class VoxelHashMap:
         """
         if self._n_slots == 0:
             return np.empty((0, 3))
-        d2 = ((self._centre[: self._n_slots] - np.asarray(centre, float)) ** 2).sum(axis=1)
-        slots = np.flatnonzero((d2 <= radius_m * radius_m) & (self._count[: self._n_slots] > 0))
+        centre = np.asarray(centre, float)
+        if np.isfinite(radius_m):
+            # keys sort by the x index first: the voxels within the radius lie in one key
+            # range (the x slab around the centre), found by two binary searches, so the
+            # query does not grow with the whole map
+            i_lo, i_hi = np.floor((centre[0] + np.array([-radius_m, radius_m])
+                                   - self.origin[0]) / self._vs).astype(np.int64)
+            i_lo, i_hi = max(int(i_lo) - 1, -_HALF), min(int(i_hi) + 1, _HALF - 1)
+            k_lo = (i_lo + _HALF) << (2 * _BITS)
+            k_hi = ((i_hi + _HALF) << (2 * _BITS)) | ((1 << (2 * _BITS)) - 1)
+            a = int(np.searchsorted(self._keys, k_lo, side="left"))
+            b = int(np.searchsorted(self._keys, k_hi, side="right"))
+            cand = np.sort(self._slot_of[a:b])
+        else:
+            cand = np.arange(self._n_slots)
+        dc = self._centre[cand] - centre
+        d2 = np.einsum("ij,ij->i", dc, dc)
+        slots = cand[(d2 <= radius_m * radius_m) & (self._count[cand] > 0)]
         k = self._K if max_per_voxel is None else max(1, min(self._K, int(max_per_voxel)))
         valid = self._valid(slots)[:, :k]
         return self._points[slots, :k][valid]
@@ -262,7 +334,7 @@ class VoxelHashMap:
     def remove_near(self, points: np.ndarray) -> int:
         """Empty the voxels containing any of ``points`` (e.g. a tracked moving object)."""
         points = np.asarray(points, float).reshape(-1, 3)
-        points = points[np.isfinite(points).all(axis=1)]
+        points = points[finite_rows(points)]
         if self.origin is None or len(points) == 0 or len(self._keys) == 0:
             return 0
         ukeys = np.unique(self.voxel_keys(points))

@@ -8,7 +8,8 @@ georeferenced`` to ``points``) and the node is pure LiDAR odometry.
 
 Publishes ``map`` (PointCloud2, transient-local, every ``map_publish_period_s``),
 ``map/path`` (keyframe poses), ``odometry/mapped`` (the refined pose with covariance),
-``map/planes`` (MarkerArray, when ``planes.enabled``) and ``/diagnostics`` (ICP fitness,
+``map/planes`` (MarkerArray, when ``planes.enabled``; at most every
+``planes_publish_period_s``, when the planar map changed) and ``/diagnostics`` (ICP fitness,
 inlier RMSE, correction size, degeneracy, mode). ``finalize(output_dir)`` (and the
 ``save_map`` trigger) write ``map.las`` (CRS from ``map_projection`` / ``datum_*`` /
 ``utm_epsg``), ``map.ply``, ``map.pcd``, ``planes.json``, ``map_scans.json`` and
@@ -17,6 +18,7 @@ inlier RMSE, correction size, degeneracy, mode). ``finalize(output_dir)`` (and t
 
 from __future__ import annotations
 
+import bisect
 import json
 from collections import deque
 from pathlib import Path
@@ -31,7 +33,6 @@ from lidar_registration.mapping import MapBuildingConfig, Mapper, map_crs
 from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
-from lidar_registration.se3 import PoseTrajectory
 
 NODE_NAME = "map_building"
 POINTS = "points/georeferenced"
@@ -74,7 +75,11 @@ class MapBuildingNode(Node):
                                  QoS.transient_local())
         if cfg.map_publish_period_s > 0:
             self.create_timer(cfg.map_publish_period_s, self.publish_map)
+        self._planes_published = 0  # mapper.planes_version last published
+        if self.pub_planes is not None and cfg.planes_publish_period_s > 0:
+            self.create_timer(cfg.planes_publish_period_s, self.publish_planes)
         self.odom: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self._odom_ns: deque[int] = deque()  # the stamps of self.odom (bisected per cloud)
         self.pending: deque[tuple[int, Any]] = deque()
         self.saved: list[str] = []
         self.last_stamp_ns = 0
@@ -104,13 +109,16 @@ class MapBuildingNode(Node):
         if self.odom and stamp <= self.odom[-1][0]:
             if stamp < self.odom[-1][0] - 1_000_000_000:
                 self.odom.clear()  # time jumped back (bag loop): start again
+                self._odom_ns.clear()
             else:
                 self.inputs.rejected(ODOM, "stamp_not_increasing", f"stamp {stamp}")
                 return
         self.odom.append((stamp, T, cov))
+        self._odom_ns.append(stamp)
         horizon = stamp - int(self.config.odometry_buffer_s * 1e9)
         while len(self.odom) > 2 and self.odom[0][0] < horizon:
             self.odom.popleft()
+            self._odom_ns.popleft()
         self.inputs.used(ODOM)
         self._process_pending(stamp)
 
@@ -169,25 +177,28 @@ class MapBuildingNode(Node):
             self._register(msg, stamp)
 
     def _prior(self, stamp: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Interpolated T_map_base and the nearest covariance at ``stamp``."""
-        if not self.odom:
+        """Interpolated T_map_base (slerp + linear between the two odometry poses around
+        ``stamp``) and the nearest covariance at ``stamp``."""
+        ns = self._odom_ns
+        if not ns or stamp < ns[0] or stamp > ns[-1] + int(0.2e9):
             return None
-        st = np.array([o[0] for o in self.odom], np.int64)
-        if stamp < st[0] or stamp > st[-1] + int(0.2e9):
-            return None
-        k = int(np.argmin(np.abs(st - stamp)))
-        if len(st) == 1 or stamp >= st[-1]:
+        if len(ns) == 1 or stamp >= ns[-1]:
             return self.odom[-1][1], self.odom[-1][2]
-        j = max(1, int(np.searchsorted(st, stamp)))
-        traj = PoseTrajectory.from_matrices(st[j - 1:j + 1],
-                                            np.stack([self.odom[j - 1][1], self.odom[j][1]]))
-        return traj.pose_T(stamp), self.odom[k][2]
+        j = max(1, bisect.bisect_left(ns, stamp))
+        k = j if ns[j] - stamp < stamp - ns[j - 1] else j - 1  # nearest (earlier on a tie)
+        T0, T1 = self.odom[j - 1][1], self.odom[j][1]
+        f = (stamp - ns[j - 1]) / (ns[j] - ns[j - 1])
+        T = np.eye(4)
+        rel = Rotation.from_matrix(T0[:3, :3].T @ T1[:3, :3]).as_rotvec()
+        T[:3, :3] = T0[:3, :3] @ Rotation.from_rotvec(f * rel).as_matrix()
+        T[:3, 3] = T0[:3, 3] + f * (T1[:3, 3] - T0[:3, 3])
+        return T, self.odom[k][2]
 
     def _register(self, msg: Any, stamp: int) -> None:
         cfg = self.config
-        arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
-        xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
         if cfg.input_mode == "sensor":
+            arr = np.array(pc2.read_points(msg), copy=True).reshape(-1)
+            xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
             T_bs = self.tf_buffer().lookup(cfg.base_frame, msg.header.frame_id)
             if T_bs is not None:
                 xyz = xyz @ T_bs[:3, :3].T + T_bs[:3, 3]
@@ -199,6 +210,7 @@ class MapBuildingNode(Node):
                 frac = (t - np.nanmin(t)) / span if span > 0 else None
             rec = self.mapper.process(stamp, xyz, None, None, point_fractions=frac)
         else:
+            xyz, _ = pc2.read_xyz(msg)  # float64 copy, NaN rows dropped
             prior = self._prior(stamp)
             if prior is None:
                 self.inputs.rejected(POINTS, "no_odometry",
@@ -214,11 +226,8 @@ class MapBuildingNode(Node):
         self.pub_odom.publish(convert.make_odometry(rec.T_map_base, stamp, cfg.map_frame,
                                                     cfg.base_frame,
                                                     self.mapper.covariance_ros()))
-        if rec.keyframe and self.pub_planes is not None:
-            from lidar_registration.planes import planes_to_markers
-
-            self.pub_planes.publish(planes_to_markers(self.mapper.planar_map.planes,
-                                                      cfg.map_frame, stamp))
+        if cfg.planes_publish_period_s == 0:
+            self.publish_planes()
         self._diagnostics(rec)
 
     def _diagnostics(self, rec: Any) -> None:
@@ -269,6 +278,17 @@ class MapBuildingNode(Node):
             header=msgs.make_header(t, cfg.map_frame), pose=convert.matrix_to_pose(T))
             for t, T in self.mapper.path]
         self.pub_path.publish(msgs.Path(header=header, poses=poses))
+
+    def publish_planes(self) -> None:
+        """Publish ``map/planes`` if the planar map changed since the last publication
+        (on the ``planes_publish_period_s`` timer, or after every scan when it is 0)."""
+        if self.pub_planes is None or self.mapper.planes_version == self._planes_published:
+            return
+        from lidar_registration.planes import planes_to_markers
+
+        self._planes_published = self.mapper.planes_version
+        self.pub_planes.publish(planes_to_markers(self.mapper.planar_map.planes,
+                                                  self.config.map_frame, self.last_stamp_ns))
 
     def on_save_map(self, msg: Any) -> None:
         target = msg.data.strip() or self.config.output_dir

@@ -143,3 +143,58 @@ def test_sensor_mode_is_lidar_odometry(scene):
     moved = rec.T_map_base[:3, 3]
     true = (np.linalg.inv(_truth(0)) @ _truth(7))[:3, 3]
     assert np.linalg.norm(moved - true) < 0.1
+
+
+def test_planes_markers_published_on_change_at_most_per_period(scene):
+    """map/planes is built on its timer only when the planar map changed: a 2 s drive with
+    EM updates every keyframe gives about one MarkerArray per period, not one per scan,
+    and the last state is published."""
+    n = 20
+    params = {"planes.enabled": True, "planes_publish_period_s": 0.5,
+              "map_publish_period_s": 0.0}
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx, parameter_overrides=params)
+    probe = Node("probe", context=ctx)
+    got = []
+    probe.create_subscription("visualization_msgs/msg/MarkerArray", "/map/planes",
+                              got.append, QoS.transient_local())
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        stamp = T0 + i * SCAN_NS
+        T = _truth(i)
+        ctx.inject("/odometry/georeferenced", "nav_msgs/msg/Odometry",
+                   convert.make_odometry(T, stamp, "map", "base_link", COV), stamp)
+        pts = cast_scan(scene, T, rng=rng) @ T[:3, :3].T + T[:3, 3]
+        ctx.inject("/points/georeferenced", "sensor_msgs/msg/PointCloud2",
+                   _geo_cloud(pts, stamp), stamp + 1_000_000)
+    ctx.spin_until(T0 + (n + 10) * SCAN_NS)
+    version = node.mapper.planes_version
+    assert version >= 5  # the planar map changed on many scans ...
+    assert 2 <= len(got) <= 6  # ... and was published about every 0.5 s of 2.9 s
+    last = got[-1].markers
+    assert last[0].action == last[0].DELETEALL
+    assert [mk.id for mk in last[1:]] == [p.id for p in node.mapper.planar_map.planes]
+    ctx.spin_until(T0 + (n + 30) * SCAN_NS)
+    assert len(got) <= 6  # nothing changed since: nothing republished
+
+
+def test_prior_is_the_slerp_between_the_odometry_poses():
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx)
+    Ta = make_T(Rotation.from_euler("xyz", [1.0, -2.0, 10.0], degrees=True), [1.0, 2.0, 3.0])
+    Tb = make_T(Rotation.from_euler("xyz", [2.0, 1.0, 16.0], degrees=True), [2.0, 2.5, 3.2])
+    covs = [COV * (k + 1) for k in range(3)]
+    for k, T in enumerate((Ta, Tb, Tb)):
+        ctx.inject("/odometry/georeferenced", "nav_msgs/msg/Odometry",
+                   convert.make_odometry(T, T0 + k * SCAN_NS, "map", "base_link", covs[k]),
+                   T0 + k * SCAN_NS)
+    T, cov = node._prior(T0 + SCAN_NS // 4)
+    from lidar_registration.se3 import PoseTrajectory
+
+    ref = PoseTrajectory.from_matrices(np.array([T0, T0 + SCAN_NS]),
+                                       np.stack([Ta, Tb])).pose_T(T0 + SCAN_NS // 4)
+    assert np.allclose(T, ref, atol=1e-9)
+    assert np.allclose(cov, covs[0])  # the nearest covariance
+    assert np.allclose(node._prior(T0 + 3 * SCAN_NS // 4)[1], covs[1])
+    assert np.allclose(node._prior(T0 + SCAN_NS)[0], Tb)
+    assert node._prior(T0 - 1) is None and node._prior(T0 + 5 * SCAN_NS) is None

@@ -129,3 +129,21 @@ def test_config_validation():
         VoxelMapConfig(voxel_size_m=0.0)
     with pytest.raises(ValueError):
         VoxelMapConfig(max_points_per_voxel=0)
+
+
+def test_local_map_slab_query_equals_brute_force():
+    """local_map searches only the x slab of keys around the centre: the same voxels as a
+    distance test over every voxel, also near the slab edges and with negative indices."""
+    rng = np.random.default_rng(4)
+    vm = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.5, max_points_per_voxel=3))
+    pts = rng.uniform([-60, -30, -5], [60, 30, 5], (40000, 3))
+    vm.insert(pts)
+    centres = vm._centre[: vm._n_slots]
+    for c, r in (([0.0, 0.0, 0.0], 10.0), ([-55.0, 20.0, 1.0], 7.3), ([59.9, -29.0, 0.0], 25.0),
+                 ([200.0, 0.0, 0.0], 10.0), ([3.0, 1.0, 0.0], 0.26)):
+        got = vm.local_map(c, r)
+        d2 = ((centres - np.asarray(c)) ** 2).sum(axis=1)
+        slots = np.flatnonzero(d2 <= r * r)
+        want = vm._points[slots][vm._valid(slots)]
+        assert np.array_equal(got, want), (c, r, len(got), len(want))
+    assert len(vm.local_map([0.0, 0.0, 0.0], np.inf)) == vm.n_points
