@@ -27,9 +27,7 @@ map_building:
       source_voxel_m: 0.6
       max_correspondence_m: 1.0
       max_iterations: 20
-      relative_rmse: 1.0e-05          # gicp (open3d) stop
-      converge_translation_m: 0.001  # point_to_plane: stop once a step is below both
-      converge_rotation_deg: 0.01
+      relative_rmse: 1.0e-05
       max_source_points: 1500
       kernel: tukey                  # tukey | huber | cauchy | gm | l2
       kernel_scale_m: 0.3

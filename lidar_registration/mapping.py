@@ -188,7 +188,6 @@ class ScanRecord:
     fitness: float = 0.0
     inlier_rmse_m: float = float("nan")
     n_inliers: int = 0
-    icp_iterations: int = 0
     degenerate: bool = False
     min_eig_translation: float = float("nan")
     correction_m: float = 0.0  # |translation of C|: map vs prior
@@ -437,7 +436,7 @@ class Mapper:
                       quality=(cfg.registration.quality_indexes
                                and self._n_scans % cfg.quality_every_scans == 0))
             rec.fitness, rec.inlier_rmse_m = res.fitness, res.inlier_rmse_m
-            rec.n_inliers, rec.icp_iterations = res.n_inliers, res.iterations
+            rec.n_inliers = res.n_inliers
             rec.q_a_m, rec.q_r_rad, rec.quality_regime = res.q_a_m, res.q_r_rad, \
                 res.quality_regime
             rec.degenerate = res.degeneracy.degenerate
@@ -663,7 +662,6 @@ class Mapper:
             "degenerate_scans": sum(r.degenerate for r in recs),
             "mean_fitness": _mean([r.fitness for r in acc]),
             "mean_inlier_rmse_m": _mean([r.inlier_rmse_m for r in acc]),
-            "mean_icp_iterations": _mean([float(r.icp_iterations) for r in acc]),
             "max_correction_m": max((r.correction_m for r in recs), default=0.0),
             "mean_time_ms": _mean([r.time_ms for r in recs]),
             "distance_m": self.distance_m,

@@ -1,14 +1,9 @@
 """Scan registration: fine ICP (open3d), coarse global registration, degeneracy analysis.
 
 - :func:`icp` refines a scan against a :class:`RegistrationTarget` (a local map with
-  normals and a KD-tree, built once and reused for several scans) by point-to-plane ICP
-  (or open3d GICP) under a robust kernel (Tukey by default), from an initial pose: the
-  georeferenced pose, or a constant-velocity prediction. Point-to-plane is open3d's
-  iteration (nearest neighbour within ``max_correspondence_m``, kernel-weighted
-  Gauss-Newton on ``(p - q).n``) run here, because open3d's ``registration_icp``
-  rebuilds the target's KD-tree on every call (a third to a half of a mapper's ICP) and
-  only stops when fitness and point-to-point RMSE stop changing, which with a good
-  start rarely happens before ``max_iterations``; here it stops on the step size.
+  normals, built once and reused for several scans) with open3d point-to-plane ICP
+  (or GICP) under a robust kernel (Tukey by default), from an initial pose: the
+  georeferenced pose, or a constant-velocity prediction.
 - :func:`coarse_register` is the no-prior path of METHODS.md section 3: ground removal
   by z-variance on a grid (optional), FPFH features on the remaining structure,
   RANSAC on feature matches (open3d), then fine ICP.
@@ -29,8 +24,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from lidar_registration.voxel_map import finite_rows
 
@@ -62,10 +55,7 @@ class RegistrationConfig:
     source_voxel_m: float = 0.6  # scan downsampling before ICP
     max_correspondence_m: float = 1.0
     max_iterations: int = 20
-    relative_rmse: float = 1e-5  # GICP (open3d): stop when fitness and RMSE change less
-    #: point-to-plane: stop once an iteration's step is below both (the pose has settled)
-    converge_translation_m: float = 1e-3
-    converge_rotation_deg: float = 0.01
+    relative_rmse: float = 1e-5
     max_source_points: int = 2000
     kernel: str = "tukey"
     kernel_scale_m: float = 0.3
@@ -91,8 +81,7 @@ class RegistrationConfig:
         if self.kernel not in _KERNELS:
             raise ValueError(f"kernel must be one of {_KERNELS}, got {self.kernel!r}")
         for name in ("source_voxel_m", "max_correspondence_m", "kernel_scale_m",
-                     "coarse_voxel_m", "fpfh_radius_m", "ransac_distance_m",
-                     "converge_translation_m", "converge_rotation_deg"):
+                     "coarse_voxel_m", "fpfh_radius_m", "ransac_distance_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.max_iterations < 1 or self.normals_knn < 3:
@@ -123,7 +112,6 @@ class IcpResult:
     hessian: np.ndarray
     degeneracy: Degeneracy
     converged: bool
-    iterations: int = 0
     q_a_m: float = float("nan")  # absolute consistency of the conjugate local planes
     q_r_rad: float = float("nan")  # relative similarity (RMS normal angle)
     quality_regime: str = ""
@@ -157,11 +145,7 @@ def downsample(points: np.ndarray, voxel_m: float, finite: bool = False) -> np.n
 
 
 class RegistrationTarget:
-    """A registration target (local map) with normals, reusable for several scans.
-
-    The KD-tree of the points (:attr:`tree`) is built on first use and kept: every
-    :func:`icp` against this target shares it.
-    """
+    """A registration target (local map) with normals, reusable for several scans."""
 
     def __init__(self, points: np.ndarray, config: RegistrationConfig | None = None) -> None:
         self.config = config or RegistrationConfig()
@@ -176,14 +160,6 @@ class RegistrationTarget:
                 self.cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(
                     self.config.normals_knn))
         self.normals = np.asarray(self.cloud.normals)
-        self._tree: cKDTree | None = None
-
-    @property
-    def tree(self) -> cKDTree:
-        """KD-tree of :attr:`points` (built once)."""
-        if self._tree is None:
-            self._tree = cKDTree(self.points)
-        return self._tree
 
     def __len__(self) -> int:
         return len(self.points)
@@ -238,77 +214,6 @@ def degeneracy(H: np.ndarray, n: int, threshold: float = 0.03,
                       [d.tolist() for d in dirs], cond, Hc)
 
 
-def _kernel_weights(r: np.ndarray, cfg: RegistrationConfig) -> np.ndarray:
-    """IRLS weights of open3d's robust kernels (``RobustKernel::Weight``) at residuals r."""
-    k = cfg.kernel_scale_m
-    if cfg.kernel == "tukey":
-        return np.clip(1.0 - (r / k) ** 2, 0.0, None) ** 2
-    if cfg.kernel == "huber":
-        return k / np.maximum(np.abs(r), k)
-    if cfg.kernel == "cauchy":
-        return 1.0 / (1.0 + (r / k) ** 2)
-    if cfg.kernel == "gm":
-        return k / (k + r * r) ** 2
-    return np.ones_like(r)
-
-
-def _point_to_plane_icp(src: np.ndarray, target: RegistrationTarget, T_init: np.ndarray,
-                        cfg: RegistrationConfig
-                        ) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Robust point-to-plane ICP (open3d's iteration) on the target's persistent KD-tree.
-
-    Per iteration: nearest target point within ``max_correspondence_m`` of every
-    transformed source point, residual ``r = (p - q).n``, kernel weights ``w(r)``, the
-    Gauss-Newton step ``x = -(J^T W J)^-1 J^T W r`` with ``J = [(p x n)^T, n^T]``, and
-    ``T <- exp(x) T``. Stops after ``max_iterations``, or once the step is below
-    ``converge_translation_m`` and ``converge_rotation_deg`` (its correspondences are then
-    kept: a step that small changes none that matter). Returns ``(T, correspondences
-    (K, 2) [source, target], point-to-point RMSE, iterations)``.
-    """
-    tree, q_all, n_all = target.tree, target.points, target.normals
-    n_t = len(q_all)
-    tol_t, tol_r = cfg.converge_translation_m, np.deg2rad(cfg.converge_rotation_deg)
-    T = np.array(T_init, float)
-    settled, it = False, 0
-    while it < cfg.max_iterations:
-        it += 1
-        p = src @ T[:3, :3].T + T[:3, 3]
-        dist, j = tree.query(p, distance_upper_bound=cfg.max_correspondence_m)
-        ok = j < n_t
-        if np.count_nonzero(ok) < 6:
-            break
-        p, j = p[ok], j[ok]
-        J = np.empty((len(j), 6))
-        nrm = J[:, 3:]
-        np.take(n_all, j, axis=0, out=nrm)
-        r = np.einsum("ij,ij->i", p - q_all[j], nrm)
-        # J = [p x n, n] (np.cross is several times slower than the three columns)
-        J[:, 0] = p[:, 1] * nrm[:, 2] - p[:, 2] * nrm[:, 1]
-        J[:, 1] = p[:, 2] * nrm[:, 0] - p[:, 0] * nrm[:, 2]
-        J[:, 2] = p[:, 0] * nrm[:, 1] - p[:, 1] * nrm[:, 0]
-        Jw = J.T * _kernel_weights(r, cfg)
-        try:
-            x = -np.linalg.solve(Jw @ J, Jw @ r)
-        except np.linalg.LinAlgError:
-            break
-        dT = np.eye(4)
-        dT[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
-        dT[:3, 3] = x[3:]
-        T = dT @ T
-        if np.linalg.norm(x[3:]) < tol_t and np.linalg.norm(x[:3]) < tol_r:
-            settled = True
-            break
-    if not settled:  # correspondences at the final pose
-        dist, j = tree.query(src @ T[:3, :3].T + T[:3, 3],
-                             distance_upper_bound=cfg.max_correspondence_m)
-        ok = j < n_t
-        j = j[ok]
-    d = dist[ok]
-    corr = np.column_stack([np.flatnonzero(ok), j])
-    rmse = float(np.sqrt(np.mean(d * d))) if len(d) else float("inf")
-    return T, corr, rmse, it
-
-
 def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarray,
         config: RegistrationConfig | None = None, downsampled: bool = False,
         hessian_origin: np.ndarray | None = None, quality: bool | None = None) -> IcpResult:
@@ -331,29 +236,28 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
         return empty
     if len(src) > cfg.max_source_points:  # deterministic uniform subsample
         src = src[np.linspace(0, len(src) - 1, cfg.max_source_points).astype(np.int64)]
-    s = None
+    reg = o3d.pipelines.registration
+    crit = reg.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse,
+                                      relative_rmse=cfg.relative_rmse,
+                                      max_iteration=cfg.max_iterations)
+    s = _cloud(src)
     if cfg.method == "gicp":
-        reg = o3d.pipelines.registration
-        crit = reg.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse,
-                                          relative_rmse=cfg.relative_rmse,
-                                          max_iteration=cfg.max_iterations)
-        s = _cloud(src)
         s.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.normals_knn))
         res = reg.registration_generalized_icp(
             s, target.cloud, cfg.max_correspondence_m, T_init,
             reg.TransformationEstimationForGeneralizedICP(epsilon=1e-3, kernel=_kernel(cfg)),
             crit)
-        T = np.asarray(res.transformation).copy()
-        corr = np.asarray(res.correspondence_set)
-        fitness, p2p_rmse, iterations = float(res.fitness), float(res.inlier_rmse), 0
     else:
-        T, corr, p2p_rmse, iterations = _point_to_plane_icp(src, target, T_init, cfg)
-        fitness = len(corr) / len(src)
+        res = reg.registration_icp(s, target.cloud, cfg.max_correspondence_m, T_init,
+                                   reg.TransformationEstimationPointToPlane(_kernel(cfg)),
+                                   crit)
+    T = np.asarray(res.transformation).copy()
+    corr = np.asarray(res.correspondence_set)
+    fitness, p2p_rmse = float(res.fitness), float(res.inlier_rmse)
     if len(corr) < cfg.min_inliers:
         out = empty
         out.fitness = fitness
         out.n_inliers = len(corr)
-        out.iterations = iterations
         return out
     p = src[corr[:, 0]] @ T[:3, :3].T + T[:3, 3]
     q = target.points[corr[:, 1]]
@@ -370,11 +274,10 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     # the point-to-point distance, dominated by the sampling of the target)
     inl = np.abs(r) < k
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else p2p_rmse
-    out = IcpResult(T, fitness, rmse, int(len(corr)), H, deg, True, iterations)
+    out = IcpResult(T, fitness, rmse, int(len(corr)), H, deg, True)
     if cfg.quality_indexes if quality is None else quality:
         from lidar_registration.quality import scan_to_map_quality
 
-        s = _cloud(src) if s is None else s
         # conjugate local planes: scan points whose neighbourhood is planar (smallest
         # eigenvalue << middle, not a line), normal = the smallest eigenvector
         s.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(cfg.normals_knn))

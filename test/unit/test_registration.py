@@ -155,45 +155,6 @@ def test_icp_reports_q_a_q_r_that_separate_good_from_bad_alignment(street):
     assert np.isfinite(icp(scan_b, target, T_a_b, off, quality=True).q_a_m)
 
 
-def test_point_to_plane_icp_matches_open3d_and_stops_once_settled(street):
-    """Our point-to-plane loop (persistent KD-tree, step-size stop) lands where open3d's
-    ``registration_icp`` with the same kernel lands, in fewer iterations than the cap, and
-    every call on one target shares its KD-tree."""
-    import open3d as o3d
-
-    rng = np.random.default_rng(5)
-    T_map_a, T_map_b = _pose(80.0), _pose(80.9, 0.2, 1.0)
-    target = RegistrationTarget(downsample(cast_scan(street, T_map_a, rng=rng), 0.3))
-    scan_b = downsample(cast_scan(street, T_map_b, rng=rng), 0.6)
-    T_a_b = invert_T(T_map_a) @ T_map_b
-    T_init = T_a_b @ make_T(Rotation.from_euler("z", 0.8, degrees=True), [0.2, -0.15, 0.05])
-    cfg = RegistrationConfig(max_iterations=30)
-    res = icp(scan_b, target, T_init, cfg, downsampled=True)
-    assert res.converged and 2 <= res.iterations < cfg.max_iterations
-    reg = o3d.pipelines.registration
-    src = scan_b[np.linspace(0, len(scan_b) - 1, cfg.max_source_points).astype(np.int64)] \
-        if len(scan_b) > cfg.max_source_points else scan_b
-    ref = reg.registration_icp(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src)), target.cloud,
-        cfg.max_correspondence_m, T_init,
-        reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=cfg.kernel_scale_m)),
-        reg.ICPConvergenceCriteria(1e-9, 1e-9, 60))
-    dt, dr = _errors(res.T, np.asarray(ref.transformation))
-    assert dt < 0.005 and dr < 0.02, (dt, dr)
-    assert abs(res.fitness - ref.fitness) < 0.02
-    dt_true, dr_true = _errors(res.T, T_a_b)
-    assert dt_true < 0.05 and dr_true < 0.2
-    tree = target.tree
-    icp(scan_b, target, T_a_b, cfg, downsampled=True)
-    assert target.tree is tree
-    # a tighter stop costs iterations and moves the result by less than the looser stop
-    tight = icp(scan_b, target, T_init, RegistrationConfig(
-        max_iterations=30, converge_translation_m=1e-6, converge_rotation_deg=1e-5),
-        downsampled=True)
-    assert tight.iterations >= res.iterations
-    assert _errors(res.T, tight.T)[0] < 0.005
-
-
 @pytest.mark.parametrize("kernel", ["huber", "cauchy", "gm", "l2"])
 def test_icp_other_kernels_recover_the_transform(street, kernel):
     rng = np.random.default_rng(1)
