@@ -356,9 +356,10 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _collect_child(pid: int, out_dir: Path, tag: str, ctx: Any) -> dict[str, Any] | None:
-    """Wait for a part's child, merge its recording into ``ctx``'s; its result or None."""
-    _, status = os.waitpid(pid, 0)
+def _collect_child(pid: int, status: int, out_dir: Path, tag: str, ctx: Any
+                   ) -> dict[str, Any] | None:
+    """A part's child has ended with ``status`` (``os.waitpid``): merge its recording into
+    ``ctx``'s; its result or None."""
     pkl, part = out_dir / f".{tag}.pkl", out_dir / f".{tag}.mcap"
     result = None
     if os.waitstatus_to_exitcode(status) == 0 and pkl.exists():
@@ -448,8 +449,9 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     if elsewhere:
         record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
         child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
-                               record_every, compression, "part1")
+                               record_every, "none", "part1")
     built, _ = _build_nodes(here, ctx, setup)
+    phases = {"setup_s": time.perf_counter() - wall0}
 
     points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
     n_scans = reader.topics()[points_topic].count if points_topic else 0
@@ -459,16 +461,25 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         if bm.topic == points_topic:
             bar.step()
 
+    t_parts = time.perf_counter()
     results = [_run_part(built, ctx, bag, plan, out_dir, on_message)]
+    phases["part_here_s"] = time.perf_counter() - t_parts
     if child is not None:
-        other = _collect_child(child, out_dir, "part1", ctx)
+        t_wait = time.perf_counter()
+        _, status = os.waitpid(child, 0)
+        phases["wait_for_child_s"] = time.perf_counter() - t_wait
+        t_merge = time.perf_counter()
+        other = _collect_child(child, status, out_dir, "part1", ctx)
+        phases["merge_recording_s"] = time.perf_counter() - t_merge
         processes = 2 if other is not None else 1
         if other is None:  # the child failed: the same part, here, after ours
             other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
-                                       record_every, compression, "part1")
+                                       record_every, "none", "part1")
             _merge_recording(out_dir / ".part1.mcap", ctx)
         results.append(other)
+    t_close = time.perf_counter()
     ctx.close()
+    phases["close_recording_s"] = time.perf_counter() - t_close
 
     order = {n: i for i, n in enumerate(wanted)}
 
@@ -503,6 +514,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
                    "timers_fired": sum(r["stats"]["timers_fired"] for r in results),
                    "by_topic": stats["by_topic"], "bag_duration_s": bag_duration_s,
                    "replay_wall_s": replay_s, "total_wall_s": wall_s,
+                   "phases_s": phases,
                    "speed_x_realtime": bag_duration_s / replay_s if replay_s > 0 else None},
         "nodes": node_summaries,
         "products": products,
@@ -514,7 +526,10 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         try:
             from lidar_registration.report import write_report
 
+            t_report = time.perf_counter()
             summary["products"]["report"] = {"report": write_report(out_dir).name}
+            phases["report_s"] = time.perf_counter() - t_report
+            summary["replay"]["total_wall_s"] = time.perf_counter() - wall0
             (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
         except Exception as exc:  # the report is a view: its failure keeps the results
             log.error("report failed: %s\n%s", exc, traceback.format_exc())

@@ -43,6 +43,10 @@ def test_summary_accounts_for_every_input(processed_run: Path, short_drive: Path
     assert set(summary["nodes"]) == set(_available_nodes())
     assert summary["software"]["version"]
     assert (processed_run / "params_effective.yaml").exists()
+    # where the wall time went: every phase measured, none longer than the whole run
+    phases = summary["replay"]["phases_s"]
+    assert {"setup_s", "part_here_s", "report_s"} <= set(phases)
+    assert all(0 <= v <= summary["replay"]["total_wall_s"] for v in phases.values())
 
 
 def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: Path) -> None:
