@@ -43,38 +43,7 @@ def default_params_file() -> Path | None:
     return here if here.exists() else None
 
 
-def tune_process(jobs: int | None) -> dict[str, str]:
-    """Process-wide settings for throughput, before numpy and open3d load; returns what was set.
-
-    - With the graph's parts on one process per core (``jobs`` >= 2), BLAS and OpenMP
-      thread pools inside each process only contend for the same cores (under load a
-      (3,3)@(3,n) product cost ~10x the CPU); one thread each. The environment wins.
-    - glibc: keep freed heap memory (trim threshold 256 MB) and serve blocks below 32 MB
-      from the heap, so the per-scan arrays of a few MB do not pay fresh page faults on
-      every scan (serialising a 3.3 MB cloud: 5.4 -> 0.3 ms).
-    """
-    import ctypes
-    import os
-
-    done: dict[str, str] = {}
-    n = min(2, os.cpu_count() or 1) if jobs is None else int(jobs)
-    if n > 1 and "numpy" not in sys.modules:
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
-            if var not in os.environ:
-                os.environ[var] = done[var] = "1"
-    try:
-        libc = ctypes.CDLL(None)
-        m_trim_threshold, m_mmap_threshold = -1, -3
-        if libc.mallopt(m_trim_threshold, 256 << 20) and \
-                libc.mallopt(m_mmap_threshold, 32 << 20):
-            done["mallopt"] = "trim 256 MB, mmap 32 MB"
-    except (OSError, AttributeError):  # not glibc
-        pass
-    return done
-
-
 def run(args: argparse.Namespace) -> int:
-    tune_process(args.jobs)
     import yaml
 
     from lidar_registration.offline import process_bag
