@@ -88,7 +88,6 @@ def bench_timing(n_scans: int) -> dict:
                "ours_georef_ms_mean": float(np.mean(times[3:])),
                "ours_georef_ms_median": float(np.median(times[3:])),
                "ours_georef_cpu_ms_mean": float(np.mean(cpu[3:])),
-               "ours_georef_icp_iterations_mean": mapper.summary()["mean_icp_iterations"],
                "ours_lidar_odometry_ms_mean": float(np.mean(t_lo[3:]))}
         kiss = _kiss(max_range, deskew=False)  # the synthetic scans are motion-free
         if kiss is not None:
