@@ -33,6 +33,7 @@ from lidar_registration.mapping import MapBuildingConfig, Mapper, map_crs
 from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
+from lidar_registration.se3 import interpolate_pair
 
 NODE_NAME = "map_building"
 POINTS = "points/georeferenced"
@@ -186,13 +187,8 @@ class MapBuildingNode(Node):
             return self.odom[-1][1], self.odom[-1][2]
         j = max(1, bisect.bisect_left(ns, stamp))
         k = j if ns[j] - stamp < stamp - ns[j - 1] else j - 1  # nearest (earlier on a tie)
-        T0, T1 = self.odom[j - 1][1], self.odom[j][1]
         f = (stamp - ns[j - 1]) / (ns[j] - ns[j - 1])
-        T = np.eye(4)
-        rel = Rotation.from_matrix(T0[:3, :3].T @ T1[:3, :3]).as_rotvec()
-        T[:3, :3] = T0[:3, :3] @ Rotation.from_rotvec(f * rel).as_matrix()
-        T[:3, 3] = T0[:3, 3] + f * (T1[:3, 3] - T0[:3, 3])
-        return T, self.odom[k][2]
+        return interpolate_pair(self.odom[j - 1][1], self.odom[j][1], f), self.odom[k][2]
 
     def _register(self, msg: Any, stamp: int) -> None:
         cfg = self.config
