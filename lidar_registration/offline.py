@@ -465,6 +465,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         if bm.topic == points_topic:
             bar.step()
 
+    pictures = None
     t_parts = time.perf_counter()
     results = [_run_part(built, ctx, bag, plan, out_dir, on_message)]
     phases["part_here_s"] = time.perf_counter() - t_parts
@@ -472,6 +473,12 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         t_wait = time.perf_counter()
         _, status = os.waitpid(child, 0)
         phases["wait_for_child_s"] = time.perf_counter() - t_wait
+        if report and os.waitstatus_to_exitcode(status) == 0:
+            # every product file exists now: the map and track pictures can start while
+            # the recording is merged
+            from lidar_registration.report import start_pictures
+
+            pictures = start_pictures(out_dir)
         t_merge = time.perf_counter()
         other = _collect_child(child, status, out_dir, "part1", ctx)
         phases["merge_recording_s"] = time.perf_counter() - t_merge
@@ -531,7 +538,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             from lidar_registration.report import write_report
 
             t_report = time.perf_counter()
-            summary["products"]["report"] = {"report": write_report(out_dir).name}
+            summary["products"]["report"] = {
+                "report": write_report(out_dir, pictures=pictures).name}
             phases["report_s"] = time.perf_counter() - t_report
             summary["replay"]["total_wall_s"] = time.perf_counter() - wall0
             (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["write_report", "load_run_series"]
+__all__ = ["Pictures", "load_run_series", "start_pictures", "write_report"]
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,31 @@ def height_raster(points_map: np.ndarray, max_cells: int = 700
     return grid.reshape(shape), extent, cell
 
 
-def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
+def _map_tracks_xy(run_dir: Path) -> dict[str, np.ndarray]:
+    """The trajectories drawn over the map: the run's products ``trajectory.tum`` (the
+    georeferenced trajectory) and ``trajectory_mapped.tum`` (after registration), east and
+    north (N, 2); read from ``output.mcap``'s odometry when the products are absent."""
+    out: dict[str, np.ndarray] = {}
+    for name, label in (("trajectory.tum", "georeferenced (trajectory.tum)"),
+                        ("trajectory_mapped.tum", "mapped (trajectory_mapped.tum)")):
+        path = run_dir / name
+        if path.exists():
+            try:
+                rows = np.loadtxt(path, comments="#", ndmin=2)
+            except ValueError:
+                continue
+            if rows.size and rows.shape[1] >= 4:
+                out[label] = rows[:, 1:3]
+    if not out:
+        series = load_run_series(run_dir, topics=_MAP_TOPICS)
+        for topic in _MAP_TOPICS:
+            tr = series.get(topic)
+            if tr is not None and len(tr):
+                out[topic] = tr[:, 1:3]
+    return out
+
+
+def _plot_map(run_dir: Path, out: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     pts = _map_points(run_dir)
@@ -125,11 +149,9 @@ def _plot_map(run_dir: Path, series: dict[str, Any], out: Path) -> Path | None:
         fig.colorbar(im, ax=ax, label=f"highest point per {cell:.2g} m cell: height (m)",
                      shrink=0.8)
         drew = True
-    for topic, style in (("/odometry/georeferenced", "r-"), ("/odometry/mapped", "k--")):
-        tr = series.get(topic)
-        if tr is not None and len(tr):
-            ax.plot(tr[:, 1], tr[:, 2], style, lw=1.2, label=topic)
-            drew = True
+    for (label, xy), style in zip(_map_tracks_xy(run_dir).items(), ("r-", "k--")):
+        ax.plot(xy[:, 0], xy[:, 1], style, lw=1.2, label=label)
+        drew = True
     if not drew:
         plt.close(fig)
         return None
@@ -289,48 +311,72 @@ def _table(rows: list[tuple[str, str]]) -> str:
 
 
 def _map_and_tracks(run_dir: Path) -> tuple[Path | None, Path | None]:
-    """The two pictures that read the big products (map.ply, obstacles.json)."""
+    """The two pictures drawn from the product files alone (map.ply, the trajectories,
+    obstacles.json): they need neither ``output.mcap`` nor ``summary.json``."""
     import matplotlib
 
     matplotlib.use("Agg")
-    series = load_run_series(run_dir, topics=_MAP_TOPICS)
-    return (_plot_map(run_dir, series, run_dir / "report_map.png"),
+    return (_plot_map(run_dir, run_dir / "report_map.png"),
             _plot_tracks(run_dir, run_dir / "report_tracks.png"))
 
 
-def write_report(run_dir: str | Path, jobs: int | None = None) -> Path:
+class Pictures:
+    """The map and obstacle-track pictures being drawn in a forked process.
+
+    :func:`start_pictures` starts them as soon as the product files exist (``process``
+    does so while it still merges the recordings); :func:`write_report` collects them.
+    """
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = Path(run_dir)
+        self._pool = mp.get_context("fork").Pool(1)
+        self._pending = self._pool.apply_async(_map_and_tracks, (self.run_dir,))
+
+    def result(self) -> tuple[Path | None, Path | None] | None:
+        """The two PNG paths (None for a picture without data); None if the process
+        failed (the caller draws them itself)."""
+        try:
+            return self._pending.get(timeout=600)
+        except Exception as exc:  # noqa: BLE001 - drawn by the caller instead
+            log.warning("report: the picture process failed (%s); drawing here", exc)
+            return None
+        finally:
+            self._pool.terminate()
+            self._pool.join()
+
+
+def start_pictures(run_dir: str | Path, jobs: int | None = None) -> Pictures | None:
+    """Start drawing the map and track pictures in a forked process (None: one CPU, or no
+    fork on this platform: :func:`write_report` draws them)."""
+    jobs = min(2, os.cpu_count() or 1) if jobs is None else int(jobs)
+    if jobs > 1 and "fork" in mp.get_all_start_methods():
+        return Pictures(Path(run_dir))
+    return None
+
+
+def write_report(run_dir: str | Path, jobs: int | None = None,
+                 pictures: Pictures | None = None) -> Path:
     """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path.
 
-    ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs). The map
-    and the obstacle tracks, which read the big products, are drawn in a forked process
-    while this one draws the rest; the PNGs are the same either way.
+    ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs): the map
+    and the obstacle tracks, drawn from the product files, are drawn in a forked process
+    (``pictures``, when :func:`start_pictures` already started it) while this one draws
+    the rest; the PNGs are the same either way.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
-    jobs = min(2, os.cpu_count() or 1) if jobs is None else int(jobs)
-    pool = pending = None
-    if jobs > 1 and "fork" in mp.get_all_start_methods():
-        pool = mp.get_context("fork").Pool(1)
-        pending = pool.apply_async(_map_and_tracks, (run_dir,))
+    if pictures is None:
+        pictures = start_pictures(run_dir, jobs)
     series = load_run_series(run_dir)
     rest = (_plot_gnss(series, run_dir / "report_gnss.png"),
             _plot_quality(summary, run_dir / "report_quality.png", run_dir),
             _plot_timing(summary, run_dir / "report_timing.png"))
-    drawn = None
-    if pool is not None:
-        try:
-            drawn = pending.get(timeout=600)
-        except Exception as exc:  # drawn here instead
-            log.warning("report: the picture process failed (%s); drawing here", exc)
-        finally:
-            pool.terminate()
-            pool.join()
+    drawn = pictures.result() if pictures is not None else None
     if drawn is None:
-        drawn = (_plot_map(run_dir, series, run_dir / "report_map.png"),
-                 _plot_tracks(run_dir, run_dir / "report_tracks.png"))
+        drawn = _map_and_tracks(run_dir)
     map_png, tracks_png = drawn
     pics = [
         ("Map coloured by height, with trajectory", map_png),
