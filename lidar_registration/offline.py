@@ -52,6 +52,9 @@ PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
 
 #: recorded 1 in n by default: the fused cloud is K times the input (``record_all`` keeps all)
 RECORD_EVERY_DEFAULT = {"/points/fused": 10}
+#: a forked part's recording is a temporary the parent merges into output.mcap (which it
+#: compresses): written uncompressed, the data are compressed once instead of twice
+PART_COMPRESSION = "none"
 
 OUTPUT_TOPICS = {
     "/points/georeferenced", "/points/deskewed", "/points/fused", "/points/ground",
@@ -360,20 +363,18 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _collect_child(pid: int, status: int, out_dir: Path, tag: str, ctx: Any
-                   ) -> dict[str, Any] | None:
-    """A part's child has ended with ``status`` (``os.waitpid``): merge its recording into
-    ``ctx``'s; its result or None."""
+def _child_result(pid: int, status: int, out_dir: Path, tag: str) -> dict[str, Any] | None:
+    """A part's child has ended with ``status`` (``os.waitpid``): its result, or None if it
+    failed (its leftovers are removed: the part is then rerun here)."""
     pkl, part = out_dir / f".{tag}.pkl", out_dir / f".{tag}.mcap"
     result = None
     if os.waitstatus_to_exitcode(status) == 0 and pkl.exists():
         result = pickle.loads(pkl.read_bytes())
-        _merge_recording(part, ctx)
     else:
         log.error("the part of the graph in process %d failed (status %s): running it here",
                   pid, status)
-    for f in (pkl, part):
-        f.unlink(missing_ok=True)
+        part.unlink(missing_ok=True)
+    pkl.unlink(missing_ok=True)
     return result
 
 
@@ -453,7 +454,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     if elsewhere:
         record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
         child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
-                               record_every, "none", "part1")
+                               record_every, PART_COMPRESSION, "part1")
     built, _ = _build_nodes(here, ctx, setup)
     phases = {"setup_s": time.perf_counter() - wall0}
 
@@ -473,20 +474,20 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         t_wait = time.perf_counter()
         _, status = os.waitpid(child, 0)
         phases["wait_for_child_s"] = time.perf_counter() - t_wait
-        if report and os.waitstatus_to_exitcode(status) == 0:
+        other = _child_result(child, status, out_dir, "part1")
+        processes = 2 if other is not None else 1
+        if other is None:  # the child failed: the same part, here, after ours
+            other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
+                                       record_every, PART_COMPRESSION, "part1")
+        elif report:
             # every product file exists now: the map and track pictures can start while
             # the recording is merged
             from lidar_registration.report import start_pictures
 
             pictures = start_pictures(out_dir)
         t_merge = time.perf_counter()
-        other = _collect_child(child, status, out_dir, "part1", ctx)
+        _merge_recording(out_dir / ".part1.mcap", ctx)
         phases["merge_recording_s"] = time.perf_counter() - t_merge
-        processes = 2 if other is not None else 1
-        if other is None:  # the child failed: the same part, here, after ours
-            other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
-                                       record_every, "none", "part1")
-            _merge_recording(out_dir / ".part1.mcap", ctx)
         results.append(other)
     t_close = time.perf_counter()
     ctx.close()
