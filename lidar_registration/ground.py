@@ -51,6 +51,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from lidar_registration.arrays import finite_rows
+
 __all__ = [
     "GroundConfig",
     "GroundResult",
@@ -332,7 +334,7 @@ def classify_ground(
     """
     pts = _as_points(points)
     n = pts.shape[0]
-    valid = _finite_rows(pts)
+    valid = finite_rows(pts)
     keep = valid if roi is None else (np.asarray(roi, dtype=bool).reshape(-1) & valid)
     sub = None if keep.all() else np.flatnonzero(keep)
     res = classify_subset(pts, valid, sub, config, reflectance=reflectance,
@@ -647,12 +649,6 @@ def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.nd
     return out
 
 
-def _finite_rows(pts: np.ndarray) -> np.ndarray:
-    """Rows of (N, 3) ``pts`` with all coordinates finite (NaN/inf propagate in a sum)."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        return np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
-
-
 def local_structure_points(xy: np.ndarray, z: np.ndarray, candidates: np.ndarray,
                            cell_m: float, extent_m: float, step_m: float = 0.0,
                            column_m: float = 0.3, neighbourhood: int = 3,
@@ -714,7 +710,7 @@ def line_sweep_ground(
     pts = _as_points(points)
     n = pts.shape[0]
     if valid is None:
-        valid = _finite_rows(pts)
+        valid = finite_rows(pts)
     h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     vidx = np.flatnonzero(valid)
     sub = None if vidx.size == n else vidx
@@ -1068,7 +1064,7 @@ def zvar_ground(
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n = pts.shape[0]
     if valid is None:
-        valid = _finite_rows(pts)
+        valid = finite_rows(pts)
     h = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     height = np.full(n, np.nan)
     is_ground = np.zeros(n, dtype=bool)

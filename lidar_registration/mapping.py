@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lidar_registration.arrays import finite_rows
 from lidar_registration.registration import (
     RegistrationConfig,
     RegistrationTarget,
@@ -58,7 +59,7 @@ from lidar_registration.registration import (
     icp,
 )
 from lidar_registration.se3 import invert_T, se3_exp, se3_fraction_apply, se3_log
-from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig, finite_rows
+from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
 
 try:  # the planar map (issue 8) is optional: the hook is used when the module exists
     from lidar_registration.planes import OnlinePlanarMap, PlanarMapConfig

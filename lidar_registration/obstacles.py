@@ -41,12 +41,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from lidar_registration.arrays import finite_rows
 from lidar_registration.ground import (
     GroundConfig,
     GroundResult,
     _as_points,
     _columns,
-    _finite_rows,
     classify_subset,
 )
 from lidar_registration.tracking import TrackingConfig
@@ -277,7 +277,7 @@ def detect_obstacles(
     """
     pts = _as_points(points)
     n = pts.shape[0]
-    valid = _finite_rows(pts)
+    valid = finite_rows(pts)
     keep = valid
     if config.ground_roi_margin_m >= 0.0:
         # the road profile is chained outward from the vehicle: points beyond the grid

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from lidar_registration.voxel_map import finite_rows
+from lidar_registration.arrays import finite_rows
 
 __all__ = [
     "RegistrationConfig",

@@ -25,7 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VoxelMapConfig", "VoxelHashMap", "finite_rows"]
+from lidar_registration.arrays import finite_rows
+
+__all__ = ["VoxelMapConfig", "VoxelHashMap"]
 
 _log = logging.getLogger(__name__)
 
@@ -53,17 +55,6 @@ class VoxelMapConfig:
         if not 1 <= self.max_points_per_voxel <= 1024:
             raise ValueError(
                 f"max_points_per_voxel must be in [1, 1024], got {self.max_points_per_voxel}")
-
-
-def finite_rows(points: np.ndarray) -> np.ndarray:
-    """(N,) mask of the rows of (N, 3) points whose three coordinates are finite.
-
-    The row sum is finite iff all three are (a NaN or inf stays; only absurd coordinates
-    above 1e307 m overflow, and are invalid); about 10x faster than
-    ``np.isfinite(points).all(axis=1)``, whose reduction over a length-3 axis is slow.
-    """
-    with np.errstate(over="ignore", invalid="ignore"):
-        return np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
 
 
 def _pack(ijk: np.ndarray) -> np.ndarray:
