@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from lidar_registration import msgs
+from lidar_registration.arrays import finite_rows
 
 __all__ = [
     "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "FLOAT32", "FLOAT64",
@@ -312,12 +313,7 @@ def read_xyz(cloud: Any, skip_nans: bool = True, **caps: int) -> tuple[np.ndarra
     xyz[:, 0] = arr["x"]
     xyz[:, 1] = arr["y"]
     xyz[:, 2] = arr["z"]
-    # the float64 sum of the coordinates is finite iff all three are (inf - inf is nan;
-    # only absurd float64 coordinates > 1e307 m could overflow, and count as invalid):
-    # cheaper than isfinite(xyz).all(axis=1)
-    total = xyz[:, 0] + xyz[:, 1]
-    total += xyz[:, 2]
-    mask = np.isfinite(total)
+    mask = finite_rows(xyz)
     if skip_nans and not mask.all():
         return xyz[mask], mask
     return xyz, mask
