@@ -115,17 +115,19 @@ def _map_tracks_xy(run_dir: Path) -> dict[str, np.ndarray]:
     """The trajectories drawn over the map: the run's products ``trajectory.tum`` (the
     georeferenced trajectory) and ``trajectory_mapped.tum`` (after registration), east and
     north (N, 2); read from ``output.mcap``'s odometry when the products are absent."""
+    from lidar_registration.georeference_products import read_trajectory_tum
+
     out: dict[str, np.ndarray] = {}
     for name, label in (("trajectory.tum", "georeferenced (trajectory.tum)"),
                         ("trajectory_mapped.tum", "mapped (trajectory_mapped.tum)")):
         path = run_dir / name
         if path.exists():
             try:
-                rows = np.loadtxt(path, comments="#", ndmin=2)
-            except ValueError:
+                T_map_base = read_trajectory_tum(path)[2]
+            except (ValueError, IndexError):  # a damaged product: drawn without it
                 continue
-            if rows.size and rows.shape[1] >= 4:
-                out[label] = rows[:, 1:3]
+            if len(T_map_base):
+                out[label] = T_map_base[:, :2, 3]
     if not out:
         series = load_run_series(run_dir, topics=_MAP_TOPICS)
         for topic in _MAP_TOPICS:
