@@ -25,7 +25,6 @@ __all__ = [
     "quat_apply",
     "quat_multiply",
     "quat_to_matrix",
-    "interpolate_pair",
     "rotation_angle_deg",
     "se3_exp",
     "se3_fraction",
@@ -295,16 +294,6 @@ def se3_fraction_apply(M: np.ndarray, fractions: np.ndarray, points: np.ndarray)
     ppxr = np.cross(phi, pxr)
     trans = (np.outer(f, rho) + np.outer(a * f**2, pxr) + np.outer(b * f**3, ppxr))
     return rotated + trans
-
-
-def interpolate_pair(T0: np.ndarray, T1: np.ndarray, fraction: float) -> np.ndarray:
-    """The pose a ``fraction`` of the way from ``T0`` to ``T1``: rotation by slerp on SO(3)
-    (scipy), translation linear (what :class:`PoseTrajectory` does between two samples)."""
-    T = np.eye(4)
-    rel = Rotation.from_matrix(T0[:3, :3].T @ T1[:3, :3]).as_rotvec()
-    T[:3, :3] = T0[:3, :3] @ Rotation.from_rotvec(fraction * rel).as_matrix()
-    T[:3, 3] = T0[:3, 3] + fraction * (T1[:3, 3] - T0[:3, 3])
-    return T
 
 
 def rotation_angle_deg(R: np.ndarray | Rotation) -> float:

@@ -33,7 +33,7 @@ from lidar_registration.mapping import MapBuildingConfig, Mapper, map_crs
 from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
-from lidar_registration.se3 import interpolate_pair
+from lidar_registration.se3 import PoseTrajectory
 
 NODE_NAME = "map_building"
 POINTS = "points/georeferenced"
@@ -187,8 +187,9 @@ class MapBuildingNode(Node):
             return self.odom[-1][1], self.odom[-1][2]
         j = max(1, bisect.bisect_left(ns, stamp))
         k = j if ns[j] - stamp < stamp - ns[j - 1] else j - 1  # nearest (earlier on a tie)
-        f = (stamp - ns[j - 1]) / (ns[j] - ns[j - 1])
-        return interpolate_pair(self.odom[j - 1][1], self.odom[j][1], f), self.odom[k][2]
+        pair = PoseTrajectory.from_matrices(np.array([ns[j - 1], ns[j]], np.int64),
+                                            np.stack([self.odom[j - 1][1], self.odom[j][1]]))
+        return pair.pose_T(stamp), self.odom[k][2]
 
     def _register(self, msg: Any, stamp: int) -> None:
         cfg = self.config

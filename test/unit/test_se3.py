@@ -146,14 +146,3 @@ def test_quat_to_matrix_and_quat_of_matrix_match_scipy():
         ref = Rotation.from_matrix(m).as_quat()
         assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-15
 
-
-def test_interpolate_pair_matches_the_trajectory_between_two_samples():
-    from lidar_registration.se3 import PoseTrajectory, interpolate_pair, make_T
-
-    rng = np.random.default_rng(3)
-    T0 = make_T(Rotation.from_rotvec(rng.normal(size=3)), rng.normal(size=3))
-    T1 = make_T(Rotation.from_rotvec(rng.normal(size=3)), rng.normal(size=3))
-    traj = PoseTrajectory.from_matrices(np.array([0, 1_000_000_000]), np.stack([T0, T1]))
-    for f in (0.0, 0.25, 0.5, 0.9, 1.0):
-        T = interpolate_pair(T0, T1, f)
-        np.testing.assert_allclose(T, traj.pose_T(int(f * 1e9)), atol=1e-9)
