@@ -16,6 +16,7 @@ import logging
 import os
 import pickle
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -378,6 +379,33 @@ def _child_result(pid: int, status: int, out_dir: Path, tag: str) -> dict[str, A
     return result
 
 
+class _ChildMerge(threading.Thread):
+    """Wait for a part's child in a thread of this process and copy its recording into
+    ``ctx`` as soon as it has ended, while this process still runs its own part (the
+    child's part usually ends first; copying its messages then costs this part little:
+    the compression and the file writes of the recording's writer thread release the
+    GIL). A failed child leaves ``result`` None (the part is then rerun here)."""
+
+    def __init__(self, pid: int, out_dir: Path, tag: str, ctx: Any) -> None:
+        super().__init__(name=f"merge:{tag}", daemon=True)
+        self.pid, self.out_dir, self.tag, self.ctx = pid, out_dir, tag, ctx
+        self.result: dict[str, Any] | None = None
+        self.merge_s = 0.0
+        self.error: BaseException | None = None
+        from lidar_registration.io.bags import read_mcap_stream  # noqa: F401 - import now
+
+    def run(self) -> None:
+        try:
+            _, status = os.waitpid(self.pid, 0)
+            self.result = _child_result(self.pid, status, self.out_dir, self.tag)
+            if self.result is not None:
+                t0 = time.perf_counter()
+                _merge_recording(self.out_dir / f".{self.tag}.mcap", self.ctx)
+                self.merge_s = time.perf_counter() - t0
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            self.error = exc
+
+
 def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
                 topics: dict[str, str] | None = None, nodes: list[str] | None = None,
                 overrides: dict[str, dict[str, Any]] | None = None,
@@ -447,14 +475,22 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     here = parts[0]
     elsewhere = [n for part in parts[1:] for n in part]
 
-    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
-                        record_compression=compression)
     child = None
     processes = 1
     if elsewhere:
         record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
         child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
                                record_every, PART_COMPRESSION, "part1")
+    # after the fork: the recording's writer thread is this process's alone
+    from lidar_registration.report import SERIES_TOPICS
+
+    # the report's time series are kept while recording (not read back from output.mcap)
+    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
+                        record_compression=compression, record_tap=SERIES_TOPICS)
+    merger = None
+    if child is not None:
+        merger = _ChildMerge(child, out_dir, "part1", ctx)
+        merger.start()
     built, _ = _build_nodes(here, ctx, setup)
     phases = {"setup_s": time.perf_counter() - wall0}
 
@@ -470,24 +506,28 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     t_parts = time.perf_counter()
     results = [_run_part(built, ctx, bag, plan, out_dir, on_message)]
     phases["part_here_s"] = time.perf_counter() - t_parts
-    if child is not None:
+    if merger is not None:
         t_wait = time.perf_counter()
-        _, status = os.waitpid(child, 0)
+        merger.join()
+        # the rest of the merge after this part ended, and all of it
         phases["wait_for_child_s"] = time.perf_counter() - t_wait
-        other = _child_result(child, status, out_dir, "part1")
+        phases["merge_recording_s"] = merger.merge_s
+        if merger.error is not None:
+            raise merger.error
+        other = merger.result
         processes = 2 if other is not None else 1
         if other is None:  # the child failed: the same part, here, after ours
             other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
                                        record_every, PART_COMPRESSION, "part1")
+            t_merge = time.perf_counter()
+            _merge_recording(out_dir / ".part1.mcap", ctx)
+            phases["merge_recording_s"] = time.perf_counter() - t_merge
         elif report:
             # every product file exists now: the map and track pictures can start while
-            # the recording is merged
+            # the recording is written out
             from lidar_registration.report import start_pictures
 
             pictures = start_pictures(out_dir)
-        t_merge = time.perf_counter()
-        _merge_recording(out_dir / ".part1.mcap", ctx)
-        phases["merge_recording_s"] = time.perf_counter() - t_merge
         results.append(other)
     t_close = time.perf_counter()
     ctx.close()
@@ -540,7 +580,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
 
             t_report = time.perf_counter()
             summary["products"]["report"] = {
-                "report": write_report(out_dir, pictures=pictures).name}
+                "report": write_report(out_dir, pictures=pictures,
+                                       series_messages=ctx.recorded_tap).name}
             phases["report_s"] = time.perf_counter() - t_report
             summary["replay"]["total_wall_s"] = time.perf_counter() - wall0
             (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))

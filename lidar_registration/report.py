@@ -24,12 +24,17 @@ log = logging.getLogger(__name__)
 
 _ODOM_TOPICS = ("/odometry/georeferenced", "/odometry/mapped", "/odom")
 _MAP_TOPICS = ("/odometry/georeferenced", "/odometry/mapped")  # drawn over the map
+#: the topics of the report's time series (what :func:`load_run_series` reads)
+SERIES_TOPICS = frozenset(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
 
 
-def load_run_series(run_dir: Path, topics: tuple[str, ...] | None = None) -> dict[str, Any]:
+def load_run_series(run_dir: Path, topics: tuple[str, ...] | None = None,
+                    messages: list[Any] | None = None) -> dict[str, Any]:
     """Time series from a run's ``output.mcap``: trajectories, fixes, diagnostics values.
 
-    ``topics`` restricts what is read (default: the odometry topics, fixes, diagnostics).
+    ``topics`` restricts what is read (default: :data:`SERIES_TOPICS`). ``messages``: the
+    recorded messages of those topics (``BagMessage``, e.g. what ``process`` kept while
+    recording), used instead of reading ``output.mcap`` again; the same series.
     """
     from lidar_registration import msgs
     from lidar_registration.io.bags import BagReader
@@ -38,11 +43,15 @@ def load_run_series(run_dir: Path, topics: tuple[str, ...] | None = None) -> dic
     series["fix"] = []
     series["diag"] = {}
     path = run_dir / "output.mcap"
-    if not path.exists():
-        return series
-    wanted = set(topics) if topics is not None else \
-        set(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
-    for bm in BagReader(path).messages(topics=wanted):
+    wanted = set(topics) if topics is not None else set(SERIES_TOPICS)
+    if messages is not None:  # in the file's order: by log time, then as recorded
+        source = sorted((m for m in messages if m.topic in wanted),
+                        key=lambda m: m.log_time_ns)
+    elif path.exists():
+        source = BagReader(path).messages(topics=wanted)
+    else:
+        source = []
+    for bm in source:
         msg = bm.message()
         if bm.topic in _ODOM_TOPICS:
             p = msg.pose.pose.position
@@ -357,13 +366,15 @@ def start_pictures(run_dir: str | Path, jobs: int | None = None) -> Pictures | N
 
 
 def write_report(run_dir: str | Path, jobs: int | None = None,
-                 pictures: Pictures | None = None) -> Path:
+                 pictures: Pictures | None = None,
+                 series_messages: list[Any] | None = None) -> Path:
     """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path.
 
     ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs): the map
     and the obstacle tracks, drawn from the product files, are drawn in a forked process
     (``pictures``, when :func:`start_pictures` already started it) while this one draws
-    the rest; the PNGs are the same either way.
+    the rest; the PNGs are the same either way. ``series_messages``: the recording's
+    messages of :data:`SERIES_TOPICS`, if the caller kept them (see :func:`load_run_series`).
     """
     import matplotlib
 
@@ -372,7 +383,7 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
     summary = json.loads((run_dir / "summary.json").read_text())
     if pictures is None:
         pictures = start_pictures(run_dir, jobs)
-    series = load_run_series(run_dir)
+    series = load_run_series(run_dir, messages=series_messages)
     rest = (_plot_gnss(series, run_dir / "report_gnss.png"),
             _plot_quality(summary, run_dir / "report_quality.png", run_dir),
             _plot_timing(summary, run_dir / "report_timing.png"))

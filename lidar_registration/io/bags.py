@@ -296,12 +296,25 @@ _QOS_TRANSIENT_LOCAL = (
 
 @dataclass
 class McapWriter:
-    """Write ROS 2 MCAP: ``with McapWriter(path) as w: w.write(topic, msg, log_time_ns)``."""
+    """Write ROS 2 MCAP: ``with McapWriter(path) as w: w.write(topic, msg, log_time_ns)``.
+
+    ``background``: the MCAP records are built, compressed, checksummed and written by a
+    thread of this writer, so that the caller's thread only hands over the bytes
+    (compression, CRC and file writes release the GIL: on a second CPU they run beside
+    the caller). At most ``background_max_bytes`` of messages wait for the thread (the
+    caller then blocks); errors of the thread are raised by :meth:`close`. The file is
+    the same as written in the caller's thread (tested).
+    """
 
     path: str | Path
     chunk_size: int = 1024 * 1024
     compression: str = "zstd"
     latched_topics: tuple[str, ...] = LATCHED_TOPICS
+    background: bool = False
+    background_max_bytes: int = 256 * 1024 * 1024
+    #: topics whose messages are also kept in memory, in ``tapped`` (small topics a
+    #: caller wants back without reading the file again, e.g. a report's time series)
+    tap_topics: frozenset[str] = frozenset()
     _channels: dict[tuple[str, str], int] = field(default_factory=dict, init=False)
     _schemas: dict[str, int] = field(default_factory=dict, init=False)
     counts: dict[str, int] = field(default_factory=dict, init=False)
@@ -318,7 +331,44 @@ class McapWriter:
         self._writer.start(profile="ros2", library="lidar_registration")
         self.first_ns: int | None = None
         self.last_ns: int | None = None
+        self.tapped: list[BagMessage] = []
         self._closed = False
+        self._thread = None
+        if self.background:
+            import threading
+            from collections import deque
+
+            self._pending: deque = deque()
+            self._pending_bytes = 0
+            self._cond = threading.Condition()
+            self._error: BaseException | None = None
+            self._thread = threading.Thread(target=self._drain_pending, daemon=True,
+                                            name=f"mcap-writer:{self.path.name}")
+            self._thread.start()
+
+    def _drain_pending(self) -> None:
+        """The background thread: write what the caller handed over, in its order."""
+        while True:
+            with self._cond:
+                while not self._pending:
+                    self._cond.wait()
+                item = self._pending.popleft()
+            if item is None:
+                return
+            if self._error is None:
+                try:
+                    self._add(*item)
+                except BaseException as exc:  # noqa: BLE001 - raised again by close()
+                    self._error = exc
+            with self._cond:
+                self._pending_bytes -= len(item[2])
+                self._cond.notify_all()
+
+    def _add(self, topic: str, typename: str, data: bytes, log_time_ns: int,
+             publish_time_ns: int, seq: int) -> None:
+        self._writer.add_message(channel_id=self._channel(topic, typename),
+                                 log_time=log_time_ns, data=data,
+                                 publish_time=publish_time_ns, sequence=seq)
 
     def _channel(self, topic: str, typename: str) -> int:
         key = (topic, typename)
@@ -346,23 +396,65 @@ class McapWriter:
 
     def write_raw(self, topic: str, typename: str, data: bytes | memoryview, log_time_ns: int,
                   publish_time_ns: int | None = None) -> None:
-        """Write already-serialised CDR bytes."""
-        cid = self._channel(topic, typename)
-        seq = self.counts.get(topic, 0)
-        self._writer.add_message(channel_id=cid, log_time=int(log_time_ns), data=bytes(data),
-                                 publish_time=int(publish_time_ns or log_time_ns), sequence=seq)
+        """Write already-serialised CDR bytes (with ``background``, from any thread)."""
+        data = bytes(data)
+        if self._thread is None:
+            seq = self.counts.get(topic, 0)
+            self._add(topic, typename, data, int(log_time_ns),
+                      int(publish_time_ns or log_time_ns), seq)
+        else:
+            with self._cond:
+                seq = self.counts.get(topic, 0)
+                item = (topic, typename, data, int(log_time_ns),
+                        int(publish_time_ns or log_time_ns), seq)
+                if self._error is not None:
+                    raise RuntimeError(f"writing {self.path} failed: {self._error}") \
+                        from self._error
+                while self._pending_bytes > self.background_max_bytes:
+                    self._cond.wait()
+                self._pending.append(item)
+                self._pending_bytes += len(item[2])
+                self._cond.notify_all()
+                self._count(topic, seq, log_time_ns, typename, data)
+            return
+        self._count(topic, seq, log_time_ns, typename, data)
+
+    def _count(self, topic: str, seq: int, log_time_ns: int, typename: str,
+               data: bytes) -> None:
+        if topic in self.tap_topics:
+            self.tapped.append(BagMessage(topic, typename, int(log_time_ns), data))
         self.counts[topic] = seq + 1
         self.first_ns = log_time_ns if self.first_ns is None else min(self.first_ns, log_time_ns)
         self.last_ns = log_time_ns if self.last_ns is None else max(self.last_ns, log_time_ns)
 
+    def _join(self) -> None:
+        """Wait until the background thread has written everything handed over."""
+        if self._thread is None:
+            return
+        with self._cond:
+            self._pending.append(None)
+            self._cond.notify_all()
+        self._thread.join()
+        self._thread = None
+
     def flush(self) -> None:
+        if self._thread is not None:
+            with self._cond:
+                while self._pending_bytes > 0 or self._pending:
+                    self._cond.wait()
         self._stream.flush()
 
     def close(self) -> None:
         if not self._closed:
-            self._writer.finish()
-            self._stream.close()
+            self._join()
             self._closed = True
+            try:
+                if getattr(self, "_error", None) is not None:
+                    raise RuntimeError(f"writing {self.path} failed: {self._error}") \
+                        from self._error
+                self._writer.finish()
+            finally:
+                self._stream.close()
 
     def __enter__(self) -> McapWriter:
         return self

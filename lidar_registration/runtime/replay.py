@@ -120,7 +120,8 @@ class ReplayContext(Context):
     ``record_path``: write every topic (bag inputs and node outputs) to this MCAP
     (``record_compression``: lz4 by default, ~4x faster to write than zstd for ~30 %
     more bytes on point clouds; "zstd" or "none");
-    ``record_topics``: restrict recording to these topics.
+    ``record_topics``: restrict recording to these topics; ``record_tap``: topics whose
+    recorded messages are also kept (``recorded_tap`` after :meth:`close`).
     """
 
     name = "replay"
@@ -128,7 +129,8 @@ class ReplayContext(Context):
     def __init__(self, record_path: str | Path | None = None,
                  record_topics: Iterable[str] | None = None, start_ns: int = 0,
                  record_every: dict[str, int] | None = None,
-                 record_compression: str = "lz4") -> None:
+                 record_compression: str = "lz4",
+                 record_tap: Iterable[str] = ()) -> None:
         super().__init__()
         self.use_sim_time = True
         self._now_ns = int(start_ns)
@@ -146,10 +148,14 @@ class ReplayContext(Context):
         self._record_every = {t: max(int(n), 1) for t, n in (record_every or {}).items()}
         self._record_seen: dict[str, int] = {}
         self.record_skipped: dict[str, int] = {}
+        #: after close(): the recorded messages of ``record_tap``'s topics, in record order
+        self.recorded_tap: list = []
         if record_path is not None:
             from lidar_registration.io.bags import McapWriter
 
-            self._recorder = McapWriter(record_path, compression=record_compression)
+            # compressed and written by the writer's thread, beside the nodes' work
+            self._recorder = McapWriter(record_path, compression=record_compression,
+                                        background=True, tap_topics=frozenset(record_tap))
 
     # -- Context interface -------------------------------------------------------
     def now_ns(self) -> int:
@@ -346,6 +352,7 @@ class ReplayContext(Context):
     def close(self) -> None:
         if self._recorder is not None:
             self._recorder.close()
+            self.recorded_tap = self._recorder.tapped
             self._recorder = None
 
     def shutdown(self) -> None:

@@ -90,8 +90,12 @@ def test_rerun_with_effective_config_reproduces(processed_run: Path, short_drive
 
     process_bag(short_drive, tmp_path, params_file=processed_run / "params_effective.yaml",
                 progress=False, report=False)
-    a = list(BagReader(processed_run / "output.mcap").messages())
-    b = list(BagReader(tmp_path / "output.mcap").messages())
+    # topic by topic, in time order: the two parts of the graph record from two processes,
+    # so messages of different topics with the same log time may come in either order
+    a = sorted(BagReader(processed_run / "output.mcap").messages(),
+               key=lambda m: (m.topic, m.log_time_ns))
+    b = sorted(BagReader(tmp_path / "output.mcap").messages(),
+               key=lambda m: (m.topic, m.log_time_ns))
     assert [(m.topic, m.log_time_ns) for m in a] == [(m.topic, m.log_time_ns) for m in b]
     for x, y in zip(a, b):
         if bytes(x.data) == bytes(y.data) or x.topic == "/diagnostics":
@@ -245,3 +249,27 @@ def test_report_pictures_same_in_one_or_two_processes(processed_run: Path,
         pics[jobs] = {n: (run / n).read_bytes() for n in names if (run / n).exists()}
     assert set(pics[1]) == set(names)
     assert pics[1] == pics[2]
+
+
+def test_report_series_kept_while_recording_equal_the_files(processed_run: Path) -> None:
+    """``process`` hands the report the series topics' messages it kept while recording:
+    the same series as read back from output.mcap, in whatever order they were kept."""
+    from lidar_registration.report import SERIES_TOPICS, load_run_series
+
+    kept = list(BagReader(processed_run / "output.mcap").messages(topics=SERIES_TOPICS))
+    assert {m.topic for m in kept} >= {"/gnss/fix", "/diagnostics", "/odometry/georeferenced"}
+    shuffled = sorted(kept, key=lambda m: (m.topic, -m.log_time_ns))  # not in time order
+    a = load_run_series(processed_run)
+    b = load_run_series(processed_run, messages=shuffled)
+    assert a.keys() == b.keys()
+    for key in a:
+        if key == "diag":  # (values hold NaN: compared as text)
+            assert repr(a[key]) == repr(b[key])
+        else:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert len(a["fix"]) and len(a["/odometry/georeferenced"])
+    # the GNSS picture process drew from the kept messages is the one drawn from the file
+    from lidar_registration.report import _plot_gnss
+
+    drawn = _plot_gnss(a, processed_run.parent / "gnss_from_file.png")
+    assert drawn.read_bytes() == (processed_run / "report_gnss.png").read_bytes()

@@ -77,6 +77,31 @@ def test_mcap_round_trip_is_byte_identical_in_log_time_order(tmp_path):
     np.testing.assert_array_equal(pc.read_xyz(back)[0], pc.read_xyz(items[20][1])[0])
 
 
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_mcap_background_writer_writes_the_same_file(tmp_path, compression):
+    """The writer's thread builds the same MCAP as the caller's thread, even when the
+    caller is held back by a small in-flight budget."""
+    items = sample_messages()
+    paths = {}
+    for background in (False, True):
+        paths[background] = tmp_path / f"bg{background}.mcap"
+        with McapWriter(paths[background], chunk_size=4096, compression=compression,
+                        background=background, background_max_bytes=2000) as w:
+            for topic, m, t in items:
+                w.write(topic, m, t)
+            w.flush()
+            assert w.counts["/imu/data"] == 20
+    assert paths[True].read_bytes() == paths[False].read_bytes()
+
+
+def test_mcap_background_writer_raises_its_error_on_close(tmp_path):
+    w = McapWriter(tmp_path / "e.mcap", background=True)
+    w.write_raw("/x", "std_msgs/msg/NoSuchType", b"\x00\x01\x00\x00", T0)
+    with pytest.raises(RuntimeError, match="writing .*e.mcap failed"):
+        w.close()
+    w.close()  # closed once: a second close does nothing
+
+
 def test_mcap_topics_counts_and_span(tmp_path):
     path = tmp_path / "out.mcap"
     write_sample(path)
