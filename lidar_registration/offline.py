@@ -304,7 +304,8 @@ def _run_recorded_part(names: list[str], setup: _Setup, bag: str | Path, plan: T
     from lidar_registration.runtime.replay import ReplayContext
 
     ctx = ReplayContext(record_path=out_dir / f".{tag}.mcap", record_every=record_every,
-                        record_topics=record_topics, record_compression=compression)
+                        record_topics=record_topics, record_compression=compression,
+                        record_scratch=True)
     built, _ = _build_nodes(names, ctx, setup)
     result = _run_part(built, ctx, bag, plan, out_dir)
     ctx.close()

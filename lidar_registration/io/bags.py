@@ -312,6 +312,9 @@ class McapWriter:
     latched_topics: tuple[str, ...] = LATCHED_TOPICS
     background: bool = False
     background_max_bytes: int = 256 * 1024 * 1024
+    #: a temporary recording, read back front to back (``read_mcap_stream``) and deleted:
+    #: no chunk CRCs, no message indexes (less work per message and per chunk)
+    scratch: bool = False
     #: topics whose messages are also kept in memory, in ``tapped`` (small topics a
     #: caller wants back without reading the file again, e.g. a report's time series)
     tap_topics: frozenset[str] = frozenset()
@@ -320,14 +323,16 @@ class McapWriter:
     counts: dict[str, int] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
-        from mcap.writer import CompressionType, Writer
+        from mcap.writer import CompressionType, IndexType, Writer
 
         self.path = Path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = open(self.path, "wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}[self.compression]
-        self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp)
+        extra = {"enable_crcs": False, "index_types": IndexType.NONE} if self.scratch else {}
+        self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp,
+                              **extra)
         self._writer.start(profile="ros2", library="lidar_registration")
         self.first_ns: int | None = None
         self.last_ns: int | None = None

@@ -121,7 +121,8 @@ class ReplayContext(Context):
     (``record_compression``: lz4 by default, ~4x faster to write than zstd for ~30 %
     more bytes on point clouds; "zstd" or "none");
     ``record_topics``: restrict recording to these topics; ``record_tap``: topics whose
-    recorded messages are also kept (``recorded_tap`` after :meth:`close`).
+    recorded messages are also kept (``recorded_tap`` after :meth:`close`);
+    ``record_scratch``: the recording is a temporary one (see ``McapWriter.scratch``).
     """
 
     name = "replay"
@@ -130,7 +131,7 @@ class ReplayContext(Context):
                  record_topics: Iterable[str] | None = None, start_ns: int = 0,
                  record_every: dict[str, int] | None = None,
                  record_compression: str = "lz4",
-                 record_tap: Iterable[str] = ()) -> None:
+                 record_tap: Iterable[str] = (), record_scratch: bool = False) -> None:
         super().__init__()
         self.use_sim_time = True
         self._now_ns = int(start_ns)
@@ -155,7 +156,8 @@ class ReplayContext(Context):
 
             # compressed and written by the writer's thread, beside the nodes' work
             self._recorder = McapWriter(record_path, compression=record_compression,
-                                        background=True, tap_topics=frozenset(record_tap))
+                                        background=True, tap_topics=frozenset(record_tap),
+                                        scratch=record_scratch)
 
     # -- Context interface -------------------------------------------------------
     def now_ns(self) -> int:

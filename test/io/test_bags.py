@@ -94,6 +94,18 @@ def test_mcap_background_writer_writes_the_same_file(tmp_path, compression):
     assert paths[True].read_bytes() == paths[False].read_bytes()
 
 
+def test_mcap_scratch_recording_reads_back_front_to_back(tmp_path):
+    """A scratch recording (no CRCs, no indexes) holds every message, in write order."""
+    items = sample_messages()
+    path = tmp_path / "scratch.mcap"
+    with McapWriter(path, chunk_size=4096, compression="none", scratch=True,
+                    background=True) as w:
+        for topic, m, t in items:
+            w.write(topic, m, t)
+    got = [(m.topic, m.log_time_ns, bytes(m.data)) for m in read_mcap_stream(path)]
+    assert got == [(topic, t, msgs.serialize(m)) for topic, m, t in items]
+
+
 def test_mcap_background_writer_raises_its_error_on_close(tmp_path):
     w = McapWriter(tmp_path / "e.mcap", background=True)
     w.write_raw("/x", "std_msgs/msg/NoSuchType", b"\x00\x01\x00\x00", T0)
