@@ -53,7 +53,7 @@ setup(
     license="Apache-2.0",
     tests_require=["pytest"],
     entry_points={
-        "console_scripts": ["lidar-registration = lidar_registration.cli:main"]
+        "console_scripts": ["lidar-registration = lidar_registration.cli:entry"]
         + [f"{exe} = lidar_registration.nodes.{mod}:main" for exe, mod in NODES.items()],
     },
 )

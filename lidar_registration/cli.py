@@ -72,5 +72,27 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.run(args) or 0)
 
 
+#: batch commands whose process ends without Python's teardown (see :func:`entry`)
+FAST_EXIT_COMMANDS = frozenset({"process", "evaluate", "simulate"})
+
+
+def entry() -> None:
+    """The console script: :func:`main`, then, after a batch command, the process ends
+    at once (``os._exit``) instead of freeing a heap of ~1 GB object by object and
+    unloading open3d (~1 s of a 30 s drive's ``process``); every output is written and
+    closed by then, the logs and standard streams are flushed first."""
+    argv = sys.argv[1:]
+    rc = main(argv)
+    name = next((a for a in argv if not a.startswith("-")), None)
+    if name in FAST_EXIT_COMMANDS:
+        import os
+
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
