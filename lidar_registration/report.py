@@ -112,9 +112,9 @@ def height_raster(points_map: np.ndarray, max_cells: int = 700
     shape = (int(span[1] // cell) + 1, int(span[0] // cell) + 1)
     ij = ((xy - lo) // cell).astype(np.int64)
     flat = ij[:, 1] * shape[1] + ij[:, 0]
-    order = np.argsort(points_map[:, 2], kind="stable")
-    grid = np.full(shape[0] * shape[1], np.nan)
-    grid[flat[order]] = points_map[order, 2]  # the last write per cell is its highest point
+    grid = np.full(shape[0] * shape[1], -np.inf)
+    np.maximum.at(grid, flat, points_map[:, 2])  # the highest point per cell
+    grid[grid == -np.inf] = np.nan
     extent = (float(lo[0]), float(lo[0] + shape[1] * cell), float(lo[1]),
               float(lo[1] + shape[0] * cell))
     return grid.reshape(shape), extent, cell
