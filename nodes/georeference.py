@@ -24,6 +24,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from lidar_registration import msgs
 from lidar_registration.geodesy import Datum, LocalFrame
@@ -374,12 +375,16 @@ class GeoreferenceNode(Node):
         return cov
 
     def _emit_odometry(self, t: int, T: np.ndarray, cov: np.ndarray, lin: np.ndarray,
-                       ang: np.ndarray, tw_cov: np.ndarray) -> None:
+                       ang: np.ndarray, tw_cov: np.ndarray,
+                       quat_xyzw: np.ndarray | None = None) -> None:
+        if quat_xyzw is None:
+            quat_xyzw = Rotation.from_matrix(T[:3, :3]).as_quat()  # once for both messages
         odo = make_odometry(T, t, self.cfg.map_frame, self.cfg.base_frame, cov,
-                            twist_linear=lin, twist_angular=ang, twist_cov6=tw_cov)
+                            twist_linear=lin, twist_angular=ang, twist_cov6=tw_cov,
+                            quat_xyzw=quat_xyzw)
         self.pub_odom.publish(odo)
         if self.tf is not None:
-            self.tf.send(T, self.cfg.map_frame, self.cfg.base_frame, t)
+            self.tf.send(T, self.cfg.map_frame, self.cfg.base_frame, t, quat_xyzw)
 
     def _publish_smoothed_until(self, nav: Any, until_ns: int) -> None:
         """Offline mode: publish the smoothed odometry (and TF) up to ``until_ns``, at
@@ -387,6 +392,8 @@ class GeoreferenceNode(Node):
         period = int(1e9 / self.cfg.odometry_rate_hz) if self.cfg.odometry_rate_hz > 0 else 0
         i = self._smoothed_idx
         n = len(nav)
+        if self._smoothed_quat is None:  # the whole trajectory's quaternions in one call
+            self._smoothed_quat = Rotation.from_matrix(nav.R_map_base).as_quat()
         while i < n and nav.stamps_ns[i] <= until_ns:
             t = int(nav.stamps_ns[i])
             if self._smoothed_last_ns is None or t - self._smoothed_last_ns >= period - 1000:
@@ -400,7 +407,7 @@ class GeoreferenceNode(Node):
                 else:
                     cov = self._floor_covariance(np.diag(np.asarray(nav.sigmas[i], float) ** 2))
                 self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
-                                    np.zeros((6, 6)))
+                                    np.zeros((6, 6)), self._smoothed_quat[i])
             i += 1
         self._smoothed_idx = i
 
@@ -520,6 +527,7 @@ class GeoreferenceNode(Node):
         self._spool_bytes = 0
         self._smoothed_idx = 0
         self._smoothed_last_ns: int | None = None
+        self._smoothed_quat: np.ndarray | None = None
         try:
             for header, arr, stamps, t_min, t_max in spool:
                 if smoothed is None:

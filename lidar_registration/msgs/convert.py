@@ -32,10 +32,15 @@ def quat_to_rotation(q: Any) -> Rotation:
     return Rotation.from_quat(arr / norm)
 
 
-def rotation_to_quat(rotation: Rotation | np.ndarray) -> Any:
-    """scipy Rotation or 3x3 matrix -> geometry_msgs/Quaternion."""
-    rot = rotation if isinstance(rotation, Rotation) else Rotation.from_matrix(rotation)
-    x, y, z, w = rot.as_quat()
+def rotation_to_quat(rotation: Rotation | np.ndarray, quat_xyzw: np.ndarray | None = None
+                     ) -> Any:
+    """scipy Rotation or 3x3 matrix -> geometry_msgs/Quaternion. ``quat_xyzw``: the same
+    rotation's quaternion, already computed (e.g. for a whole trajectory by one
+    ``Rotation.from_matrix``, ~100x cheaper per pose than one call per pose)."""
+    if quat_xyzw is None:
+        rot = rotation if isinstance(rotation, Rotation) else Rotation.from_matrix(rotation)
+        quat_xyzw = rot.as_quat()
+    x, y, z, w = quat_xyzw
     return msgs.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
 
 
@@ -56,10 +61,11 @@ def transform_to_matrix(tf: Any) -> np.ndarray:
     return _matrix(tf.rotation, tf.translation)
 
 
-def matrix_to_transform(T: np.ndarray) -> Any:
-    """4x4 -> geometry_msgs/Transform."""
+def matrix_to_transform(T: np.ndarray, quat_xyzw: np.ndarray | None = None) -> Any:
+    """4x4 -> geometry_msgs/Transform (``quat_xyzw``: see :func:`rotation_to_quat`)."""
     T = np.asarray(T, dtype=float)
-    return msgs.Transform(translation=vector3(T[:3, 3]), rotation=rotation_to_quat(T[:3, :3]))
+    return msgs.Transform(translation=vector3(T[:3, 3]),
+                          rotation=rotation_to_quat(T[:3, :3], quat_xyzw))
 
 
 def pose_to_matrix(pose: Any) -> np.ndarray:
@@ -67,23 +73,24 @@ def pose_to_matrix(pose: Any) -> np.ndarray:
     return _matrix(pose.orientation, pose.position)
 
 
-def matrix_to_pose(T: np.ndarray) -> Any:
-    """4x4 -> geometry_msgs/Pose."""
+def matrix_to_pose(T: np.ndarray, quat_xyzw: np.ndarray | None = None) -> Any:
+    """4x4 -> geometry_msgs/Pose (``quat_xyzw``: see :func:`rotation_to_quat`)."""
     T = np.asarray(T, dtype=float)
     p = T[:3, 3]
     return msgs.Pose(
         position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-        orientation=rotation_to_quat(T[:3, :3]),
+        orientation=rotation_to_quat(T[:3, :3], quat_xyzw),
     )
 
 
 def make_transform_stamped(T_parent_child: np.ndarray, parent: str, child: str,
-                           stamp_ns: int) -> Any:
-    """geometry_msgs/TransformStamped from ``T_parent_child``."""
+                           stamp_ns: int, quat_xyzw: np.ndarray | None = None) -> Any:
+    """geometry_msgs/TransformStamped from ``T_parent_child`` (``quat_xyzw``: its
+    rotation's quaternion if already known, see :func:`rotation_to_quat`)."""
     return msgs.TransformStamped(
         header=msgs.make_header(stamp_ns, parent),
         child_frame_id=child,
-        transform=matrix_to_transform(T_parent_child),
+        transform=matrix_to_transform(T_parent_child, quat_xyzw),
     )
 
 
@@ -96,8 +103,10 @@ def make_odometry(T_frame_child: np.ndarray, stamp_ns: int, frame_id: str, child
                   pose_cov6: np.ndarray | None = None,
                   twist_linear: np.ndarray | None = None,
                   twist_angular: np.ndarray | None = None,
-                  twist_cov6: np.ndarray | None = None) -> Any:
-    """nav_msgs/Odometry. Covariances are 6x6 (x y z rot_x rot_y rot_z), row-major."""
+                  twist_cov6: np.ndarray | None = None,
+                  quat_xyzw: np.ndarray | None = None) -> Any:
+    """nav_msgs/Odometry. Covariances are 6x6 (x y z rot_x rot_y rot_z), row-major;
+    ``quat_xyzw``: the pose's quaternion if already known (see :func:`rotation_to_quat`)."""
     pose_cov = np.zeros(36) if pose_cov6 is None else np.asarray(pose_cov6, float).reshape(36)
     twist_cov = np.zeros(36) if twist_cov6 is None else np.asarray(twist_cov6, float).reshape(36)
     lin = np.zeros(3) if twist_linear is None else np.asarray(twist_linear, float)
@@ -105,7 +114,8 @@ def make_odometry(T_frame_child: np.ndarray, stamp_ns: int, frame_id: str, child
     return msgs.Odometry(
         header=msgs.make_header(stamp_ns, frame_id),
         child_frame_id=child_frame_id,
-        pose=msgs.PoseWithCovariance(pose=matrix_to_pose(T_frame_child), covariance=pose_cov),
+        pose=msgs.PoseWithCovariance(pose=matrix_to_pose(T_frame_child, quat_xyzw),
+                                     covariance=pose_cov),
         twist=msgs.TwistWithCovariance(
             twist=msgs.Twist(linear=vector3(lin), angular=vector3(ang)), covariance=twist_cov),
     )

@@ -387,8 +387,11 @@ class _TfBroadcaster:
         qos = QoS.transient_local(1) if static else QoS.default(100)
         self._pub = node.create_publisher("tf2_msgs/msg/TFMessage", topic, qos)
 
-    def send(self, T_parent_child: np.ndarray, parent: str, child: str, stamp_ns: int) -> None:
-        tf = self._make(T_parent_child, parent, child, stamp_ns)
+    def send(self, T_parent_child: np.ndarray, parent: str, child: str, stamp_ns: int,
+             quat_xyzw: np.ndarray | None = None) -> None:
+        """Broadcast ``T_parent_child`` (``quat_xyzw``: its rotation as a quaternion, if
+        the caller has it already)."""
+        tf = self._make(T_parent_child, parent, child, stamp_ns, quat_xyzw)
         if self._static:
             # latched: one message holding every static transform sent so far
             self._sent[(parent, child)] = tf
