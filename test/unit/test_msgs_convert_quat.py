@@ -11,7 +11,7 @@ from lidar_registration.msgs.convert import make_odometry, make_transform_stampe
 
 def test_precomputed_quaternions_give_the_same_messages():
     R = Rotation.random(50, random_state=3)
-    quats = R.as_quat()  # the whole trajectory in one call
+    quats = Rotation.from_matrix(R.as_matrix()).as_quat()  # the whole trajectory, one call
     for k, M in enumerate(R.as_matrix()):
         T = np.eye(4)
         T[:3, :3] = M
