@@ -51,8 +51,10 @@ PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
     "map_building": {"planes.enabled": True},
 }
 
-#: recorded 1 in n by default: the fused cloud is K times the input (``record_all`` keeps all)
-RECORD_EVERY_DEFAULT = {"/points/fused": 10}
+#: recorded 1 in n by default (``record_all`` keeps all): the fused cloud is K times the
+#: input, and its ground points (a large part of it) follow it, so that the recorded ground
+#: clouds are those of the recorded fused clouds; the obstacle points (small) stay complete
+RECORD_EVERY_DEFAULT = {"/points/fused": 10, "/points/ground": 10}
 #: a forked part's recording is a temporary the parent merges into output.mcap (which it
 #: compresses): written uncompressed, the data are compressed once instead of twice
 PART_COMPRESSION = "none"

@@ -57,6 +57,14 @@ def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: 
         assert out_topics["/points/georeferenced"].count > 0
         assert out_topics["/odometry/georeferenced"].count > 0
     assert out_topics["/diagnostics"].count > 0
+    if "obstacle_detection" in _available_nodes():
+        # the decimated ground clouds are those of the recorded fused clouds
+        times = {t: [m.log_time_ns for m in BagReader(processed_run / "output.mcap")
+                     .messages(topics=[t])] for t in ("/points/fused", "/points/ground")}
+        assert times["/points/ground"] and times["/points/ground"] == times["/points/fused"]
+        summary = json.loads((processed_run / "summary.json").read_text())
+        skipped = summary["replay"]["not_recorded"]
+        assert skipped["/points/ground"] == skipped["/points/fused"] > 0
 
 
 def _numbers(obj, out: list) -> None:
