@@ -56,7 +56,7 @@ PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
 #: clouds are those of the recorded fused clouds; the obstacle points (small) stay complete
 RECORD_EVERY_DEFAULT = {"/points/fused": 10, "/points/ground": 10}
 #: a forked part's recording is a temporary the parent merges into output.mcap (which it
-#: compresses): written uncompressed, the data are compressed once instead of twice
+#: compresses if asked to): written uncompressed, the data are compressed once at most
 PART_COMPRESSION = "none"
 
 OUTPUT_TOPICS = {
@@ -414,7 +414,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
                 overrides: dict[str, dict[str, Any]] | None = None,
                 progress: bool = True, report: bool = True,
                 calibration: dict[str, Any] | None = None,
-                record_all: bool = False, compression: str = "lz4",
+                record_all: bool = False, compression: str = "none",
                 jobs: int | None = None) -> dict[str, Any]:
     """Run the graph over ``bag`` into ``out_dir``; returns the summary dict.
 

@@ -27,10 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="NODE.NAME=VALUE", help="override one parameter")
     parser.add_argument("--record-all", action="store_true",
                         help="record every message of every topic (default: the bulky "
-                             "points/fused is recorded 1 in 10)")
-    parser.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4",
-                        help="chunk compression of output.mcap (lz4: fastest to write; "
-                             "zstd: ~25 %% smaller)")
+                             "points/fused and points/ground are recorded 1 in 10)")
+    parser.add_argument("--compression", choices=("none", "lz4", "zstd"), default="none",
+                        help="chunk compression of output.mcap (none, as ros2 bag record's "
+                             "default: point clouds compress poorly, lz4 gives ~75 %% of "
+                             "the size for ~2-4 s of CPU per GB; zstd smaller, slower)")
     parser.add_argument("--jobs", type=int, default=None,
                         help="processes (default: up to 2 as CPUs allow): the graph's "
                              "independent parts run side by side, same outputs")
