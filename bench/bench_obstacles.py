@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 
 import numpy as np
@@ -24,8 +25,6 @@ import numpy as np
 from bench import best_of as _best
 
 TARGETS_MS = {"4layer_x6": 10.0, "vlp16": 10.0, "cloud_130k": 20.0}
-
-
 
 
 def _scene(seed: int):
@@ -125,14 +124,16 @@ def main(argv=None) -> int:
                      "met": bool(wall <= TARGETS_MS[name])})
     out = pathlib.Path(__file__).resolve().parent / "results" / "bench_obstacles.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"bench": "obstacles", "repeat": args.repeat, "cases": rows},
-                              indent=2))
+    load = round(os.getloadavg()[0], 2)     # the machine may be shared: say how loaded
+    out.write_text(json.dumps({"bench": "obstacles", "repeat": args.repeat,
+                               "load_avg_1min": load, "cases": rows}, indent=2))
     print(f"{'case':<12}{'points':>8}{'objs':>6}{'det+trk ms':>12}{'cpu ms':>8}"
           f"{'ground ms':>11}{'node ms':>9}{'target':>8}  met")
     for r in rows:
         print(f"{r['case']:<12}{r['points']:>8}{r['objects']:>6}{r['detect_track_ms']:>12.2f}"
               f"{r['detect_track_cpu_ms']:>8.2f}{r['ground_ms']:>11.2f}{r['node_path_ms']:>9.2f}"
               f"{r['target_ms']:>8.1f}  {'yes' if r['met'] else 'no'}")
+    print(f"load average (1 min) {load}")
     print(f"-> {out}")
     return 0
 

@@ -202,6 +202,7 @@ obstacle_detection:
       fit_dense_range_m: 20.0
       column_height_m: 0.05        # candidate with raised points above it in its cell: wall foot
       column_top_m: 2.0
+      column_relative: true        # ... also from a candidate below the road line (one raised pt)
       step_height_m: 0.0           # > 0: candidates above their 3x3 cells' lowest point (off)
       step_cell_m: 0.25
       step_extent_m: 60.0

@@ -24,9 +24,10 @@ Two methods, selected by :attr:`GroundConfig.method`:
     pitch deviates from its neighbours' median is replaced by it; an unsupported
     sector continues its own line (borrows its neighbours' before it has any road;
     with ``level_start`` the first band starts from the level road under the vehicle);
-    ground candidates at the foot of a vertical surface (``column_height_m``) are not
-    ground; with a ring field, candidates a ring shows above the road beyond 20 m
-    (``occluder_height_m``) or on a curb face nearer (``face_min_m``) are not. A slope
+    ground candidates at the foot of a vertical surface (``column_height_m``; also when the
+    foot lies below the road line, ``column_relative``) are not ground; with a ring field,
+    candidates a ring shows above the road beyond 20 m (``occluder_height_m``) or on a
+    curb face nearer (``face_min_m``) are not. A slope
     ahead, a roll of the vehicle (left and right sectors see different slopes) and a curb
     (a 0.15 m step, inside the tolerance) are followed.
 
@@ -142,6 +143,12 @@ class GroundConfig:
     column_top_m: float = 2.0
     """Only points up to this height above the road make a column (not a tunnel ceiling
     or a tree canopy over the road)."""
+    column_relative: bool = True
+    """A candidate below the road line whose cell holds a point above the band counts the
+    points more than ``ground_tolerance_m + column_height_m`` above itself too (at least
+    two make the column): where the road line runs above a wall's foot (a bumper scanner's
+    sector without road returns, continued level), the wall's lowest rings lie in or below
+    the road band and only its top ring rises past it; False: from the road line only."""
     step_height_m: float = 0.0
     """Ground candidates more than this above the lowest point around their cell are not
     ground (curb faces; also sidewalk edges, so off by default); 0 disables."""
@@ -278,7 +285,7 @@ def _height_and_pitch(
     sel = (ax > 1.0) & (ax < x_max_m) & (zl < -prior_m + search_m + 0.5)
     x, z = pts[lane[sel], 0].astype(np.float64), zl[sel]
     if x.size > max_points:  # subsample: the fit needs a few hundred points
-        pick = np.random.default_rng(0).random(x.size) < max_points / x.size
+        pick = _uniform(x.size) < max_points / x.size
         x, z = x[pick], z[pick]
     if x.size < min_points:
         return float(prior_m), None
@@ -339,7 +346,7 @@ def classify_ground(
     sub = None if keep.all() else np.flatnonzero(keep)
     res = classify_subset(pts, valid, sub, config, reflectance=reflectance,
                           sensor_height_m=sensor_height_m, ring=ring,
-                          frame_index=frame_index)
+                          frame_index=frame_index, sub_mask=None if sub is None else keep)
     if sub is not None:
         is_ground = np.zeros(n, dtype=bool)
         height = np.full(n, np.nan, dtype=res.height_m.dtype)
@@ -357,12 +364,14 @@ def classify_subset(
     reflectance: np.ndarray | None = None, sensor_height_m: float | None = None,
     ring: np.ndarray | None = None, frame_index: np.ndarray | None = None,
     columns: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    sub_mask: np.ndarray | None = None,
 ) -> GroundResult:
     """:func:`classify_ground` of the points ``sub`` (indices of valid points of ``pts``;
     None: all points, all valid): the result's ``is_ground`` / ``height_m`` (in the points'
     precision) / ``valid`` are over ``sub`` only. The sensor height and the occluder test still use
     the whole cloud. ``columns``: ``(x, y, z)`` of the ``sub`` points as contiguous
-    arrays (:func:`_columns`) when the caller has them (no second gather)."""
+    arrays (:func:`_columns`) when the caller has them (no second gather); ``sub_mask``
+    the (N,) mask of ``sub``."""
     prior = config.sensor_height_m if sensor_height_m is None else float(sensor_height_m)
     if config.estimate_sensor_height:
         # (non-finite points fail every comparison of the corridor selection)
@@ -376,6 +385,7 @@ def classify_subset(
     refl = reflectance
     if refl is not None and sub is not None:
         refl = np.asarray(refl).reshape(-1)[sub]
+    polar = None
     if config.method == "zvar":
         res = zvar_ground(np.stack([x, y, z], axis=1), config, valid=np.ones(m, dtype=bool),
                           sensor_height_m=h)
@@ -385,7 +395,8 @@ def classify_subset(
         if config.use_reflectance and refl is not None:
             bright = np.nan_to_num(np.asarray(refl, dtype=float).reshape(-1), nan=0.0) \
                 > config.reflectance_threshold
-        res = _line_sweep(x, y, z, config, bright, h, lane_tan)
+        polar = _polar(x, y)
+        res = _line_sweep(x, y, z, config, bright, h, lane_tan, polar)
     if config.step_height_m > 0.0:
         z_local = np.where(res.height_m < config.column_top_m, res.height_m, np.nan)
         local = local_structure_points(np.stack([x, y], axis=1), z_local, res.is_ground,
@@ -405,16 +416,25 @@ def classify_subset(
         x_min = None
         if sub is not None:
             x_min = float(x.min()) - 5.0 if m else None
-        occ, face = _ring_tests(pts, valid, ring, frame_index, config, x_min, do_occ, do_face)
+        if polar is not None and x.dtype == np.float32:
+            # the region's returns with the line sweep's range and azimuth (the same single
+            # precision values); only ground candidates can be curb faces
+            occ_in, face_in = _ring_tests_sub(
+                pts, valid, ring, frame_index, config, x_min, do_occ, do_face,
+                np.arange(pts.shape[0]) if sub is None else sub, sub_mask, x, z, *polar,
+                res.is_ground)
+        else:
+            occ, face = _ring_tests(pts, valid, ring, frame_index, config, x_min, do_occ,
+                                    do_face)
+            occ_in, face_in = (occ, face) if sub is None else (occ[sub], face[sub])
     if do_face:
         # a curb face: no road, and no obstacle either (a NaN height keeps it out of the
         # grid); nearer than face_max_range_m, where the occluder test does not look
-        face_in = (face if sub is None else face[sub]) & res.is_ground
+        face_in = face_in & res.is_ground
         res.is_ground &= ~face_in
         res.height_m[face_in] = np.nan
         res.profile["n_face_points"] = int(np.count_nonzero(face_in))
     if do_occ:
-        occ_in = occ if sub is None else occ[sub]
         hit = occ_in & res.is_ground
         res.is_ground &= ~occ_in
         # an occluder is above the road by at least the tolerance (the grid counts it)
@@ -468,55 +488,166 @@ def _ring_tests(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
     ring = np.asarray(ring).reshape(-1)
     if ring.size != n or n == 0:
         return occ, face
-    with np.errstate(invalid="ignore"):
-        sel = valid & (pts[:, 2] < 0.0)
-        if x_min_m is not None:     # only points ahead of x_min_m are tested and used
-            sel &= pts[:, 0] >= x_min_m
-        if ring.dtype.kind == "f":  # a float ring field: NaN rings take no part
-            sel &= np.isfinite(ring)
-    idx = np.flatnonzero(sel)
+    idx = np.flatnonzero(_ring_selection(pts, valid, ring, x_min_m))
     if idx.size < 3:
         return occ, face
     # single precision is plenty for 1-degree bins and decimetre heights
     x, y, z = (c.astype(np.float32, copy=False) for c in _columns(pts, idx))
-    r = np.sqrt(x * x + y * y)
-    grp = ring[idx].astype(np.int64)
-    if grp.min() < 0 or grp.max() > 4095:       # not a small ring index: renumber
-        grp = np.unique(grp, return_inverse=True)[1].reshape(-1)
-    if frame_index is not None and np.asarray(frame_index).size == n:
-        fr = np.asarray(frame_index).reshape(-1)[idx]
-        fr = np.nan_to_num(fr, nan=-1.0).astype(np.int64) if fr.dtype.kind == "f" else \
-            fr.astype(np.int64)
-        if fr.min() < 0 or fr.max() > 255:
-            fr = np.unique(fr, return_inverse=True)[1].reshape(-1)
-        grp = grp + (int(grp.max()) + 1) * fr
+    part = _RingPart(np.sqrt(x * x + y * y), None, z, ring[idx],
+                     None if frame_index is None or np.asarray(frame_index).size != n
+                     else np.asarray(frame_index).reshape(-1)[idx], x, y)
+    flags = _ring_core([part], config, occluders, faces)[0]
+    if flags is not None:
+        occ[idx], face[idx] = flags
+    return occ, face
+
+
+def _ring_tests_sub(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
+                    frame_index: np.ndarray | None, config: GroundConfig,
+                    x_min_m: float | None, occluders: bool, faces: bool,
+                    sub: np.ndarray, in_sub: np.ndarray | None, x: np.ndarray,
+                    z: np.ndarray, r: np.ndarray, az: np.ndarray, tested: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_ring_tests` of the classified region ``sub`` (valid points, single precision
+    columns ``x``, ``z``, their range ``r`` and azimuth ``az`` from the line sweep; ``in_sub``
+    its (N,) mask, None: built here): masks over ``sub``. The cloud's other returns are
+    gathered and take part as returns (farthest returns, ring spread); only ``tested``
+    points of ``sub`` (the ground candidates) can be curb faces."""
+    m = sub.size
+    occ = np.zeros(m, dtype=bool)
+    face = np.zeros(m, dtype=bool)
+    n = pts.shape[0]
+    ring = np.asarray(ring).reshape(-1)
+    if ring.size != n or m == 0:
+        return occ, face
+    if in_sub is None:
+        in_sub = np.zeros(n, dtype=bool)
+        in_sub[sub] = True
+    with np.errstate(invalid="ignore"):
+        s_sel = z < 0.0
+        if x_min_m is not None:
+            s_sel &= x >= x_min_m
+    k_in = np.flatnonzero(s_sel)
+    ring_in = ring[sub[k_in]]
+    if ring.dtype.kind == "f":
+        ok = np.isfinite(ring_in)
+        k_in, ring_in = k_in[ok], ring_in[ok]
+    out = np.flatnonzero(~in_sub)       # the cloud's other returns
+    if 4 * out.size < n:                # (few: test them only)
+        out = out[_ring_selection(pts[out], valid[out], ring[out], x_min_m)]
+    else:
+        out = np.flatnonzero(_ring_selection(pts, valid, ring, x_min_m) & ~in_sub)
+    if k_in.size + out.size < 3:
+        return occ, face
+    fr_all = None if frame_index is None or np.asarray(frame_index).size != n else \
+        np.asarray(frame_index).reshape(-1)
+    xo, yo, zo = (c.astype(np.float32, copy=False) for c in _columns(pts, out))
+    parts = [_RingPart(r[k_in], az[k_in], z[k_in], ring_in,
+                       None if fr_all is None else fr_all[sub[k_in]], tested=tested[k_in]),
+             _RingPart(np.sqrt(xo * xo + yo * yo), None, zo, ring[out],
+                       None if fr_all is None else fr_all[out], xo, yo, flagged=False)]
+    flags = _ring_core(parts, config, occluders, faces)[0]
+    if flags is not None:
+        occ[k_in], face[k_in] = flags
+    return occ, face
+
+
+def _ring_selection(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
+                    x_min_m: float | None) -> np.ndarray:
+    """The returns the ring tests use: valid, below the sensor origin (z < 0), ahead of
+    ``x_min_m`` (the region of interest's rear edge minus the window), a finite ring."""
+    with np.errstate(invalid="ignore"):
+        sel = valid & (pts[:, 2] < 0.0)
+        if x_min_m is not None:
+            sel &= pts[:, 0] >= x_min_m
+        if ring.dtype.kind == "f":  # a float ring field: NaN rings take no part
+            sel &= np.isfinite(ring)
+    return sel
+
+
+@dataclass
+class _RingPart:
+    """Returns of the ring tests, in one or more parts (the classified region, the rest):
+    range ``r``, azimuth ``az`` (None: from ``x``, ``y``), ``z`` (single precision), the ring
+    and source frame values; ``flagged``: this part's points are tested (``tested``: only
+    these of them can be faces)."""
+
+    r: np.ndarray
+    az: np.ndarray | None
+    z: np.ndarray
+    ring: np.ndarray
+    frame: np.ndarray | None
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
+    tested: np.ndarray | None = None
+    flagged: bool = True
+
+
+def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) -> list:
+    """The occluder and face tests over the returns of ``parts`` (one grouping by (source
+    frame, ring) over all parts): per part ``(occ, face)`` masks over its returns, None for
+    a part that is not flagged (or when there is nothing to test)."""
+    none = [None] * len(parts)
+    grps = [p.ring.astype(np.int64) for p in parts]
+    g_min = min(int(g.min()) if g.size else 0 for g in grps)
+    g_max = max(int(g.max()) if g.size else 0 for g in grps)
+    if g_min < 0 or g_max > 4095:       # not a small ring index: renumber (all parts)
+        grps = _renumber(grps)
+        g_max = max(int(g.max()) if g.size else 0 for g in grps)
+    if parts[0].frame is not None:
+        frs = []
+        for p in parts:
+            fr = p.frame
+            frs.append(np.nan_to_num(fr, nan=-1.0).astype(np.int64) if fr.dtype.kind == "f"
+                       else fr.astype(np.int64))
+        f_min = min(int(f.min()) if f.size else 0 for f in frs)
+        f_max = max(int(f.max()) if f.size else 0 for f in frs)
+        if f_min < 0 or f_max > 255:
+            frs = _renumber(frs)
+        grps = [g + (g_max + 1) * f for g, f in zip(grps, frs)]
     # the returns beyond the tested range's start give the farthest return per bin (a
     # nearer one is never farther than a tested point); all returns of the rings that
     # have such returns tell which bins have a return at all (a steep ring that meets the
     # road within the range has nothing to test and is skipped, unless the face test
     # needs every ring)
-    is_far = r >= config.occluder_min_range_m
-    occluders = occluders and bool(is_far.any())
+    is_far = [p.r >= config.occluder_min_range_m for p in parts]
+    occluders = occluders and any(bool(f.any()) for f in is_far)
     if not (occluders or faces):
-        return occ, face
-    if faces:
-        use = np.arange(idx.size)
-    else:
-        ring_far = np.bincount(grp[is_far], minlength=int(grp.max()) + 1) > 0
-        use = np.flatnonzero(ring_far[grp])
-    is_far_u = is_far[use]
-    use = np.concatenate([use[is_far_u], use[~is_far_u]])   # the far ones first
-    far_pts = use[: int(np.count_nonzero(is_far_u))]
-    grp = grp[use]
+        return none
+    n_grp = max(int(g.max()) if g.size else 0 for g in grps) + 1
+    rs = [p.r for p in parts]
+    zs = [p.z for p in parts]
+    azs = [p.az for p in parts]
+    sizes = [g.size for g in grps]
+    uses = [None] * len(parts)
+    if not faces:
+        ring_far = np.zeros(n_grp, dtype=bool)
+        for g, f in zip(grps, is_far):
+            ring_far[g[f]] = True
+        for i, p in enumerate(parts):
+            use = np.flatnonzero(ring_far[grps[i]])
+            if use.size < grps[i].size:     # only the rings with far returns
+                uses[i] = use
+                grps[i], rs[i], zs[i], is_far[i] = (a[use] for a in (grps[i], rs[i], zs[i],
+                                                                     is_far[i]))
+                azs[i] = _atan2(p.y[use], p.x[use]) if azs[i] is None else azs[i][use]
     n_bins = 360
-    abin = np.minimum(((_atan2(y[use], x[use]) + np.float32(math.pi))
-                       * np.float32(n_bins / (2.0 * math.pi))).astype(np.int64), n_bins - 1)
-    n_grp = int(grp.max()) + 1
-    cell = grp * n_bins + abin
+    cells = []
+    for i, p in enumerate(parts):
+        if azs[i] is None:
+            azs[i] = _atan2(p.y, p.x)
+        abin = ((azs[i] + np.float32(math.pi))
+                * np.float32(n_bins / (2.0 * math.pi))).astype(np.int64)
+        np.minimum(abin, n_bins - 1, out=abin)
+        abin += grps[i] * n_bins
+        cells.append(abin)
     near_gap = None
     if config.occluder_gap_far:
         # no return at all in a bin between bins with returns: the rays went beyond range
-        has = (np.bincount(cell, minlength=n_grp * n_bins) > 0).reshape(n_grp, n_bins)
+        has = np.zeros(n_grp * n_bins, dtype=bool)
+        for c in cells:
+            has[c] = True
+        has = has.reshape(n_grp, n_bins)
         inner = (np.cumsum(has, axis=1) > 0) & (np.cumsum(has[:, ::-1], axis=1)[:, ::-1] > 0)
         gap = inner & ~has
         gh = max(int(round(config.occluder_gap_window_deg)), 0)
@@ -525,8 +656,9 @@ def _ring_tests(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
 
     # the farthest return per (group, bin), from all used returns: the occluder's (far
     # returns only) is the same where it reaches occluder_min_range_m, else none
-    far_bin = np.zeros(n_grp * n_bins, dtype=np.float32)
-    np.maximum.at(far_bin, cell, r[use])
+    far_bin = np.zeros(n_grp * n_bins, dtype=rs[0].dtype)   # (r's dtype object: the fast
+    for c, r in zip(cells, rs):                              # path of ufunc.at)
+        np.maximum.at(far_bin, c, r.astype(far_bin.dtype, copy=False))
 
     def farthest(far, window_deg):
         """Farthest return within ±window (gaps: beyond range)."""
@@ -537,44 +669,75 @@ def _ring_tests(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
             far = np.where(near_gap, np.maximum(far, config.occluder_gap_range_m), far)
         return far
 
-    def one_line(g, tan_e):
+    def one_line(gs, tans):
         """Groups whose returns lie on one elevation (a ring; a constant or broken ring
         field spreads over more than ~1 deg: no evidence, nothing flagged)."""
-        cnt = np.bincount(g, minlength=n_grp).astype(np.float64)
-        s1 = np.bincount(g, weights=tan_e, minlength=n_grp)
-        s2 = np.bincount(g, weights=tan_e.astype(np.float64) ** 2, minlength=n_grp)
+        cnt = sum(np.bincount(g, minlength=n_grp) for g in gs).astype(np.float64)
+        s1 = sum(np.bincount(g, weights=t, minlength=n_grp) for g, t in zip(gs, tans))
+        s2 = sum(np.bincount(g, weights=t.astype(np.float64) ** 2, minlength=n_grp)
+                 for g, t in zip(gs, tans))
         mean = s1 / np.maximum(cnt, 1.0)
         spread = np.sqrt(np.maximum(s2 / np.maximum(cnt, 1.0) - mean ** 2, 0.0))
         return spread <= _RING_MAX_SPREAD_TAN
 
+    out = [(np.zeros(g.size, dtype=bool), np.zeros(g.size, dtype=bool)) if p.flagged
+           else None for p, g in zip(parts, grps)]
     if occluders:
-        nf = far_pts.size
         far = farthest(np.where(far_bin >= config.occluder_min_range_m, far_bin,
                                 np.float32(0.0)), config.occluder_window_deg)
-        rf, zf = r[far_pts], z[far_pts]
-        tan_e = -zf / np.maximum(rf, 1e-6)
-        above = (far[cell[:nf]] - rf) * tan_e
-        g_far = grp[:nf]
-        flag = (one_line(g_far, tan_e)[g_far] & (rf <= config.occluder_max_range_m)
-                & (above > config.occluder_height_m))
-        occ[idx[far_pts[flag]]] = True
+        fps = [np.flatnonzero(f) for f in is_far]
+        tan_f = [-z[fp] / np.maximum(r[fp], 1e-6) for z, r, fp in zip(zs, rs, fps)]
+        g_far = [g[fp] for g, fp in zip(grps, fps)]
+        ok = one_line(g_far, tan_f)
+        for i, p in enumerate(parts):
+            if not p.flagged:
+                continue
+            fp, rf = fps[i], rs[i][fps[i]]
+            above = (far[cells[i][fp]] - rf) * tan_f[i]
+            flag = (ok[g_far[i]] & (rf <= config.occluder_max_range_m)
+                    & (above > config.occluder_height_m))
+            out[i][0][fp[flag]] = True
     if faces:
         far = farthest(far_bin, config.face_window_deg)
-        near = np.flatnonzero(r[use] < config.face_max_range_m)   # the tested returns
-        un = use[near]
-        rn, zn, gn = r[un], z[un], grp[near]
-        tan_e = -zn / np.maximum(rn, 1e-6)
-        above = (far[cell[near]] - rn) * tan_e
-        flag = (one_line(gn, tan_e)[gn] & (above >= config.face_min_m)
-                & (above <= config.face_max_m))
-        face[idx[un[flag]]] = True
-    return occ, face
+        # the ring statistics from the near returns; the tested ones among them
+        tan_all = [-z / np.maximum(r, 1e-6) for z, r in zip(zs, rs)]
+        is_near = [r < config.face_max_range_m for r in rs]
+        nears = [np.flatnonzero(m) for m in is_near]
+        ok = one_line([g[nr] for g, nr in zip(grps, nears)],
+                      [t[nr] for t, nr in zip(tan_all, nears)])
+        for i, p in enumerate(parts):
+            if not p.flagged:
+                continue
+            m = is_near[i] if p.tested is None else (is_near[i] & p.tested)
+            t = np.flatnonzero(m)
+            above = (far[cells[i][t]] - rs[i][t]) * tan_all[i][t]
+            flag = (ok[grps[i][t]] & (above >= config.face_min_m)
+                    & (above <= config.face_max_m))
+            out[i][1][t[flag]] = True
+    for i, use in enumerate(uses):      # back to all the part's returns
+        if use is not None and out[i] is not None:
+            full = (np.zeros(sizes[i], dtype=bool), np.zeros(sizes[i], dtype=bool))
+            full[0][use], full[1][use] = out[i]
+            out[i] = full
+    return out
+
+
+def _renumber(arrays: list) -> list:
+    """Consecutive indices 0..K-1 of the values of all ``arrays`` together."""
+    inv = np.unique(np.concatenate(arrays), return_inverse=True)[1].reshape(-1)
+    return np.split(inv, np.cumsum([a.size for a in arrays])[:-1])
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:
     """(N, 3) view of ``points`` in its own floating precision (other dtypes: float64)."""
     pts = np.asarray(points)
-    if pts.dtype not in (np.float32, np.float64):
+    if pts.dtype == np.float32:
+        # numpy's own dtype object (an equal one, e.g. from a structured field or a pickle,
+        # takes the slow path of ``np.maximum.at``: ~50x slower)
+        pts = pts.view(np.float32)
+    elif pts.dtype == np.float64:
+        pts = pts.view(np.float64)
+    else:
         pts = pts.astype(np.float64)
     return pts.reshape(-1, 3)
 
@@ -588,6 +751,14 @@ def _columns(pts: np.ndarray, idx: np.ndarray | None
     return tuple(pts[idx, k] for k in range(3))
 
 
+def _polar(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal range and azimuth in the columns' precision (single precision: the fast
+    ``sqrt`` / :func:`_atan2`; double: ``hypot`` / ``arctan2``)."""
+    if x.dtype == np.float32:
+        return np.sqrt(x * x + y * y), _atan2(y, x)
+    return np.hypot(x, y), np.arctan2(y, x)
+
+
 def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``arctan2(y, x)`` in single precision, from numpy's ``arctan`` of ``y / x`` (its
     float32 ``arctan`` is several times faster than ``arctan2``) and the quadrant; in
@@ -596,14 +767,29 @@ def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
         a = np.arctan(y / x)
-    neg = x < 0
-    if neg.any():
-        a[neg] += np.copysign(np.float32(math.pi), y[neg])
+    # the quadrant by arithmetic (boolean-indexed updates cost twice the arctan itself):
+    # + pi (the sign of y) where x < 0, + 0 elsewhere
+    corr = np.copysign(np.float32(math.pi), y)
+    corr *= x < 0
+    a += corr
     zero = x == 0
     if zero.any():   # y / 0: +-pi/2 from arctan(+-inf); the origin (0/0) is 0
         a[zero] = np.where(y[zero] == 0, np.float32(0.0),
                            np.copysign(np.float32(0.5 * math.pi), y[zero]))
     return a
+
+
+_UNIFORM = np.zeros(0)
+
+
+def _uniform(n: int) -> np.ndarray:
+    """``np.random.default_rng(0).random(n)`` (the fit subsample's fixed draws), from one
+    cached stream: the first ``n`` draws of a generator are those of a longer call."""
+    global _UNIFORM
+    if _UNIFORM.size < n:
+        _UNIFORM = np.random.default_rng(0).random(max(n, 2 * _UNIFORM.size, 1 << 17))
+        _UNIFORM.setflags(write=False)
+    return _UNIFORM[:n]
 
 
 def _band_index(r: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -621,31 +807,62 @@ def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.nd
     """The column test of :func:`local_structure_points` (``step_height_m`` off): ground
     candidates whose ``step_cell_m`` cell holds at least two points more than
     ``column_height_m`` above the candidates' band (``ground_tolerance_m``) and below
-    ``column_top_m``; cells cover ``|x|, |y| < step_extent_m``."""
+    ``column_top_m``. With ``column_relative`` a candidate below the road line also counts
+    the points more than that above itself, when its cell holds at least one point above
+    the band. Cells cover ``|x|, |y| < step_extent_m``."""
     out = np.zeros(x.size, dtype=bool)
+    if x.size == 0:
+        return out
     cell, ext = config.step_cell_m, config.step_extent_m
     n_side = int(math.ceil(2.0 * ext / cell))
     ft = x.dtype.type
     fx = (x + ft(ext)) / ft(cell)
     fy = (y + ft(ext)) / ft(cell)
+    rise = config.ground_tolerance_m + config.column_height_m
     with np.errstate(invalid="ignore"):
-        inside = (fx >= 0) & (fx < n_side) & (fy >= 0) & (fy < n_side)
-        raised = inside & (height > config.ground_tolerance_m + config.column_height_m) \
-            & (height < config.column_top_m)
-    if not raised.any():
-        return out
-    # cell indices (truncation is floor for these non-negative values), counted over the
-    # raised points' bounding cells only (not the whole extent's grid)
-    rx, ry = fx[raised].astype(np.int64), fy[raised].astype(np.int64)
+        inside = None           # (the usual case: the region of interest is inside)
+        if not (fx.min() >= 0 and fx.max() < n_side and fy.min() >= 0 and fy.max() < n_side):
+            inside = (fx >= 0) & (fx < n_side) & (fy >= 0) & (fy < n_side)
+        high = (height > rise) & (height < config.column_top_m)
+        if inside is not None:
+            high &= inside
+        hi_idx = np.flatnonzero(high)
+        if hi_idx.size == 0:
+            return out
+        # cell indices (truncation is floor for these non-negative values) within the
+        # raised points' bounding cells (not the whole extent's grid)
+        ix = fx.astype(np.int32)
+        iy = fy.astype(np.int32)
+    rx, ry = ix[hi_idx], iy[hi_idx]
     x0, y0 = int(rx.min()), int(ry.min())
-    w = int(ry.max()) - y0 + 1
-    cnt = np.bincount((rx - x0) * w + (ry - y0))
-    test = np.flatnonzero(inside & cand)
-    tx = fx[test].astype(np.int64) - x0
-    ty = fy[test].astype(np.int64) - y0
-    flat = tx * w + ty
-    hit = (tx >= 0) & (ty >= 0) & (ty < w) & (flat < cnt.size)
-    out[test[hit]] = cnt[flat[hit]] >= 2
+    nxb, w = int(rx.max()) - x0 + 1, int(ry.max()) - y0 + 1
+    ix -= x0
+    iy -= y0
+    in_box = (ix >= 0) & (ix < nxb) & (iy >= 0) & (iy < w)
+    if inside is not None:
+        in_box &= inside
+    ix *= w
+    ix += iy
+    flat_all = ix                                      # every point's cell in the box
+    n_cells = nxb * w
+    n_high = np.bincount(flat_all[hi_idx], minlength=n_cells)
+    test = np.flatnonzero(cand & in_box)
+    c_test = n_high[flat_all[test]]
+    out[test] = c_test >= 2
+    if config.column_relative:
+        # a candidate below the road line under one raised point: a second point more
+        # than `rise` above the candidate itself (the highest other point of its cell up
+        # to the band's top) makes the column
+        h_t = height[test]
+        one = np.flatnonzero((c_test == 1) & (h_t < 0))
+        if one.size:
+            with np.errstate(invalid="ignore"):
+                li = np.flatnonzero(in_box & (height <= rise))
+            hl = height[li]
+            low_max = np.full(n_cells, -np.inf, dtype=hl.dtype)   # (hl's dtype object:
+            np.maximum.at(low_max, flat_all[li], hl)             # ufunc.at's fast path)
+            t1 = test[one]
+            out[t1] = low_max[flat_all[t1]] > h_t[one] + rise
     return out
 
 
@@ -729,10 +946,12 @@ def line_sweep_ground(
 
 
 def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfig,
-                bright: np.ndarray | None, h: float, start_tan: float | None) -> GroundResult:
+                bright: np.ndarray | None, h: float, start_tan: float | None,
+                polar: tuple[np.ndarray, np.ndarray] | None = None) -> GroundResult:
     """:func:`line_sweep_ground` of valid points given as contiguous columns; the result's
     arrays are over these points. Single precision columns are worked in single precision
-    (the node's clouds: faster), double precision ones in double precision."""
+    (the node's clouds: faster), double precision ones in double precision.
+    ``polar``: the points' range and azimuth (:func:`_polar`) when the caller has them."""
     n = x.size
     edges = np.asarray(config.band_edges_m, dtype=float)
     n_bands = edges.size - 1
@@ -752,9 +971,7 @@ def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfi
                             np.zeros(0, dtype=bool), h, "line_sweep",
                             {"tan_pitch": tan_pitch, "z0": z0, "support": support})
     ft = x.dtype.type
-    single = x.dtype == np.float32
-    r = np.sqrt(x * x + y * y) if single else np.hypot(x, y)
-    az = _atan2(y, x) if single else np.arctan2(y, x)
+    r, az = _polar(x, y) if polar is None else polar
     sector = ((az + ft(math.pi)) / ft(2.0 * math.pi) * n_sectors).astype(np.intp)
     np.minimum(sector, n_sectors - 1, out=sector)
     band = _band_index(r, edges)
@@ -766,7 +983,7 @@ def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfi
     n_near = int(np.count_nonzero(near))
     budget = max(config.fit_max_points - (n - n_near), config.fit_max_points // 4)
     if n_near > budget:
-        keep_fit = ~near | (np.random.default_rng(0).random(n) < budget / n_near)
+        keep_fit = ~near | (_uniform(n) < budget / n_near)
         fit = np.flatnonzero(keep_fit)
         order = fit[np.argsort(band[fit], kind="stable")]   # small ints: a radix sort
     else:

@@ -292,7 +292,8 @@ def detect_obstacles(
     x, y, z = _columns(pts, sub)
     ground_sub = classify_subset(pts, valid, sub, config.ground, reflectance=reflectance,
                                  sensor_height_m=sensor_height_m, ring=point_ring,
-                                 frame_index=point_age, columns=(x, y, z))
+                                 frame_index=point_age, columns=(x, y, z),
+                                 sub_mask=None if sub is None else keep)
     is_ground, hgt = ground_sub.is_ground, ground_sub.height_m
     ground = _full_ground(ground_sub, n, sub, valid)
     age = None
@@ -310,25 +311,34 @@ def detect_obstacles(
     ft = x.dtype.type
     fx = (x - ft(config.x_min_m)) / ft(config.cell_length_m)
     fy = (y + ft(config.lateral_m)) / ft(config.cell_width_m)
-    ii = np.flatnonzero((fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny))
-    if ii.size == 0:
+    inside = (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)
+    if not inside.any():
         return empty
-    flat = fx[ii].astype(np.int64) * ny + fy[ii].astype(np.int64)
-    seen = np.bincount(flat, minlength=nx * ny) > 0
+    # the cell of every classified point, nx * ny (one cell past the grid) outside it: no
+    # gathers of the grid's points (the region of interest is about the grid)
+    n_cells = nx * ny
+    with np.errstate(invalid="ignore"):
+        flat = fx.astype(np.int64)
+        flat *= ny
+        flat += fy.astype(np.int64)
+    flat[~inside] = n_cells
+    seen = np.bincount(flat, minlength=n_cells + 1)[:n_cells] > 0
     grid.reshape(-1)[seen] = GRID_FREE
 
     # A cell whose structure rises continuously past max_height_m (a wall, a pole, a
     # tree) is no obstacle cell. Points at or above max_height_m over a gap (a tunnel
     # ceiling or a canopy over a car) are overhead structure: they are ignored.
-    ng = ~is_ground[ii]
-    h_in = hgt[ii]
-    low = ng & (h_in < config.max_height_m)
-    top = np.bincount(flat[ng & (h_in >= config.max_height_m)], minlength=nx * ny) > 0
-    upper = np.bincount(flat[low & (h_in >= config.max_height_m - config.tall_band_m)],
-                        minlength=nx * ny) > 0
-    ci = ii[low]                 # non-ground points below max_height_m in the grid
-    flat_ci = flat[low]
-    count = np.bincount(flat_ci, minlength=nx * ny)
+    ng = ~is_ground
+    with np.errstate(invalid="ignore"):
+        low = ng & (hgt < config.max_height_m)
+        top = np.bincount(flat[ng & (hgt >= config.max_height_m)],
+                          minlength=n_cells + 1)[:n_cells] > 0
+        upper = np.bincount(flat[low & (hgt >= config.max_height_m - config.tall_band_m)],
+                            minlength=n_cells + 1)[:n_cells] > 0
+    low &= inside
+    ci = np.flatnonzero(low)     # non-ground points below max_height_m in the grid
+    flat_ci = flat[ci]
+    count = np.bincount(flat_ci, minlength=n_cells)
     dense = count >= _cell_thresholds(config, thr)
     age_ci = None if age is None else age[ci]
     if config.recent_frames > 0 and age_ci is not None and n_frames > config.recent_frames:

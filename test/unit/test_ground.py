@@ -306,7 +306,8 @@ def test_column_test_matches_local_structure_points():
     res = classify_ground(scan.points, dataclasses.replace(cfg, column_height_m=0.0))
     h = res.height_m.astype(np.float64)
     x, y = (scan.points[:, k].astype(np.float32) for k in range(2))
-    got = _column_points(x, y, res.height_m.astype(np.float32), res.is_ground, cfg)
+    got = _column_points(x, y, res.height_m.astype(np.float32), res.is_ground,
+                         dataclasses.replace(cfg, column_relative=False))
     ref = local_structure_points(scan.points[:, :2], np.where(h < cfg.column_top_m, h, np.nan),
                                  res.is_ground, cfg.step_cell_m, cfg.step_extent_m, 0.0,
                                  cfg.column_height_m, cand_top=cfg.ground_tolerance_m)
@@ -351,3 +352,77 @@ def test_curb_faces_by_their_ring(pattern):
            for c in (cfg, dataclasses.replace(cfg, face_min_m=0.0))]
     assert det[0].n_objects == det[1].n_objects >= 1
     np.testing.assert_allclose(det[0].centers, det[1].centers, atol=1e-6)
+
+
+def test_relative_column_takes_a_wall_foot_below_the_road_line():
+    """A wall whose rings lie at -0.36, -0.08, 0.19 and 0.47 m around the road line (the line
+    runs above its foot): only the top ring rises past the band, so the plain column test
+    keeps the three lower rings as road; measured from a candidate below the line, the two
+    lower ones are a column (the one at 0.19 m is not below the line: plain test). A cell
+    without any point above the band (a dip in the road) and a flat road cell stay road."""
+    from lidar_registration.ground import _column_points
+
+    cfg = GroundConfig()
+    wall = [(10.1, 3.1, h) for h in (-0.36, -0.08, 0.19, 0.47)]
+    dip = [(12.1, -2.1, h) for h in (-0.30, -0.02, 0.10)]
+    road = [(5.1 + 0.05 * i, 0.1, 0.01 * (i % 3 - 1)) for i in range(4)]
+    pts = np.array(wall + dip + road, dtype=np.float32)
+    x, y, h = (np.ascontiguousarray(pts[:, k]) for k in range(3))
+    cand = h <= cfg.ground_tolerance_m
+    rel = _column_points(x, y, h, cand, cfg)
+    plain = _column_points(x, y, h, cand, dataclasses.replace(cfg, column_relative=False))
+    assert rel.tolist() == [True, True, False, False] + [False] * 3 + [False] * 4
+    assert not plain.any()
+    # two raised points in the cell: the plain test flags every candidate of it, both agree
+    h2 = h.copy()
+    h2[2] = 0.3
+    assert _column_points(x, y, h2, h2 <= 0.2, cfg)[:2].all()
+    assert np.array_equal(_column_points(x, y, h2, h2 <= 0.2, cfg)[:2],
+                          _column_points(x, y, h2, h2 <= 0.2,
+                                         dataclasses.replace(cfg, column_relative=False))[:2])
+
+
+def test_region_ring_tests_equal_the_whole_cloud_ones():
+    """The ring tests of the classified region with the line sweep's range and azimuth (the
+    node's path: the cloud's other returns gathered as a second part) flag exactly what the
+    whole-cloud tests flag there; only the region's candidates can be faces."""
+    from lidar_registration.ground import _polar, _ring_tests, _ring_tests_sub
+
+    scene = Scene(boxes=[CAR, Box(30.0, -3.0, 4.5, 1.8, 1.5, label=1001)], curb_y_m=4.0)
+    scan = scene.scan("vlp16", noise_m=0.02)
+    pts = scan.points.astype(np.float32)
+    valid = np.ones(len(pts), dtype=bool)
+    cfg = _cfg("vlp16")
+    sub = np.flatnonzero(np.abs(pts[:, 1]) < 12.0)
+    x, y, z = (np.ascontiguousarray(pts[sub, k]) for k in range(3))
+    frame = np.arange(len(pts)) % 2          # two "source frames"
+    for fr in (None, frame):
+        ref = _ring_tests(pts, valid, scan.ring, fr, cfg, -5.0, True, True)
+        got = _ring_tests_sub(pts, valid, scan.ring, fr, cfg, -5.0, True, True, sub, None,
+                              x, z, *_polar(x, y), np.ones(sub.size, dtype=bool))
+        assert ref[1].sum() > 20 and ref[0].sum() > 0
+        assert np.array_equal(ref[0][sub], got[0]) and np.array_equal(ref[1][sub], got[1])
+    tested = np.zeros(sub.size, dtype=bool)
+    tested[::2] = True
+    part = _ring_tests_sub(pts, valid, scan.ring, None, cfg, -5.0, True, True, sub, None,
+                           x, z, *_polar(x, y), tested)
+    ref = _ring_tests(pts, valid, scan.ring, None, cfg, -5.0, True, True)
+    assert np.array_equal(part[1], ref[1][sub] & tested)
+    assert np.array_equal(part[0], ref[0][sub])
+
+
+def test_fit_subsample_draws_and_canonical_dtype():
+    """The cached subsample draws are those of a fresh generator; an equal but distinct
+    float32 dtype object (a structured field's, a pickle's) is replaced by numpy's own (the
+    fast path of ``np.maximum.at`` needs it), without a copy."""
+    import pickle
+
+    from lidar_registration.ground import _as_points, _uniform
+
+    for n in (10, 5000, 300_000, 17):
+        assert np.array_equal(_uniform(n), np.random.default_rng(0).random(n))
+    dt = pickle.loads(pickle.dumps(np.dtype(np.float32)))
+    a = np.zeros((4, 3), dtype=dt)
+    assert a.dtype == np.float32 and a.dtype is not np.dtype(np.float32)
+    v = _as_points(a)
+    assert v.dtype is np.dtype(np.float32) and np.shares_memory(v, a)
