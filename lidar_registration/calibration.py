@@ -27,6 +27,13 @@ line of sight); the equations of both kinds are weighted by ``1 / sigma``. After
 adjustment, plane points with residuals beyond ``reject_k`` times their RMS, or further
 than half the plate diagonal from the plate centre in the plane, are rejected (neighbouring
 bright returns inside the gate) and the adjustment is repeated once.
+
+The trajectory's own pose error at each static scene is seen by the targets like a mounting
+error. ``scene_poses=True`` adjusts it as a random effect (6 pose parameters per scene with
+the trajectory's sigma as prior), so a scene's position error is not fitted by turning the
+boresight; what all scenes of one drive share (the filter's tilt / heading error) cannot be
+separated from the mounting by any adjustment of that drive: :func:`combine_sessions`
+averages independent calibration drives with a consistency test.
 """
 
 from __future__ import annotations
@@ -42,7 +49,8 @@ from scipy.spatial.transform import Rotation
 from lidar_registration.georeference import CalibrationConfig
 from lidar_registration.se3 import PoseTrajectory
 
-__all__ = ["CalibrationResult", "ControlObservations", "PlaneObservations", "calibrate"]
+__all__ = ["CalibrationResult", "ControlObservations", "PlaneObservations", "calibrate",
+           "combine_sessions"]
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +239,13 @@ class CalibrationResult:
     #: plane observations: per target id, [used points, rejected points, rms residual (m)]
     plane_residuals: dict = field(default_factory=dict)
     n_plane_points: int = 0
+    #: with scene_poses: per scene, the adjusted trajectory pose correction in the scene's
+    #: base frame [dx, dy, dz (m), about x, y, z (deg)] (``t + R dp``, ``R Exp(dtheta)``)
+    scene_corrections: np.ndarray | None = None
+
+    def _sig6(self) -> np.ndarray:
+        return np.r_[np.asarray(self.sigma["lever_arm_m"], float),
+                     np.asarray(self.sigma["boresight_rpy_deg"], float)]
 
     def as_yaml_dict(self) -> dict:
         """The calibration YAML (DEVELOPING.md keys) plus an ``adjustment`` section."""
@@ -251,9 +266,19 @@ class CalibrationResult:
             "plane_points": int(self.n_plane_points),
             "parameters": int(self.n_parameters),
             "converged": bool(self.success),
+            # lever arm x, y, z (m), boresight roll, pitch, yaw (deg): total covariance
+            # (what `calibrate --combine` weights independent sessions with)
+            "covariance_lever_m_boresight_deg": [
+                [float(v) for v in row] for row in (self.correlation[:6, :6] * np.outer(
+                    self._sig6(), self._sig6()))],
             "target_ids": [int(i) for i in self.target_ids],
             "residuals_m": [[round(float(x), 5) for x in r] for r in res],
         }
+        if self.scene_corrections is not None:
+            d["adjustment"]["scene_pose_corrections"] = {
+                "columns": "per scene, base frame: dx, dy, dz (m), about x, y, z (deg)",
+                **{k: [round(float(v), 6) for v in row]
+                   for k, row in enumerate(self.scene_corrections)}}
         if self.plane_residuals:
             d["adjustment"]["plane_targets"] = {
                 "columns": "target id: [points used, points rejected, rms point-to-plane (m)]",
@@ -263,7 +288,11 @@ class CalibrationResult:
 
 
 def _map_points(params: np.ndarray, stamps_ns: np.ndarray, points_lidar: np.ndarray,
-                traj: PoseTrajectory, with_clock: bool, clock0: float) -> np.ndarray:
+                traj: PoseTrajectory, with_clock: bool, clock0: float,
+                scene_pose: tuple | None = None) -> np.ndarray:
+    """Georeferenced points; ``scene_pose`` = (scene index per point (P,), corrections
+    (S, 6): map-frame position (m) and attitude (rad) of each scene's trajectory pose,
+    ``t -> t + dp``, ``R -> Exp(dtheta) R``)."""
     lever = params[0:3]
     R_bore = Rotation.from_euler("xyz", params[3:6], degrees=True)
     dt = params[6] if with_clock else clock0
@@ -272,7 +301,18 @@ def _map_points(params: np.ndarray, stamps_ns: np.ndarray, points_lidar: np.ndar
     t_u, inv = np.unique(t, return_inverse=True)
     rot, trans, _ = traj.interpolate(t_u)
     q = R_bore.apply(points_lidar) + lever
-    return trans[inv] + rot[inv].apply(q) if len(t_u) < len(t) else trans + rot.apply(q)
+    p = trans[inv] + rot[inv].apply(q) if len(t_u) < len(t) else trans + rot.apply(q)
+    if scene_pose is None:
+        return p
+    sc, corr = scene_pose
+    # p = t + dp + Exp(dtheta) R q = p + dp + (Exp(dtheta) - I)(p - t)
+    rel = p - (trans[inv] if len(t_u) < len(t) else trans)
+    d_rot = Rotation.from_rotvec(corr[:, 3:6])
+    out = p + corr[sc, 0:3]
+    for k in range(len(corr)):                       # a few scenes: one rotation each
+        sel = sc == k
+        out[sel] += d_rot[k].apply(rel[sel]) - rel[sel]
+    return out
 
 
 def _plane_sigma(x, planes, traj, with_clock, clock0) -> np.ndarray:
@@ -285,8 +325,9 @@ def _plane_sigma(x, planes, traj, with_clock, clock0) -> np.ndarray:
     return planes.sigma_m * np.maximum(cos_i, 0.3)
 
 
-def _plane_residuals(x, planes, traj, with_clock, clock0) -> np.ndarray:
-    p = _map_points(x, planes.stamps_ns, planes.points_lidar, traj, with_clock, clock0)
+def _plane_residuals(x, planes, traj, with_clock, clock0, scene_pose=None) -> np.ndarray:
+    p = _map_points(x, planes.stamps_ns, planes.points_lidar, traj, with_clock, clock0,
+                    scene_pose)
     return np.einsum("ij,ij->i", planes.normals_map, p - planes.centers_map)
 
 
@@ -318,11 +359,19 @@ def _pose_jacobian(x, obs, W, planes, traj, with_clock, clock0,
     return np.vstack(rows), np.concatenate(stamps)
 
 
+def _scene_sigma(pose_sigma, stamps_ns: np.ndarray) -> np.ndarray:
+    """(6,) prior sigma [m, m, m, rad, rad, rad] of one scene (observations ``stamps_ns``)."""
+    sd = np.asarray(pose_sigma(int(np.mean(stamps_ns))) if callable(pose_sigma)
+                    else pose_sigma, float).reshape(6)
+    return np.r_[sd[:3], np.radians(sd[3:])]
+
+
 def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
               initial: CalibrationConfig | None = None, estimate_clock_offset: bool = False,
               loss: str = "linear", planes: PlaneObservations | None = None,
               point_sigma_m: float = 1.0, reject_k: float = 4.0,
-              pose_sigma=None) -> CalibrationResult:
+              pose_sigma=None, scene_poses: bool = False,
+              pose_correlation=0.0) -> CalibrationResult:
     """Least-squares adjustment of lever arm and boresight (and clock offset).
 
     ``obs``: point / centroid control observations (or None); ``planes``: returns on
@@ -339,6 +388,21 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
     dpose`` is propagated, so the sigmas say how well the calibration is known, not only
     how well the targets were measured (these errors pass 1:1 into the calibration:
     averaging needs several scenes).
+    ``scene_poses`` (needs ``pose_sigma``): the scene pose errors as random effects: each
+    scene gets a pose correction in its base frame (``t + R dp``, ``R Exp(dtheta)``: 6
+    parameters) with the prior ``pose_sigma`` (given about E, N, U; rotated to the scene's
+    base axes), adjusted together with the calibration. The targets then fix each scene's
+    LiDAR pose, the correction takes what is the scene's own trajectory error, and the
+    calibration is the prior-weighted mean of the scenes' mountings; a scene's position
+    error no longer leaks into the boresight (nor its attitude error into the lever arm)
+    through the misfit of one mounting to all scenes. The covariance is that of the joint
+    adjustment (priors included), i.e. the total; ``targets_only_*`` keeps the poses fixed.
+    ``pose_correlation`` (scalar or (6,) per component, 0 <= rho < 1; with ``scene_poses``):
+    the correlation of one base-frame component between the scenes of the drive (the
+    filter's accelerometer / gyro bias estimates carry the same tilt and heading error from
+    stop to stop, fixed to the vehicle); the prior is then ``C[k, l] = sigma_k sigma_l (rho +
+    (1 - rho) delta_kl)`` per component: the common part ``rho sigma^2`` is the same as a
+    boresight error and does not average out over the scenes (only over repeated drives).
     Raises ``ValueError`` when there are fewer observation equations than parameters or
     observations fall outside the trajectory.
     """
@@ -350,6 +414,11 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
                                    np.zeros((0, 3)))
     if not point_sigma_m > 0:
         raise ValueError("point_sigma_m must be > 0")
+    if scene_poses and pose_sigma is None:
+        raise ValueError("scene_poses needs pose_sigma (the prior of each scene's pose)")
+    rho = np.broadcast_to(np.asarray(pose_correlation, float), (6,)).copy()
+    if not (np.isfinite(rho).all() and (rho >= 0).all() and (rho < 1).all()):
+        raise ValueError("pose_correlation must be in [0, 1)")
     n_par = 7 if estimate_clock_offset else 6
     m = len(obs.stamps_ns)
     W = obs.residual_basis() / point_sigma_m
@@ -370,33 +439,119 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
     if estimate_clock_offset:
         scale = np.r_[scale, 1e-3]
 
+    def scenes(pl: PlaneObservations):
+        """Scene index of each observation and plane point, (S, 6) prior sigmas about the
+        base axes of each scene and (S, 3, 3) the scene's ``R_map_base``."""
+        st = np.r_[obs.stamps_ns, pl.stamps_ns]
+        sc = _scene_of(st)
+        if not (scene_poses and len(sc)):
+            return sc[:m], sc[m:], np.zeros((0, 6)), np.zeros((0, 3, 3))
+        n_s = sc.max() + 1
+        sd_map = np.array([_scene_sigma(pose_sigma, st[sc == k]) for k in range(n_s)])
+        if not (np.isfinite(sd_map).all() and (sd_map > 0).all()):
+            raise ValueError("scene_poses: the scene pose sigmas must be finite and > 0")
+        t_mid = np.array([int(np.mean(st[sc == k])) for k in range(n_s)], np.int64) + off_ns
+        Rs = trajectory.interpolate(t_mid)[0].as_matrix()
+        # the map-frame sigmas (E, N, U) seen about the base axes: sqrt diag(R^T S R)
+        sd = np.hstack([np.sqrt(np.einsum("kji,kj,kji->ki", Rs, sd_map[:, a:a + 3] ** 2, Rs))
+                        for a in (0, 3)])
+        return sc[:m], sc[m:], sd, Rs
+
+    def prior_whitening(sd: np.ndarray) -> np.ndarray:
+        """(6S, 6S) ``L^-1`` of the scene poses' prior covariance (scene-major order)."""
+        n_s = len(sd)
+        C = np.zeros((6 * n_s, 6 * n_s))
+        for j in range(6):
+            idx = 6 * np.arange(n_s) + j
+            corr = np.full((n_s, n_s), rho[j])
+            np.fill_diagonal(corr, 1.0)
+            C[np.ix_(idx, idx)] = corr * np.outer(sd[:, j], sd[:, j])
+        return np.linalg.inv(np.linalg.cholesky(C))
+
+    def unpack(x, sc_o, sc_p, sd, Rs):
+        """Calibration part, per-point (scene, map-frame correction) of obs and planes; the
+        parameters are base-frame corrections (``t + R dp_b``, ``R Exp(dtheta_b)``)."""
+        if not scene_poses:
+            return x[:n_par], None, None
+        c_b = x[n_par:].reshape(-1, 6)
+        corr = np.hstack([np.einsum("kij,kj->ki", Rs, c_b[:, :3]),
+                          np.einsum("kij,kj->ki", Rs, c_b[:, 3:])])
+        return x[:n_par], (sc_o, corr), (sc_p, corr)
+
     def solve(pl: PlaneObservations, x_start: np.ndarray):
-        sig_pl = _plane_sigma(x_start, pl, trajectory, estimate_clock_offset, clock0)
+        sc_o, sc_p, sd, Rs = scenes(pl)
+        if scene_poses and len(x_start) != n_par + sd.size:
+            x_start = np.r_[x_start[:n_par], np.zeros(sd.size)]
+        sig_pl = _plane_sigma(x_start[:n_par], pl, trajectory, estimate_clock_offset, clock0)
+        Lw = prior_whitening(sd) if scene_poses else None
 
         def fun(x: np.ndarray) -> np.ndarray:
+            xc, sp_o, sp_p = unpack(x, sc_o, sc_p, sd, Rs)
             parts = []
             if m:
-                r = _map_points(x, obs.stamps_ns, obs.points_lidar, trajectory,
-                                estimate_clock_offset, clock0) - obs.points_map
+                r = _map_points(xc, obs.stamps_ns, obs.points_lidar, trajectory,
+                                estimate_clock_offset, clock0, sp_o) - obs.points_map
                 parts.append(np.einsum("mij,mj->mi", W, r).ravel())
             if len(pl):
-                parts.append(_plane_residuals(x, pl, trajectory, estimate_clock_offset,
-                                              clock0) / sig_pl)
+                parts.append(_plane_residuals(xc, pl, trajectory, estimate_clock_offset,
+                                              clock0, sp_p) / sig_pl)
+            if scene_poses:
+                parts.append(Lw @ x[n_par:])               # the trajectory's prior
             return np.concatenate(parts)
 
-        return sig_pl, least_squares(fun, x_start, x_scale=scale, loss=loss, method="trf",
-                                     xtol=1e-12, ftol=1e-12, gtol=1e-12, diff_step=1e-7)
+        if not scene_poses:
+            return (sc_o, sc_p, sd, Rs), sig_pl, least_squares(
+                fun, x_start, x_scale=scale, loss=loss, method="trf", xtol=1e-12,
+                ftol=1e-12, gtol=1e-12, diff_step=1e-7)
+        # scene poses: the calibration columns by forward differences (as above), the
+        # 6 S pose columns analytic (_pose_jacobian: e and (R q) x e per row, rotated to
+        # the base-frame parameters) and the prior's whitening matrix; a numerical Jacobian
+        # would cost 6 S more residual evaluations per iteration
+        rows_sc = np.r_[np.repeat(sc_o, 3), sc_p]
+        n_meas = len(rows_sc)
+        cache: dict = {}
 
-    sol_sig, sol = solve(planes, x0)
+        def fun_cached(x: np.ndarray) -> np.ndarray:
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                cache[key] = fun(x)
+            return cache[key]
+
+        def jac(x: np.ndarray) -> np.ndarray:
+            f0 = fun_cached(x)
+            J = np.zeros((len(f0), len(x)))
+            for j in range(n_par):
+                xp = x.copy()
+                h = 1e-7 * max(1.0, abs(x[j]))
+                xp[j] += h
+                J[:, j] = (fun(xp) - f0) / h
+            Jp, _ = _pose_jacobian(x[:n_par], obs, W, pl, trajectory, estimate_clock_offset,
+                                   clock0, sig_pl)
+            for k in range(len(sd)):
+                rows = np.flatnonzero(rows_sc == k)
+                B = np.zeros((6, 6))                      # base-frame -> map-frame correction
+                B[:3, :3] = B[3:, 3:] = Rs[k]
+                J[rows[:, None], n_par + 6 * k + np.arange(6)] = Jp[rows] @ B
+            J[n_meas:, n_par:] = Lw
+            return J
+
+        xs = np.r_[scale, np.tile([0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4], len(sd))]
+        return (sc_o, sc_p, sd, Rs), sig_pl, least_squares(
+            fun_cached, x_start, jac=jac, x_scale=xs, loss=loss, method="trf", xtol=1e-12,
+            ftol=1e-12, gtol=1e-12)
+
+    sc_info, sol_sig, sol = solve(planes, x0)
     n_rej = {}
     if len(planes):
         # reject bright returns that are not on the plate (residual / extent), solve again
-        r_pl = _plane_residuals(sol.x, planes, trajectory, estimate_clock_offset, clock0)
+        xc, _, sp_p = unpack(sol.x, *sc_info)
+        r_pl = _plane_residuals(xc, planes, trajectory, estimate_clock_offset, clock0, sp_p)
         rms_pl = float(np.sqrt(np.mean(r_pl ** 2)))
         keep = np.abs(r_pl) <= reject_k * max(rms_pl, 1e-6)
         if (planes.half_extent_m > 0).any():
-            p = _map_points(sol.x, planes.stamps_ns, planes.points_lidar, trajectory,
-                            estimate_clock_offset, clock0) - planes.centers_map
+            p = _map_points(xc, planes.stamps_ns, planes.points_lidar, trajectory,
+                            estimate_clock_offset, clock0, sp_p) - planes.centers_map
             d_in = p - planes.normals_map * np.einsum("ij,ij->i", p, planes.normals_map)[:, None]
             lim = np.where(planes.half_extent_m > 0, planes.half_extent_m * 1.05, np.inf)
             keep &= np.linalg.norm(d_in, axis=1) <= lim
@@ -405,35 +560,44 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
                 n_rej[int(tid)] = int(np.count_nonzero(planes.target_ids[~keep] == tid))
             planes = planes.subset(keep)
             n_eq = obs.n_equations + len(planes)
-            sol_sig, sol = solve(planes, sol.x)
+            sc_info, sol_sig, sol = solve(planes, sol.x)
     m_used = obs.n_equations
-    r = sol.fun[:m * 3].reshape(-1, 3) * point_sigma_m  # in each observation's basis (m)
-    dof = n_eq - n_par
-    s0 = math.sqrt(float(sol.fun @ sol.fun) / dof)
+    n_scene = sc_info[2].size
+    fun_meas = sol.fun[:len(sol.fun) - n_scene]
+    r = fun_meas[:m * 3].reshape(-1, 3) * point_sigma_m  # in each observation's basis (m)
+    dof = n_eq - n_par - n_scene if n_eq - n_par - n_scene > 0 else n_eq - n_par
+    s0 = math.sqrt(float(fun_meas @ fun_meas) / dof)
     J = sol.jac
+    Jm = J[:len(fun_meas)]
     try:
-        N_inv = np.linalg.inv(J.T @ J)
+        N_inv = np.linalg.inv(Jm[:, :n_par].T @ Jm[:, :n_par])
         cov = N_inv * s0 ** 2
     except np.linalg.LinAlgError:
         N_inv = None
         cov = np.full((n_par, n_par), np.inf)
     cov_meas = cov.copy()
-    if pose_sigma is not None and N_inv is not None:
-        Jp, row_st = _pose_jacobian(sol.x, obs, W, planes, trajectory, estimate_clock_offset,
-                                    clock0, sol_sig)
+    if scene_poses and N_inv is not None:
+        # joint adjustment: the measurement rows scaled by the a-posteriori factor, the
+        # priors as given; the calibration block of the inverse is its total covariance
+        Jp = J[len(fun_meas):]
+        try:
+            cov = np.linalg.inv(Jm.T @ Jm / s0 ** 2 + Jp.T @ Jp)[:n_par, :n_par]
+        except np.linalg.LinAlgError:
+            cov = np.full((n_par, n_par), np.inf)
+    elif pose_sigma is not None and N_inv is not None:
+        Jpose, row_st = _pose_jacobian(sol.x, obs, W, planes, trajectory,
+                                       estimate_clock_offset, clock0, sol_sig)
         scene = _scene_of(row_st)
-        A = N_inv @ J.T                                              # dx = -A dr
+        A = N_inv @ Jm[:, :n_par].T                                   # dx = -A dr
         for sc in np.unique(scene):
             sel = scene == sc
-            sd = np.asarray(pose_sigma(int(np.mean(row_st[sel]))) if callable(pose_sigma)
-                            else pose_sigma, float).reshape(6)
-            sd = np.r_[sd[:3], np.radians(sd[3:])]
-            S = A[:, sel] @ Jp[sel]                                  # (n_par, 6)
+            sd = _scene_sigma(pose_sigma, row_st[sel])
+            S = A[:, sel] @ Jpose[sel]                                # (n_par, 6)
             cov = cov + (S * sd ** 2) @ S.T
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sig, sig)
-    x = sol.x
+    x, _, sp_p = unpack(sol.x, *sc_info)
     cal = CalibrationConfig(
         lever_arm_m=[float(v) for v in x[0:3]], boresight_rpy_deg=[float(v) for v in x[3:6]],
         gnss_lever_arm_m=list(initial.gnss_lever_arm_m),
@@ -449,7 +613,7 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
         sigma["lidar_clock_offset_s"] = float(sig[6])
     plane_res = {}
     if len(planes):
-        r_pl = _plane_residuals(x, planes, trajectory, estimate_clock_offset, clock0)
+        r_pl = _plane_residuals(x, planes, trajectory, estimate_clock_offset, clock0, sp_p)
         for tid in np.unique(planes.target_ids):
             sel = planes.target_ids == tid
             plane_res[int(tid)] = (int(sel.sum()), n_rej.get(int(tid), 0),
@@ -462,5 +626,46 @@ def calibrate(obs: ControlObservations | None, trajectory: PoseTrajectory,
         rms = float(np.sqrt(np.sum(r ** 2) / max(m_used, 1))) if m else float("nan")
     log.info("calibration: %d observations, %d plane points, rms %.4f m, s0 %.4f",
              m, len(planes), rms, s0)
-    return CalibrationResult(cal, sigma, -r, rms, s0, m, n_par, corr, bool(sol.success),
-                             str(sol.message), obs.target_ids.copy(), plane_res, len(planes))
+    res = CalibrationResult(cal, sigma, -r, rms, s0, m, n_par, corr, bool(sol.success),
+                            str(sol.message), obs.target_ids.copy(), plane_res, len(planes))
+    if scene_poses:
+        c = sol.x[n_par:].reshape(-1, 6)
+        res.scene_corrections = np.c_[c[:, :3], np.degrees(c[:, 3:])]
+    return res
+
+
+def combine_sessions(values: np.ndarray, covariances: np.ndarray) -> dict:
+    """Combine independent calibration sessions (repeated calibration drives).
+
+    ``values`` (N, 6): lever arm x, y, z (m), boresight roll, pitch, yaw (deg) of each
+    session; ``covariances`` (N, 6, 6) their total covariance (targets + trajectory). The
+    trajectory's attitude error at the scenes is shared by all scenes of one drive (the
+    filter's bias estimates carry it from stop to stop) but independent between drives, so
+    only repeating the drive averages it. Returns the inverse-covariance weighted mean
+    ``x = (sum C_i^-1)^-1 sum C_i^-1 x_i`` with ``C = (sum C_i^-1)^-1`` and the consistency
+    test ``chi2 = sum (x_i - x)^T C_i^-1 (x_i - x)`` on ``6 (N - 1)`` degrees of freedom:
+    when the sessions scatter more than their covariances say (``chi2 / dof > 1``), ``C`` is
+    scaled by that factor (``sigma`` is then the honest one, ``sigma_formal`` the unscaled).
+    """
+    x = np.asarray(values, float).reshape(-1, 6)
+    C = np.asarray(covariances, float).reshape(-1, 6, 6)
+    n = len(x)
+    if n < 2 or len(C) != n:
+        raise ValueError("combine: need at least two sessions, each with a 6x6 covariance")
+    if not (np.isfinite(x).all() and np.isfinite(C).all()):
+        raise ValueError("combine: non-finite calibration or covariance")
+    try:
+        Ci = np.linalg.inv(C)
+        N = Ci.sum(axis=0)
+        C_mean = np.linalg.inv(N)
+    except np.linalg.LinAlgError as exc:
+        raise ValueError(f"combine: singular covariance ({exc})") from exc
+    mean = C_mean @ np.einsum("nij,nj->i", Ci, x)
+    d = x - mean
+    chi2 = float(np.einsum("ni,nij,nj->", d, Ci, d))
+    dof = 6 * (n - 1)
+    factor = max(chi2 / dof, 1.0)
+    sig_formal = np.sqrt(np.diag(C_mean))
+    return {"value": mean, "covariance": C_mean * factor, "sigma": sig_formal * math.sqrt(factor),
+            "sigma_formal": sig_formal, "chi2": chi2, "dof": dof, "variance_factor": factor,
+            "sessions": n, "residuals": d}

@@ -10,8 +10,10 @@ position, either every return as a point-to-plane equation against the surveyed 
 (``centroids``); without it the simulator's exact centroids are used (a check of the
 adjustment only, not what a user has). ``--skip-scenes`` drops static scenes, ``--pose-sigma``
 (and the run's ``trajectory.csv``) give the trajectory's own uncertainty, propagated into the
-reported sigmas. Writes the calibration YAML (DEVELOPING.md keys) with an ``adjustment``
-section (formal sigmas, residuals).
+reported sigmas; ``--scene-poses`` adjusts each scene's pose error with that prior (random
+effects). Writes the calibration YAML (DEVELOPING.md keys) with an ``adjustment`` section
+(sigmas, 6 x 6 covariance, residuals). ``--combine`` instead combines the YAMLs of
+independent sessions (repeated calibration drives) by their covariances.
 """
 
 from __future__ import annotations
@@ -51,9 +53,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "attitude 1-sigma), propagated into the reported sigmas; the "
                              "larger of it and the run's trajectory.csv sigmas is used. "
                              "Default: trajectory.csv next to --trajectory when present")
+    parser.add_argument("--scene-poses", action="store_true",
+                        help="adjust each scene's trajectory pose error (6 parameters per "
+                             "scene, prior = the pose sigma: --pose-sigma / trajectory.csv) "
+                             "together with the calibration (random effects)")
+    parser.add_argument("--pose-correlation", type=float, default=0.0, metavar="RHO",
+                        help="with --scene-poses: correlation (0 <= rho < 1) of the "
+                             "trajectory's pose error between the scenes of one drive")
     parser.add_argument("--clock-offset", action="store_true",
                         help="also estimate the LiDAR clock offset (needs motion)")
     parser.add_argument("--robust", action="store_true", help="soft-L1 loss (outliers)")
+    parser.add_argument("--combine", nargs="+", default=None, metavar="CAL_YAML",
+                        help="instead of adjusting: combine the calibration YAMLs of "
+                             "independent sessions (repeated calibration drives) by their "
+                             "covariances, with a consistency test")
     parser.add_argument("--out", required=True, help="output calibration YAML")
 
 
@@ -153,9 +166,65 @@ def _pose_sigma(given, csv_path: Path):
     return None if given is None else floor
 
 
+def _combine(files: list[str], out_path: str) -> int:
+    """``--combine``: the weighted mean of independent sessions' calibrations."""
+    import numpy as np
+    import yaml
+
+    from lidar_registration.calibration import combine_sessions
+
+    vals, covs, docs = [], [], []
+    for f in files:
+        try:
+            d = yaml.safe_load(Path(f).read_text())
+            c = d["adjustment"]["covariance_lever_m_boresight_deg"]
+            vals.append(np.r_[d["lever_arm_m"], d["boresight_rpy_deg"]].astype(float))
+            covs.append(np.asarray(c, float).reshape(6, 6))
+            docs.append(d)
+        except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+            print(f"calibrate --combine: {f}: not a calibrate result with a covariance "
+                  f"({type(exc).__name__}: {exc})", file=sys.stderr)
+            return 2
+    try:
+        comb = combine_sessions(np.array(vals), np.array(covs))
+    except ValueError as exc:
+        print(f"calibrate: {exc}", file=sys.stderr)
+        return 2
+    x, sig = comb["value"], comb["sigma"]
+    out_doc = {k: docs[0][k] for k in ("gnss_lever_arm_m", "lidar_clock_offset_s",
+                                       "odom_scale") if k in docs[0]}
+    out_doc = {"lever_arm_m": [float(v) for v in x[:3]],
+               "boresight_rpy_deg": [float(v) for v in x[3:]], **out_doc}
+    out_doc["combination"] = {
+        "sessions": [str(f) for f in files],
+        "sigma": {"lever_arm_m": [float(v) for v in sig[:3]],
+                  "boresight_rpy_deg": [float(v) for v in sig[3:]]},
+        "sigma_formal": {"lever_arm_m": [float(v) for v in comb["sigma_formal"][:3]],
+                         "boresight_rpy_deg": [float(v) for v in comb["sigma_formal"][3:]]},
+        "chi2": comb["chi2"], "dof": comb["dof"], "variance_factor": comb["variance_factor"],
+        "covariance_lever_m_boresight_deg": [[float(v) for v in r]
+                                             for r in comb["covariance"]],
+        "session_minus_mean": [[round(float(v), 6) for v in r] for r in comb["residuals"]]}
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f"# lidar-registration calibrate --combine: {len(files)} sessions\n"
+                   + yaml.safe_dump(out_doc, sort_keys=False, default_flow_style=None))
+    print(f"combined {len(files)} sessions (chi2 {comb['chi2']:.1f} on {comb['dof']} dof, "
+          f"variance factor {comb['variance_factor']:.2f}):")
+    for i, ax in enumerate("xyz"):
+        print(f"  lever_arm {ax}: {x[i]:+.4f} m  +- {sig[i]:.4f}")
+    for i, ax in enumerate(("roll", "pitch", "yaw")):
+        print(f"  boresight {ax}: {x[3 + i]:+.4f} deg  +- {sig[3 + i]:.4f}")
+    print(f"wrote {out}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import yaml
+
+    if args.combine:
+        return _combine(args.combine, args.out)
 
     from lidar_registration.calibration import (
         ControlObservations,
@@ -205,12 +274,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.range_sigma > 0:
         print("calibrate: --range-sigma must be > 0", file=sys.stderr)
         return 2
+    if args.scene_poses and pose_sigma is None:
+        print("calibrate: --scene-poses needs --pose-sigma or the run's trajectory.csv",
+              file=sys.stderr)
+        return 2
     obs = ControlObservations.from_json(doc)
     planes = PlaneObservations.from_json(doc, sigma_m=args.range_sigma)
     try:
         res = calibrate(obs, traj, initial, estimate_clock_offset=args.clock_offset,
                         loss="soft_l1" if args.robust else "linear", planes=planes,
-                        pose_sigma=pose_sigma)
+                        pose_sigma=pose_sigma, scene_poses=args.scene_poses,
+                        pose_correlation=args.pose_correlation)
     except ValueError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
         return 2
@@ -233,5 +307,9 @@ def run(args: argparse.Namespace) -> int:
     if "lidar_clock_offset_s" in s:
         print(f"  clock offset: {c.lidar_clock_offset_s * 1e3:+.3f} ms  +- "
               f"{s['lidar_clock_offset_s'] * 1e3:.3f}")
+    if res.scene_corrections is not None:
+        for k, row in enumerate(res.scene_corrections):
+            print(f"  scene {k} pose correction: {row[0]:+.4f} {row[1]:+.4f} {row[2]:+.4f} m, "
+                  f"{row[3]:+.4f} {row[4]:+.4f} {row[5]:+.4f} deg (base x, y, z)")
     print(f"wrote {out}")
     return 0

@@ -10,9 +10,12 @@ point-to-plane equation per return against the surveyed plate planes. Truth:
 `truth/calibration_true.yaml` (never given to the commands).
 
 Two trajectories: the simulator's true one isolates what `calibrate` itself determines (target
-measurement + adjustment: the issue's 0.01 m / 0.01 deg are asserted); the fused RTK one adds
-the trajectory's own error at the scenes (1-3 cm, 0.01-0.05 deg, passed 1:1 into the
-calibration) and is asserted at what it meets, with sigmas that include it.
+measurement + adjustment: the issue's 0.01 m / 0.01 deg are asserted); the fused RTK one (the
+calibration procedure: Gauss-Markov GNSS state + ZUPT and no uncalibrated odometer speed in the
+fusion, scene poses as random effects in the adjustment) adds the trajectory's own error at
+the scenes (~1 cm, 0.005-0.015 deg, passed 1:1 into the calibration) and is asserted at what
+one session meets, with sigmas that include it (the 0.01 deg per axis needs several sessions
+combined: docs/GEOREFERENCE.md).
 """
 
 from __future__ import annotations
@@ -74,29 +77,39 @@ def test_calibrate_recovers_true_mounting_on_simulated_calibration_drive(tmp_pat
     assert np.all(lever_err < 4 * np.asarray(adj["sigma"]["lever_arm_m"]) + 1e-3)
     assert np.all(bore_err < 4 * np.asarray(adj["sigma"]["boresight_rpy_deg"]) + 2e-3)
 
-    # 2. the fused RTS trajectory (what a user has), the start scene skipped (the underpass
-    # outage right after it leaves the smoothed attitude there ~0.09 deg off), the RTK
-    # trajectory's own uncertainty per scene given (2 cm / 3 cm / 0.01 deg floor)
+    # 2. the fused RTS trajectory (what a user has), by the calibration procedure of
+    # docs/GEOREFERENCE.md: the fusion told the receiver's error correlation (Gauss-Markov
+    # state, RTK tau 2 s) and the stops (ZUPT), and not using the odometer speed while its
+    # scale is the uncalibrated nominal one (1.5 % off: in the underpass outage it would
+    # leave the start scene 5-9 cm / 0.07 deg off and a roll bias at the stops); each scene's
+    # pose error adjusted as a random effect with the trajectory's prior (trajectory.csv
+    # floored by the receiver spec 2 cm / 3 cm and 0.01 deg).
     run_dir = tmp_path / "run"
     assert cli_main(["process", str(drive_dir), "--out", str(run_dir), "--nodes",
                      "georeference", "--calibration", str(start_yaml), "-p",
-                     "georeference.offline_smoothing=true", "--no-progress",
+                     "georeference.offline_smoothing=true", "-p",
+                     "georeference.fusion.gnss_error_tau_s=2.0", "-p",
+                     "georeference.fusion.zupt_speed_mps=0.01", "-p",
+                     "georeference.fusion.odometry_mode=never", "--no-progress",
                      "--no-report"]) == 0
     out = tmp_path / "cal.yaml"
     assert cli_main(["calibrate", "--truth", str(truth), "--trajectory",
                      str(run_dir / "trajectory.tum"), "--bag", str(drive_dir), "--initial",
-                     str(start_yaml), "--skip-scenes", "0", "--pose-sigma", "0.02", "0.03",
-                     "0.01", "--out", str(out)]) == 0
+                     str(start_yaml), "--pose-sigma", "0.02", "0.03", "0.01", "--scene-poses",
+                     "--out", str(out)]) == 0
     adj, lever_err, bore_err = _errors(out, true)
-    assert adj["converged"]
-    # Measured on this drive: lever arm 5.2 / 5.9 / 8.0 mm (sigma 14 / 15 / 23), boresight
-    # 0.007 / 0.006 / 0.040 deg (sigma 0.045 / 0.019 / 0.036): the yaw is the trajectory's
-    # heading error at the two stops (0.035 / 0.050 deg). The issue's 0.01 deg is NOT met
-    # on the fused RTK trajectory (docs/GEOREFERENCE.md); asserted is what is met: a lever
-    # arm within 0.01 m here (its honest sigma is 1.5-2.3 cm), a boresight 10x better than
-    # the nominal one, and errors consistent with the sigmas that include the trajectory.
+    assert adj["converged"] and len(adj["scene_pose_corrections"]) == 4   # columns + 3
+    # Measured on this drive (seed 3): lever arm 2.9 / 2.1 / 1.7 mm (sigma 12 / 12 / 17),
+    # boresight 0.009 / 0.008 / 0.002 deg (sigma 0.008 / 0.007 / 0.014). Over ten seeds one
+    # session meets 0.01 deg on all axes in 5 (rms 0.0065 / 0.0044 / 0.0085 deg): the tilt
+    # error that the trajectory shares between the scenes of one drive is a boresight error
+    # to the targets; the issue's 0.01 m / 0.01 deg per axis is met by combining three to
+    # five sessions (`calibrate --combine`, docs/GEOREFERENCE.md). Asserted per session: the
+    # lever arm within 0.01 m, the boresight within 1.5x the issue's tolerance and 30x better
+    # than the nominal one, and errors consistent with the sigmas.
     assert np.all(lever_err < LEVER_TOL_M), lever_err
-    assert np.all(bore_err < nom_bore_err / 8), bore_err
+    assert np.all(bore_err < 1.5 * BORE_TOL_DEG), bore_err
+    assert np.all(bore_err < nom_bore_err / 30), bore_err
     assert np.all(lever_err < 3 * np.asarray(adj["sigma"]["lever_arm_m"]))
     assert np.all(bore_err < 3 * np.asarray(adj["sigma"]["boresight_rpy_deg"]))
     assert np.all(np.asarray(adj["sigma"]["targets_only_lever_arm_m"])
