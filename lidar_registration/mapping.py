@@ -58,7 +58,13 @@ from lidar_registration.registration import (
     downsample,
     icp,
 )
-from lidar_registration.se3 import invert_T, se3_exp, se3_fraction_apply, se3_log
+from lidar_registration.se3 import (
+    _quat_of_matrix,
+    invert_T,
+    se3_exp,
+    se3_fraction_apply,
+    se3_log,
+)
 from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
 
 try:  # the planar map (issue 8) is optional: the hook is used when the module exists
@@ -224,6 +230,27 @@ class OutageRecord:
     drift_percent: float | None = None
 
 
+#: the largest matrix product (m n k multiply-adds) OpenBLAS runs on one thread; above, it
+#: hands the product to all its threads, which on the shared cores costs more than it saves
+_BLAS_SERIAL_MNK = 1 << 18
+
+
+def _rigid_apply(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points @ R.T + t`` for (N, 3) points, as ``R points^T`` on blocks of columns
+    written into one (3, N) array: the result is its (N, 3) column-major transpose.
+
+    A 120k-point HDL-64 scan: 0.6 ms, against 5.5 ms for ``(R points^T)^T + t`` on one
+    BLAS thread (9.5 ms on two): one product per block below OpenBLAS's threading
+    threshold, the translation added in place."""
+    n = len(points)
+    out = np.empty((3, n))
+    step = max(1, _BLAS_SERIAL_MNK // 9)
+    for i in range(0, n, step):
+        np.matmul(R, points[i:i + step].T, out=out[:, i:i + step])
+    out += np.asarray(t, float).reshape(3, 1)
+    return out.T
+
+
 def _Tr(p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = p
@@ -231,8 +258,12 @@ def _Tr(p: np.ndarray) -> np.ndarray:
 
 
 def _vec(T: np.ndarray) -> np.ndarray:
-    """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation)."""
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+    """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation).
+
+    Through se3's quaternion of one matrix: ``Rotation.from_matrix`` costs 0.1-0.3 ms a
+    call (three per scan), four times the quaternion path."""
+    rv = Rotation.from_quat(_quat_of_matrix(T[:3, :3])).as_rotvec()
+    return np.concatenate([rv, T[:3, 3]])
 
 
 def _mat(v: np.ndarray) -> np.ndarray:
@@ -345,7 +376,7 @@ class Mapper:
     def process(self, stamp_ns: int, points: np.ndarray, T_map_base_prior: np.ndarray | None
                 = None, cov6_prior: np.ndarray | None = None,
                 point_fractions: np.ndarray | None = None,
-                dynamic: np.ndarray | None = None) -> ScanRecord:
+                dynamic: np.ndarray | None = None, finite: bool = False) -> ScanRecord:
         """Register one scan, update the map, return its quality record.
 
         ``points``: (N, 3) in the prior's frame (the map frame for georeferenced clouds),
@@ -353,17 +384,19 @@ class Mapper:
         ``cov6_prior``: ROS-ordered 6x6 pose covariance of the prior (None: GNSS lost).
         ``point_fractions``: per-point sweep fraction in [0, 1] (sensor-frame input only),
         used for the constant-velocity deskew. ``dynamic``: points not to be mapped.
+        ``finite``: the caller guarantees there are no NaN rows (saves a pass).
         """
         t_start = time.perf_counter()
         cfg = self.config
         pts = np.asarray(points, float).reshape(-1, 3)
-        finite = finite_rows(pts)
-        if dynamic is not None:
-            finite &= ~np.asarray(dynamic, bool)
-        if not finite.all():
-            pts = np.compress(finite, pts, axis=0)  # ~5x faster than pts[finite]
-        if point_fractions is not None:
-            point_fractions = np.asarray(point_fractions, float)[finite]
+        if not finite or dynamic is not None or point_fractions is not None:
+            ok = finite_rows(pts)
+            if dynamic is not None:
+                ok &= ~np.asarray(dynamic, bool)
+            if not ok.all():
+                pts = np.compress(ok, pts, axis=0)  # ~5x faster than pts[ok]
+            if point_fractions is not None:
+                point_fractions = np.asarray(point_fractions, float)[ok]
         have_prior = T_map_base_prior is not None
         T_prior = np.asarray(T_map_base_prior, float) if have_prior else np.eye(4)
         p0 = T_prior[:3, 3].copy()
@@ -396,10 +429,11 @@ class Mapper:
         use_cv = (not have_prior) or self._reacquired or (
             not gnss_ok and cfg.outage_prior == "constant_velocity")
         C_pred = self.C.copy()
-        if use_cv:
-            T_cv = self._predict_cv(stamp_ns)
-            if T_cv is not None:
-                C_pred = _Tr(-p0) @ T_cv @ invert_T(T_prior) @ _Tr(p0)
+        # the constant-velocity prediction: the prior in outages, ICP's start otherwise
+        T_cv = self._predict_cv(stamp_ns) \
+            if use_cv or cfg.icp_init == "constant_velocity" else None
+        if use_cv and T_cv is not None:
+            C_pred = _Tr(-p0) @ T_cv @ invert_T(T_prior) @ _Tr(p0)
         if (not have_prior) and cfg.deskew and point_fractions is not None:
             rel = self._velocity_rel()
             if rel is not None and len(pts):
@@ -429,7 +463,6 @@ class Mapper:
                 # georeferenced increment carries the GNSS fix-to-fix jumps (decimetres
                 # with SPS), enough to drop the ground out of the robust kernel; it stays
                 # the prior the ICP step is fused with
-                T_cv = self._predict_cv(stamp_ns)
                 if T_cv is not None and len(self._T_hist) >= 2:
                     C_init = _Tr(-p0) @ T_cv @ invert_T(T_prior) @ _Tr(p0)
             T_init = _Tr(p0 - self._target_centre) @ C_init
@@ -540,8 +573,7 @@ class Mapper:
         T_map_base = T_corr @ T_prior
         # the kept points are src + p0 (finite): M (src + p0) = R src + (R p0 + t)
         M = T_corr if have_prior else T_map_base
-        # (R src^T)^T: twice as fast as src @ R^T for (N, 3) (a column-major result)
-        pts_map = (M[:3, :3] @ src.T).T + (M[:3, :3] @ p0 + M[:3, 3])
+        pts_map = _rigid_apply(M[:3, :3], M[:3, :3] @ p0 + M[:3, 3], src)
         self.map.insert(pts_map, tag=self._n_scans, finite=True)
         pos = T_map_base[:3, 3]
         keyframe = (self._last_key_pos is None

@@ -217,7 +217,7 @@ class MapBuildingNode(Node):
                 self.diagnostics.set("frame_warning", f"cloud in {msg.header.frame_id!r}, "
                                      f"expected {cfg.map_frame!r}")
             T_prior, cov = prior
-            rec = self.mapper.process(stamp, xyz, T_prior, cov)
+            rec = self.mapper.process(stamp, xyz, T_prior, cov, finite=True)
         self.inputs.used(POINTS)
         self.last_stamp_ns = stamp
         self.pub_odom.publish(convert.make_odometry(rec.T_map_base, stamp, cfg.map_frame,

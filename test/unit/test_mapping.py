@@ -270,3 +270,23 @@ def test_map_starts_anyway_after_the_maximum_wait(street):
     assert modes[:5] == ["waiting"] * 5 and "waiting" not in modes[5:]
     # the map frame inherits the start prior's attitude uncertainty
     assert np.sqrt(mapper.P[2, 2]) > np.deg2rad(1.0)
+
+
+def test_rigid_apply_and_rotation_vector_match_the_direct_forms():
+    """The blocked transform of a scan (more points than one block) and the quaternion
+    path of ``_vec`` give what ``p @ R.T + t`` and ``Rotation.as_rotvec`` give."""
+    from lidar_registration.mapping import _BLAS_SERIAL_MNK, _rigid_apply, _vec
+
+    rng = np.random.default_rng(4)
+    R = Rotation.from_rotvec([0.3, -0.2, 1.1]).as_matrix()
+    t = np.array([431_000.5, 5_400_000.25, 512.0])
+    for n in (0, 7, _BLAS_SERIAL_MNK // 9 * 3 + 11):
+        p = rng.normal(0, 50, (n, 3))
+        out = _rigid_apply(R, t, p)
+        assert out.shape == (n, 3)
+        assert np.allclose(out, p @ R.T + t, rtol=0, atol=1e-8)
+    for rv in ([0, 0, 0], [1e-9, 0, 0], [0.01, -0.02, 0.03], [0, 3.0, 0.5]):
+        T = make_T(Rotation.from_rotvec(rv), [1.0, 2.0, 3.0])
+        v = _vec(T)
+        assert np.allclose(v[:3], Rotation.from_matrix(T[:3, :3]).as_rotvec(), atol=1e-12)
+        assert np.allclose(v[3:], [1.0, 2.0, 3.0])

@@ -362,3 +362,23 @@ def test_sim_returns_carry_their_surface_and_the_observation():
     assert all("counted" in p and "n_returns" in p for p in obs)
     assert {p["kind"] for p in obs if p["counted"]} >= {"floor", "ceiling", "wall"}
     assert "counted" not in drive.world.planes[0]            # the world is not modified
+
+
+def test_ransac_scores_in_blocks_as_in_one_product(monkeypatch):
+    """The hypothesis scoring runs on blocks of rows (OpenBLAS's one-thread size): the
+    same plane and inliers as the single product over all rows."""
+    import lidar_registration.planes as planes_mod
+
+    rng = np.random.default_rng(3)
+    wall = np.c_[rng.uniform(0, 20, 1200), np.full(1200, 5.0), rng.uniform(0, 4, 1200)]
+    wall[:, 1] += rng.normal(0, 0.02, 1200)
+    ground = np.c_[rng.uniform(0, 20, 900), rng.uniform(-5, 5, 900), rng.normal(0, 0.02, 900)]
+    P = np.vstack([wall, ground, rng.uniform(-5, 20, (300, 3))])
+    assert len(P) > 1500   # the hypotheses are scored on 1500 of them: several blocks
+    out = []
+    for mnk in (planes_mod._BLAS_SERIAL_MNK, 1 << 40):   # blocks | one product
+        monkeypatch.setattr(planes_mod, "_BLAS_SERIAL_MNK", mnk)
+        out.append(OnlinePlanarMap(PlanarMapConfig(seed=5))._ransac(P, 0.075))
+    (n0, d0, in0), (n1, d1, in1) = out
+    assert np.allclose(n0, n1, atol=1e-12) and abs(d0 - d1) < 1e-9
+    assert np.array_equal(in0, in1) and in0.sum() > 800
