@@ -80,11 +80,13 @@ def entry() -> None:
     """The console script: :func:`main`, then, after a batch command, the process ends
     at once (``os._exit``) instead of freeing a heap of ~1 GB object by object and
     unloading open3d (~1 s of a 30 s drive's ``process``); every output is written and
-    closed by then, the logs and standard streams are flushed first."""
+    closed by then, the logs and standard streams are flushed first. Under a profiler or
+    a tracer (``python -m cProfile``, coverage) the process exits normally."""
     argv = sys.argv[1:]
     rc = main(argv)
     name = next((a for a in argv if not a.startswith("-")), None)
-    if name in FAST_EXIT_COMMANDS:
+    # not under a profiler or tracer (cProfile, coverage): they write their data at exit
+    if name in FAST_EXIT_COMMANDS and sys.getprofile() is None and sys.gettrace() is None:
         import os
 
         logging.shutdown()

@@ -30,3 +30,14 @@ def test_batch_command_output_is_flushed_before_the_fast_exit(tmp_path):
 def test_other_commands_exit_normally():
     r = _entry("config")
     assert r.returncode == 0 and "ros__parameters" in r.stdout
+
+
+def test_a_profiler_still_gets_its_data_written(tmp_path):
+    prof = tmp_path / "p.prof"
+    code = ("import cProfile, sys; sys.argv = ['lidar-registration', 'process', 'nope']; "
+            "from lidar_registration.cli import entry; "
+            f"cProfile.run('entry()', {str(prof)!r})")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert "no bag at nope" in r.stderr  # the command ran (cProfile.run swallows the exit)
+    assert prof.exists() and prof.stat().st_size > 0
