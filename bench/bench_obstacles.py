@@ -8,7 +8,9 @@ Each case: ``detect_obstacles`` (ground removal, elevation grid, components, box
 ``Tracker.update``; also the ground step alone and the full node path (PointCloud2 in,
 markers/clouds/grid out), for information. Scenes: urban-like (road with curbs, parked
 and moving cars, pedestrians, poles, façades). Times are the best of ``--repeat`` runs
-(wall and process CPU: the machine is shared).
+(wall and process CPU: the machine is shared); the repeats go round-robin over the cases
+and measurements, so that every best-of spans the whole run (a shared host's slow and
+quiet phases last seconds, longer than one case's repeats).
 
 Writes bench/results/bench_obstacles.json. Run: ``python -m bench.bench_obstacles``.
 """
@@ -73,7 +75,12 @@ def main(argv=None) -> int:
         0, 0.005, (130_000, 3))
     cases["cloud_130k"] = (big, "hdl64", 1, None, np.tile(h64.ring, reps)[:130_000])
 
-    rows = []
+    # every case's closures first, then the repeats round-robin over the cases and
+    # measurements: each best-of spans the whole run, not one case's short window of a
+    # shared machine's slow or quiet phase
+    from lidar_registration.nodes.obstacle_detection import ObstacleDetectionNode
+
+    setups = []
     for name, (pts, pattern, n_frames, age, ring) in cases.items():
         pts = pts.astype(np.float32)
         mode = "forward" if pattern == "4layer" else "360"
@@ -90,15 +97,12 @@ def main(argv=None) -> int:
             tracker.update(stamp[0], det.centers, det.sizes, det.yaws)
             return det
 
-        det = detect_and_track()
-        wall, cpu = _best(detect_and_track, args.repeat)
-        g_wall, _ = _best(lambda pts=pts, cfg=cfg, ring=ring, age=age: classify_ground(
-            pts, cfg.ground, ring=ring, frame_index=age), args.repeat)
-        # full node path on the replay backend (PointCloud2 in, four outputs)
-        from lidar_registration.nodes.obstacle_detection import ObstacleDetectionNode
+        def ground_only(pts=pts, cfg=cfg, ring=ring, age=age):
+            return classify_ground(pts, cfg.ground, ring=ring, frame_index=age)
 
+        # full node path on the replay backend (PointCloud2 in, four outputs)
         ctx = ReplayContext()
-        node = ObstacleDetectionNode(context=ctx, parameter_overrides={  # noqa: F841 (kept)
+        node = ObstacleDetectionNode(context=ctx, parameter_overrides={
             "mode": mode, "ground.sensor_height_m": PATTERNS[pattern].height_m})
         dt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")]
         if age is not None:
@@ -115,8 +119,22 @@ def main(argv=None) -> int:
             ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
                        create_cloud_from_array(msgs.make_header(t_ns[0], "lidar"), arr), t_ns[0])
 
+        det = detect_and_track()
         node_path()
-        n_wall, _ = _best(node_path, max(3, args.repeat // 3))
+        setups.append((name, pts, n_frames, det, node, detect_and_track, ground_only,
+                       node_path))
+    best = {s[0]: [np.inf, np.inf, np.inf, np.inf] for s in setups}   # wall, cpu, ground, node
+    for i in range(args.repeat):
+        for name, _p, _n, _d, _node, detect_and_track, ground_only, node_path in setups:
+            b = best[name]
+            wall, cpu = _best(detect_and_track, 1)
+            b[0], b[1] = min(b[0], wall), min(b[1], cpu)
+            b[2] = min(b[2], _best(ground_only, 1)[0])
+            if i % 3 == 0:
+                b[3] = min(b[3], _best(node_path, 1)[0])
+    rows = []
+    for name, pts, n_frames, det, _node, *_ in setups:
+        wall, cpu, g_wall, n_wall = best[name]
         rows.append({"case": name, "points": int(len(pts)), "fused_frames": n_frames,
                      "objects": det.n_objects, "detect_track_ms": round(wall, 2),
                      "detect_track_cpu_ms": round(cpu, 2), "ground_ms": round(g_wall, 2),

@@ -498,7 +498,8 @@ def _ring_tests(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
                      else np.asarray(frame_index).reshape(-1)[idx], x, y)
     flags = _ring_core([part], config, occluders, faces)[0]
     if flags is not None:
-        occ[idx], face[idx] = flags
+        occ[idx[flags[0]]] = True
+        face[idx[flags[1]]] = True
     return occ, face
 
 
@@ -527,28 +528,39 @@ def _ring_tests_sub(pts: np.ndarray, valid: np.ndarray, ring: np.ndarray,
         s_sel = z < 0.0
         if x_min_m is not None:
             s_sel &= x >= x_min_m
-    k_in = np.flatnonzero(s_sel)
-    ring_in = ring[sub[k_in]]
+    # all the region's returns take part in place (no gather of the used ones): the others
+    # (z >= 0, behind x_min_m, a NaN ring) are set aside in a group of their own
+    ring_in = np.take(ring, sub)          # (np.take: faster than fancy indexing)
     if ring.dtype.kind == "f":
         ok = np.isfinite(ring_in)
-        k_in, ring_in = k_in[ok], ring_in[ok]
+        s_sel &= ok
+        ring_in = np.where(ok, ring_in, 0.0)
+    n_in = int(np.count_nonzero(s_sel))
     out = np.flatnonzero(~in_sub)       # the cloud's other returns
     if 4 * out.size < n:                # (few: test them only)
         out = out[_ring_selection(pts[out], valid[out], ring[out], x_min_m)]
     else:
         out = np.flatnonzero(_ring_selection(pts, valid, ring, x_min_m) & ~in_sub)
-    if k_in.size + out.size < 3:
+    if n_in + out.size < 3:
         return occ, face
     fr_all = None if frame_index is None or np.asarray(frame_index).size != n else \
         np.asarray(frame_index).reshape(-1)
     xo, yo, zo = (c.astype(np.float32, copy=False) for c in _columns(pts, out))
-    parts = [_RingPart(r[k_in], az[k_in], z[k_in], ring_in,
-                       None if fr_all is None else fr_all[sub[k_in]], tested=tested[k_in]),
+    fr_in = None if fr_all is None else np.take(fr_all, sub)
+    k_in = None
+    if 4 * n_in < 3 * m:
+        # many set aside (a sensor with many upward rings): gather the used ones instead
+        k_in = np.flatnonzero(s_sel)
+        r, az, z, ring_in, tested = (np.take(a, k_in) for a in (r, az, z, ring_in, tested))
+        fr_in = None if fr_in is None else np.take(fr_in, k_in)
+    parts = [_RingPart(r, az, z, ring_in, fr_in, tested=tested,
+                       use=None if n_in == m or k_in is not None else s_sel),
              _RingPart(np.sqrt(xo * xo + yo * yo), None, zo, ring[out],
                        None if fr_all is None else fr_all[out], xo, yo, flagged=False)]
     flags = _ring_core(parts, config, occluders, faces)[0]
     if flags is not None:
-        occ[k_in], face[k_in] = flags
+        occ[flags[0] if k_in is None else k_in[flags[0]]] = True
+        face[flags[1] if k_in is None else k_in[flags[1]]] = True
     return occ, face
 
 
@@ -570,7 +582,7 @@ class _RingPart:
     """Returns of the ring tests, in one or more parts (the classified region, the rest):
     range ``r``, azimuth ``az`` (None: from ``x``, ``y``), ``z`` (single precision), the ring
     and source frame values; ``flagged``: this part's points are tested (``tested``: only
-    these of them can be faces)."""
+    these of them can be faces); ``use``: see below."""
 
     r: np.ndarray
     az: np.ndarray | None
@@ -581,12 +593,16 @@ class _RingPart:
     y: np.ndarray | None = None
     tested: np.ndarray | None = None
     flagged: bool = True
+    use: np.ndarray | None = None
+    """None: all the part's returns take part; else only these (the others are in a group
+    of their own that is never flagged and changes nothing)."""
 
 
 def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) -> list:
     """The occluder and face tests over the returns of ``parts`` (one grouping by (source
-    frame, ring) over all parts): per part ``(occ, face)`` masks over its returns, None for
-    a part that is not flagged (or when there is nothing to test)."""
+    frame, ring) over all parts): per part ``(occ, face)`` indices of the flagged ones among
+    its returns (ascending), None for a part that is not flagged (or when there is nothing
+    to test)."""
     none = [None] * len(parts)
     grps = [p.ring.astype(np.int64) for p in parts]
     g_min = min(int(g.min()) if g.size else 0 for g in grps)
@@ -611,21 +627,28 @@ def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) 
     # road within the range has nothing to test and is skipped, unless the face test
     # needs every ring)
     is_far = [p.r >= config.occluder_min_range_m for p in parts]
+    for f, p in zip(is_far, parts):
+        if p.use is not None:
+            f &= p.use
     occluders = occluders and any(bool(f.any()) for f in is_far)
     if not (occluders or faces):
         return none
     n_grp = max(int(g.max()) if g.size else 0 for g in grps) + 1
+    if any(p.use is not None for p in parts):
+        for g, p in zip(grps, parts):       # the returns set aside: a group of their own
+            if p.use is not None:
+                g[~p.use] = n_grp
+        n_grp += 1
     rs = [p.r for p in parts]
     zs = [p.z for p in parts]
     azs = [p.az for p in parts]
-    sizes = [g.size for g in grps]
     uses = [None] * len(parts)
     if not faces:
         ring_far = np.zeros(n_grp, dtype=bool)
         for g, f in zip(grps, is_far):
             ring_far[g[f]] = True
         for i, p in enumerate(parts):
-            use = np.flatnonzero(ring_far[grps[i]])
+            use = np.flatnonzero(np.take(ring_far, grps[i]))
             if use.size < grps[i].size:     # only the rings with far returns
                 uses[i] = use
                 grps[i], rs[i], zs[i], is_far[i] = (a[use] for a in (grps[i], rs[i], zs[i],
@@ -636,29 +659,29 @@ def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) 
     for i, p in enumerate(parts):
         if azs[i] is None:
             azs[i] = _atan2(p.y, p.x)
-        abin = ((azs[i] + np.float32(math.pi))
-                * np.float32(n_bins / (2.0 * math.pi))).astype(np.int64)
+        t = azs[i] + np.float32(math.pi)       # (in place: the same single precision steps)
+        t *= np.float32(n_bins / (2.0 * math.pi))
+        abin = t.astype(np.int64)
         np.minimum(abin, n_bins - 1, out=abin)
         abin += grps[i] * n_bins
         cells.append(abin)
+    # the farthest return per (group, bin), from all used returns: the occluder's (far
+    # returns only) is the same where it reaches occluder_min_range_m, else none; -1 marks
+    # the bins without a return (ranges are >= 0), then 0 as no return nearer than any
+    far_bin = np.full(n_grp * n_bins, -1.0, dtype=rs[0].dtype)   # (r's dtype object: the
+    for c, r in zip(cells, rs):                                   # fast path of ufunc.at)
+        np.maximum.at(far_bin, c, r.astype(far_bin.dtype, copy=False))
+    has = far_bin >= 0
+    np.maximum(far_bin, 0, out=far_bin)
     near_gap = None
     if config.occluder_gap_far:
         # no return at all in a bin between bins with returns: the rays went beyond range
-        has = np.zeros(n_grp * n_bins, dtype=bool)
-        for c in cells:
-            has[c] = True
         has = has.reshape(n_grp, n_bins)
         inner = (np.cumsum(has, axis=1) > 0) & (np.cumsum(has[:, ::-1], axis=1)[:, ::-1] > 0)
         gap = inner & ~has
         gh = max(int(round(config.occluder_gap_window_deg)), 0)
         near_gap = ndimage.maximum_filter1d(gap, size=2 * gh + 1, axis=1,
                                             mode="wrap").reshape(-1)
-
-    # the farthest return per (group, bin), from all used returns: the occluder's (far
-    # returns only) is the same where it reaches occluder_min_range_m, else none
-    far_bin = np.zeros(n_grp * n_bins, dtype=rs[0].dtype)   # (r's dtype object: the fast
-    for c, r in zip(cells, rs):                              # path of ufunc.at)
-        np.maximum.at(far_bin, c, r.astype(far_bin.dtype, copy=False))
 
     def farthest(far, window_deg):
         """Farthest return within ±window (gaps: beyond range)."""
@@ -669,26 +692,53 @@ def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) 
             far = np.where(near_gap, np.maximum(far, config.occluder_gap_range_m), far)
         return far
 
-    def one_line(gs, tans):
+    def one_line(gs, tans, n_cat=1):
         """Groups whose returns lie on one elevation (a ring; a constant or broken ring
-        field spreads over more than ~1 deg: no evidence, nothing flagged)."""
-        cnt = sum(np.bincount(g, minlength=n_grp) for g in gs).astype(np.float64)
-        s1 = sum(np.bincount(g, weights=t, minlength=n_grp) for g, t in zip(gs, tans))
-        s2 = sum(np.bincount(g, weights=t.astype(np.float64) ** 2, minlength=n_grp)
+        field spreads over more than ~1 deg: no evidence, nothing flagged). ``n_cat`` > 1:
+        ``gs`` are ``group * n_cat + category`` keys, one (n_grp, n_cat) sums per key."""
+        m = n_grp * n_cat
+        cnt = sum(np.bincount(g, minlength=m) for g in gs).astype(np.float64)
+        s1 = sum(np.bincount(g, weights=t, minlength=m) for g, t in zip(gs, tans))
+        s2 = sum(np.bincount(g, weights=t.astype(np.float64) ** 2, minlength=m)
                  for g, t in zip(gs, tans))
+        if n_cat > 1:
+            return cnt.reshape(n_grp, n_cat), s1.reshape(n_grp, n_cat), \
+                s2.reshape(n_grp, n_cat)
+        return spread_ok(cnt, s1, s2)
+
+    def spread_ok(cnt, s1, s2):
         mean = s1 / np.maximum(cnt, 1.0)
         spread = np.sqrt(np.maximum(s2 / np.maximum(cnt, 1.0) - mean ** 2, 0.0))
         return spread <= _RING_MAX_SPREAD_TAN
 
-    out = [(np.zeros(g.size, dtype=bool), np.zeros(g.size, dtype=bool)) if p.flagged
-           else None for p, g in zip(parts, grps)]
+    empty = np.zeros(0, dtype=np.intp)
+    out = [[empty, empty] if p.flagged else None for p in parts]
+    tan_all = is_near = ok_far = ok_near = None
+    if faces:
+        tan_all = [_neg_ratio(z, r) for z, r in zip(zs, rs)]
+        is_near = [r < config.face_max_range_m for r in rs]
+    if occluders and faces:
+        # both tests' ring statistics (far returns; near returns) from one pass over all
+        # returns, keyed by group and category (1 near, 2 far, 3 both)
+        keys = []
+        for g, nr, f in zip(grps, is_near, is_far):
+            key = g * 4
+            key += nr
+            key += 2 * f.view(np.uint8)
+            keys.append(key)
+        cnt, s1, s2 = one_line(keys, tan_all, 4)
+        ok_near = spread_ok(cnt[:, 1] + cnt[:, 3], s1[:, 1] + s1[:, 3], s2[:, 1] + s2[:, 3])
+        ok_far = spread_ok(cnt[:, 2] + cnt[:, 3], s1[:, 2] + s1[:, 3], s2[:, 2] + s2[:, 3])
     if occluders:
         far = farthest(np.where(far_bin >= config.occluder_min_range_m, far_bin,
                                 np.float32(0.0)), config.occluder_window_deg)
         fps = [np.flatnonzero(f) for f in is_far]
-        tan_f = [-z[fp] / np.maximum(r[fp], 1e-6) for z, r, fp in zip(zs, rs, fps)]
+        if tan_all is None:
+            tan_f = [-z[fp] / np.maximum(r[fp], 1e-6) for z, r, fp in zip(zs, rs, fps)]
+        else:
+            tan_f = [t[fp] for t, fp in zip(tan_all, fps)]
         g_far = [g[fp] for g, fp in zip(grps, fps)]
-        ok = one_line(g_far, tan_f)
+        ok = one_line(g_far, tan_f) if ok_far is None else ok_far
         for i, p in enumerate(parts):
             if not p.flagged:
                 continue
@@ -696,30 +746,43 @@ def _ring_core(parts: list, config: GroundConfig, occluders: bool, faces: bool) 
             above = (far[cells[i][fp]] - rf) * tan_f[i]
             flag = (ok[g_far[i]] & (rf <= config.occluder_max_range_m)
                     & (above > config.occluder_height_m))
-            out[i][0][fp[flag]] = True
+            out[i][0] = fp[flag]
     if faces:
         far = farthest(far_bin, config.face_window_deg)
         # the ring statistics from the near returns; the tested ones among them
-        tan_all = [-z / np.maximum(r, 1e-6) for z, r in zip(zs, rs)]
-        is_near = [r < config.face_max_range_m for r in rs]
-        nears = [np.flatnonzero(m) for m in is_near]
-        ok = one_line([g[nr] for g, nr in zip(grps, nears)],
-                      [t[nr] for t, nr in zip(tan_all, nears)])
+        if ok_near is None:
+            nears = [np.flatnonzero(m) for m in is_near]
+            ok = one_line([g[nr] for g, nr in zip(grps, nears)],
+                          [t[nr] for t, nr in zip(tan_all, nears)])
+        else:
+            ok = ok_near
+        # the farthest return of each (group, bin), NaN in the groups with no one line: one
+        # gather per return gives both (NaN fails the comparisons below)
+        far = np.where(np.repeat(ok, n_bins), far, np.float32(np.nan))
         for i, p in enumerate(parts):
             if not p.flagged:
                 continue
-            m = is_near[i] if p.tested is None else (is_near[i] & p.tested)
-            t = np.flatnonzero(m)
-            above = (far[cells[i][t]] - rs[i][t]) * tan_all[i][t]
-            flag = (ok[grps[i][t]] & (above >= config.face_min_m)
-                    & (above <= config.face_max_m))
-            out[i][1][t[flag]] = True
+            # (over all the part's returns: most are tested, cheaper than gathering them)
+            m = is_near[i] & p.tested if p.tested is not None else is_near[i].copy()
+            if p.use is not None:
+                m &= p.use
+            above = np.take(far, cells[i])
+            above -= rs[i]
+            above *= tan_all[i]
+            m &= above >= config.face_min_m
+            m &= above <= config.face_max_m
+            out[i][1] = np.flatnonzero(m)
     for i, use in enumerate(uses):      # back to all the part's returns
         if use is not None and out[i] is not None:
-            full = (np.zeros(sizes[i], dtype=bool), np.zeros(sizes[i], dtype=bool))
-            full[0][use], full[1][use] = out[i]
-            out[i] = full
+            out[i] = [use[o] for o in out[i]]
     return out
+
+
+def _neg_ratio(z: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``-z / max(r, 1e-6)`` (the tangent of a return's depression), with one temporary."""
+    t = np.maximum(r, 1e-6)
+    np.divide(z, t, out=t)
+    return np.negative(t, out=t)
 
 
 def _renumber(arrays: list) -> list:
@@ -748,14 +811,16 @@ def _columns(pts: np.ndarray, idx: np.ndarray | None
     the points' precision (float32 or float64)."""
     if idx is None:
         return tuple(np.ascontiguousarray(pts[:, k]) for k in range(3))
-    return tuple(pts[idx, k] for k in range(3))
+    return tuple(np.take(pts[:, k], idx) for k in range(3))   # (faster than pts[idx, k])
 
 
 def _polar(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal range and azimuth in the columns' precision (single precision: the fast
     ``sqrt`` / :func:`_atan2`; double: ``hypot`` / ``arctan2``)."""
     if x.dtype == np.float32:
-        return np.sqrt(x * x + y * y), _atan2(y, x)
+        r = x * x                  # (in place: the same single precision steps)
+        r += y * y
+        return np.sqrt(r, out=r), _atan2(y, x)
     return np.hypot(x, y), np.arctan2(y, x)
 
 
@@ -766,7 +831,8 @@ def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
     y = np.asarray(y, dtype=np.float32)
     x = np.asarray(x, dtype=np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = np.arctan(y / x)
+        a = y / x
+        np.arctan(a, out=a)
     # the quadrant by arithmetic (boolean-indexed updates cost twice the arctan itself):
     # + pi (the sign of y) where x < 0, + 0 elsewhere
     corr = np.copysign(np.float32(math.pi), y)
@@ -790,6 +856,24 @@ def _uniform(n: int) -> np.ndarray:
         _UNIFORM = np.random.default_rng(0).random(max(n, 2 * _UNIFORM.size, 1 << 17))
         _UNIFORM.setflags(write=False)
     return _UNIFORM[:n]
+
+
+_UNIFORM_ORDER = np.zeros(0, dtype=np.intp)
+
+
+def _uniform_below(n: int, t: float) -> np.ndarray:
+    """``np.flatnonzero(_uniform(n) < t)`` (in some order), from the cached stream's sorted
+    order: no pass over ``n`` draws when few are below ``t``."""
+    global _UNIFORM_ORDER
+    u = _uniform(n)
+    if _UNIFORM_ORDER.size != _UNIFORM.size:
+        _UNIFORM_ORDER = np.argsort(_UNIFORM, kind="stable")
+        _UNIFORM_ORDER.setflags(write=False)
+    k = int(np.searchsorted(_UNIFORM, t, side="left", sorter=_UNIFORM_ORDER))
+    if 4 * k > n:        # many: the direct comparison is cheaper
+        return np.flatnonzero(u < t)
+    sel = _UNIFORM_ORDER[:k]
+    return sel[sel < n]
 
 
 def _band_index(r: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -816,8 +900,10 @@ def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.nd
     cell, ext = config.step_cell_m, config.step_extent_m
     n_side = int(math.ceil(2.0 * ext / cell))
     ft = x.dtype.type
-    fx = (x + ft(ext)) / ft(cell)
-    fy = (y + ft(ext)) / ft(cell)
+    fx = x + ft(ext)               # (in place: the same single precision steps)
+    fx /= ft(cell)
+    fy = y + ft(ext)
+    fy /= ft(cell)
     rise = config.ground_tolerance_m + config.column_height_m
     with np.errstate(invalid="ignore"):
         inside = None           # (the usual case: the region of interest is inside)
@@ -831,8 +917,8 @@ def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.nd
             return out
         # cell indices (truncation is floor for these non-negative values) within the
         # raised points' bounding cells (not the whole extent's grid)
-        ix = fx.astype(np.int32)
-        iy = fy.astype(np.int32)
+        ix = fx.astype(np.intp)
+        iy = fy.astype(np.intp)
     rx, ry = ix[hi_idx], iy[hi_idx]
     x0, y0 = int(rx.min()), int(ry.min())
     nxb, w = int(rx.max()) - x0 + 1, int(ry.max()) - y0 + 1
@@ -843,26 +929,31 @@ def _column_points(x: np.ndarray, y: np.ndarray, height: np.ndarray, cand: np.nd
         in_box &= inside
     ix *= w
     ix += iy
-    flat_all = ix                                      # every point's cell in the box
-    n_cells = nxb * w
+    flat_all = ix                           # every point's cell in the box; others: a
+    flat_all[~in_box] = nxb * w             # spare cell without raised points
+    n_cells = nxb * w + 1
     n_high = np.bincount(flat_all[hi_idx], minlength=n_cells)
-    test = np.flatnonzero(cand & in_box)
-    c_test = n_high[flat_all[test]]
-    out[test] = c_test >= 2
+    c_all = np.take(n_high, flat_all)       # raised points in each point's cell
+    out = cand & (c_all >= 2)
     if config.column_relative:
         # a candidate below the road line under one raised point: a second point more
         # than `rise` above the candidate itself (the highest other point of its cell up
         # to the band's top) makes the column
-        h_t = height[test]
-        one = np.flatnonzero((c_test == 1) & (h_t < 0))
-        if one.size:
+        with np.errstate(invalid="ignore"):
+            one = c_all == 1
+            t1 = np.flatnonzero(cand & one & (height < 0))
+        if t1.size:
+            # the highest low point of these candidates' cells only
+            want = np.zeros(n_cells, dtype=bool)
+            want[flat_all[t1]] = True
+            want[-1] = False
             with np.errstate(invalid="ignore"):
-                li = np.flatnonzero(in_box & (height <= rise))
+                li = np.flatnonzero(one & (height <= rise))   # (cells with one raised)
+            li = li[np.take(want, np.take(flat_all, li))]
             hl = height[li]
             low_max = np.full(n_cells, -np.inf, dtype=hl.dtype)   # (hl's dtype object:
             np.maximum.at(low_max, flat_all[li], hl)             # ufunc.at's fast path)
-            t1 = test[one]
-            out[t1] = low_max[flat_all[t1]] > h_t[one] + rise
+            out[t1] = low_max[flat_all[t1]] > height[t1] + rise
     return out
 
 
@@ -972,7 +1063,10 @@ def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfi
                             {"tan_pitch": tan_pitch, "z0": z0, "support": support})
     ft = x.dtype.type
     r, az = _polar(x, y) if polar is None else polar
-    sector = ((az + ft(math.pi)) / ft(2.0 * math.pi) * n_sectors).astype(np.intp)
+    sec_f = az + ft(math.pi)             # (in place: the same single precision steps)
+    sec_f /= ft(2.0 * math.pi)
+    sec_f *= n_sectors
+    sector = sec_f.astype(np.intp)
     np.minimum(sector, n_sectors - 1, out=sector)
     band = _band_index(r, edges)
 
@@ -983,15 +1077,17 @@ def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfi
     n_near = int(np.count_nonzero(near))
     budget = max(config.fit_max_points - (n - n_near), config.fit_max_points // 4)
     if n_near > budget:
-        keep_fit = ~near | (_uniform(n) < budget / n_near)
+        keep_fit = ~near
+        keep_fit[_uniform_below(n, budget / n_near)] = True   # (_uniform(n) < the rate)
         fit = np.flatnonzero(keep_fit)
         order = fit[np.argsort(band[fit], kind="stable")]   # small ints: a radix sort
     else:
         order = np.argsort(band, kind="stable")
-    bounds = np.searchsorted(band[order], np.arange(n_bands + 1))
+    band_o = np.take(band, order)
+    bounds = np.searchsorted(band_o, np.arange(n_bands + 1))
     # the fit points in band order: each band's points are a slice
-    s_all, r_all, z_all = sector[order], r[order], z[order]
-    az_all = az[order]
+    s_all, r_all, z_all = (np.take(a, order) for a in (sector, r, z))
+    az_all = np.take(az, order)
     bright_all = None if bright is None else bright[order]
     half_w = 0.5 * config.band_m
     max_change = math.radians(config.max_pitch_change_deg)
@@ -1123,9 +1219,13 @@ def _line_sweep(x: np.ndarray, y: np.ndarray, z: np.ndarray, config: GroundConfi
         tan_prev = best_tan
 
     # road height under every point from its sector's piecewise-linear profile
-    sb = sector * n_bands + band
-    hv = z - (z0.astype(ft).ravel()[sb]
-              + (r - edges.astype(ft)[band]) * tan_pitch.astype(ft).ravel()[sb])
+    sb = sector * n_bands
+    sb += band
+    # z - (z0[sb] + (r - edge[band]) * tan[sb]), in place (the same single precision steps)
+    hv = r - np.take(edges.astype(ft), band)
+    hv *= np.take(tan_pitch.astype(ft), sb)
+    hv += np.take(z0.astype(ft), sb)
+    np.subtract(z, hv, out=hv)
     if np.isfinite(arcs[..., 0]).any():
         arc = arcs.reshape(-1, 4)[sb]
         on_arc = ((az >= arc[:, 0] - 1e-3) & (az <= arc[:, 1] + 1e-3)
@@ -1166,7 +1266,9 @@ def _sweep_histogram(s, dr, dz, half_w, theta_min, step, n_bins, n_sectors) -> n
     past += 1
     diff = np.bincount(first, minlength=n_sectors * width)
     diff -= np.bincount(past, minlength=n_sectors * width)
-    return np.cumsum(diff.reshape(n_sectors, width), axis=1)[:, :n_bins]
+    # every row's entries sum to 0 (a point's +1 and -1 lie in its own row, ``past`` <= its
+    # last column): one flat running sum is the rows' running sums (and cheaper)
+    return np.cumsum(diff).reshape(n_sectors, width)[:, :n_bins]
 
 
 def _sector_outliers(anchor_r, anchor_z, off, tan, trusted, r_end, nb, max_dev_deg,

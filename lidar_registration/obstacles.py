@@ -295,7 +295,7 @@ def detect_obstacles(
                                  frame_index=point_age, columns=(x, y, z),
                                  sub_mask=None if sub is None else keep)
     is_ground, hgt = ground_sub.is_ground, ground_sub.height_m
-    ground = _full_ground(ground_sub, n, sub, valid)
+    ground = _full_ground(ground_sub, n, sub, valid, keep)
     age = None
     if point_age is not None:
         age = np.asarray(point_age).reshape(-1)
@@ -309,8 +309,10 @@ def detect_obstacles(
     # every classified point inside the grid marks its cell as seen (truncation is floor
     # for the non-negative cell coordinates)
     ft = x.dtype.type
-    fx = (x - ft(config.x_min_m)) / ft(config.cell_length_m)
-    fy = (y + ft(config.lateral_m)) / ft(config.cell_width_m)
+    fx = x - ft(config.x_min_m)    # (in place: the same single precision steps)
+    fx /= ft(config.cell_length_m)
+    fy = y + ft(config.lateral_m)
+    fy /= ft(config.cell_width_m)
     inside = (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)
     if not inside.any():
         return empty
@@ -318,9 +320,11 @@ def detect_obstacles(
     # gathers of the grid's points (the region of interest is about the grid)
     n_cells = nx * ny
     with np.errstate(invalid="ignore"):
-        flat = fx.astype(np.int64)
+        # (int32: a cheaper conversion; cells of points far outside may wrap, they are
+        # outside and replaced)
+        flat = fx.astype(np.int32)
         flat *= ny
-        flat += fy.astype(np.int64)
+        flat += fy.astype(np.int32)
     flat[~inside] = n_cells
     seen = np.bincount(flat, minlength=n_cells + 1)[:n_cells] > 0
     grid.reshape(-1)[seen] = GRID_FREE
@@ -431,17 +435,19 @@ def detect_obstacles(
     )
 
 
-def _full_ground(res: GroundResult, n: int, sub: np.ndarray | None, valid: np.ndarray
-                 ) -> GroundResult:
+def _full_ground(res: GroundResult, n: int, sub: np.ndarray | None, valid: np.ndarray,
+                 keep: np.ndarray | None = None) -> GroundResult:
     """The ground result of the classified points ``sub`` (None: all) over all ``n``
-    points (the others: not ground, NaN height)."""
+    points (the others: not ground, NaN height); ``keep``: the (N,) mask of ``sub`` when
+    known (a masked assignment is cheaper than an indexed one)."""
     if sub is None:
         return GroundResult(res.is_ground, res.height_m, valid, res.sensor_height_m,
                             res.method, res.profile)
     is_ground = np.zeros(n, dtype=bool)
     height = np.full(n, np.nan, dtype=res.height_m.dtype)
-    is_ground[sub] = res.is_ground
-    height[sub] = res.height_m
+    at = sub if keep is None else keep
+    is_ground[at] = res.is_ground
+    height[at] = res.height_m
     profile = dict(res.profile, n_classified=int(sub.size))
     return GroundResult(is_ground, height, valid, res.sensor_height_m, res.method, profile)
 
@@ -461,15 +467,12 @@ def _shadowed(obstacle: np.ndarray, config: ObstacleDetectionConfig) -> np.ndarr
     nx, ny = obstacle.shape
     step = math.radians(config.gap_fill_shadow_deg)
     n_bins = int(math.ceil(2.0 * math.pi / step)) + 1
-    ix, iy = np.nonzero(obstacle)
-    x0 = config.x_min_m + ix * config.cell_length_m
-    y0 = -config.lateral_m + iy * config.cell_width_m
-    cx = x0[:, None] + np.array([0.0, 1.0, 0.0, 1.0]) * config.cell_length_m
-    cy = y0[:, None] + np.array([0.0, 0.0, 1.0, 1.0]) * config.cell_width_m
-    ang = np.arctan2(cy, cx)
-    amin, amax = ang.min(axis=1), ang.max(axis=1)
+    c_amin, c_amax, c_rng = _cell_corners(config.x_min_m, config.cell_length_m,
+                                          config.lateral_m, config.cell_width_m, (nx, ny))
+    cells = np.flatnonzero(obstacle.reshape(-1))
+    amin, amax = c_amin[cells], c_amax[cells]
     ok = (amax - amin) < 0.5 * np.pi          # a cell around the origin (360 mode): skip
-    rng = np.hypot(cx, cy).min(axis=1)[ok]
+    rng = c_rng[cells][ok]
     b0 = ((amin[ok] + np.pi) / step).astype(np.int64)
     nb = ((amax[ok] + np.pi) / step).astype(np.int64) - b0 + 1
     first = np.repeat(np.cumsum(nb) - nb, nb)
@@ -479,6 +482,24 @@ def _shadowed(obstacle: np.ndarray, config: ObstacleDetectionConfig) -> np.ndarr
     bc, rc = _cell_polar(config.x_min_m, config.cell_length_m, config.lateral_m,
                          config.cell_width_m, (nx, ny), step)
     return rc > nearest[bc]
+
+
+@functools.lru_cache(maxsize=16)
+def _cell_corners(x_min, cell_l, lateral, cell_w, shape
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per cell of a grid (flat, row-major): the smallest and largest bearing of its four
+    corners and the range of its nearest corner (constant per geometry)."""
+    nx, ny = shape
+    ix, iy = np.divmod(np.arange(nx * ny), ny)
+    x0 = x_min + ix * cell_l
+    y0 = -lateral + iy * cell_w
+    cx = x0[:, None] + np.array([0.0, 1.0, 0.0, 1.0]) * cell_l
+    cy = y0[:, None] + np.array([0.0, 0.0, 1.0, 1.0]) * cell_w
+    ang = np.arctan2(cy, cx)
+    out = (ang.min(axis=1), ang.max(axis=1), np.hypot(cx, cy).min(axis=1))
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=16)

@@ -382,25 +382,39 @@ def test_relative_column_takes_a_wall_foot_below_the_road_line():
                                          dataclasses.replace(cfg, column_relative=False))[:2])
 
 
-def test_region_ring_tests_equal_the_whole_cloud_ones():
+@pytest.mark.parametrize("pattern", ["vlp16", "hdl64"])
+def test_region_ring_tests_equal_the_whole_cloud_ones(pattern):
     """The ring tests of the classified region with the line sweep's range and azimuth (the
     node's path: the cloud's other returns gathered as a second part) flag exactly what the
-    whole-cloud tests flag there; only the region's candidates can be faces."""
+    whole-cloud tests flag there; only the region's candidates can be faces. vlp16: many
+    upward returns (the used ones are gathered); hdl64: few (all the region's returns take
+    part in place, the others in a group of their own); also with a float ring field with
+    NaN rings."""
     from lidar_registration.ground import _polar, _ring_tests, _ring_tests_sub
 
     scene = Scene(boxes=[CAR, Box(30.0, -3.0, 4.5, 1.8, 1.5, label=1001)], curb_y_m=4.0)
-    scan = scene.scan("vlp16", noise_m=0.02)
+    scan = scene.scan(pattern, noise_m=0.02)
     pts = scan.points.astype(np.float32)
     valid = np.ones(len(pts), dtype=bool)
-    cfg = _cfg("vlp16")
+    cfg = _cfg(pattern)
     sub = np.flatnonzero(np.abs(pts[:, 1]) < 12.0)
     x, y, z = (np.ascontiguousarray(pts[sub, k]) for k in range(3))
+    in_place = 4 * np.count_nonzero((z < 0) & (x >= -5.0)) >= 3 * sub.size
+    assert in_place == (pattern == "hdl64")       # both paths are covered
     frame = np.arange(len(pts)) % 2          # two "source frames"
-    for fr in (None, frame):
-        ref = _ring_tests(pts, valid, scan.ring, fr, cfg, -5.0, True, True)
-        got = _ring_tests_sub(pts, valid, scan.ring, fr, cfg, -5.0, True, True, sub, None,
+    ring_f = scan.ring.astype(np.float32)
+    ring_f[::97] = np.nan
+    for fr, ring in ((None, scan.ring), (frame, scan.ring), (frame, ring_f)):
+        ref = _ring_tests(pts, valid, ring, fr, cfg, -5.0, True, True)
+        got = _ring_tests_sub(pts, valid, ring, fr, cfg, -5.0, True, True, sub, None,
                               x, z, *_polar(x, y), np.ones(sub.size, dtype=bool))
         assert ref[1].sum() > 20 and ref[0].sum() > 0
+        assert np.array_equal(ref[0][sub], got[0]) and np.array_equal(ref[1][sub], got[1])
+    for occ, face, gap in ((True, False, True), (False, True, True), (True, True, False)):
+        c2 = dataclasses.replace(cfg, occluder_gap_far=gap)
+        ref = _ring_tests(pts, valid, scan.ring, frame, c2, -5.0, occ, face)
+        got = _ring_tests_sub(pts, valid, scan.ring, frame, c2, -5.0, occ, face, sub, None,
+                              x, z, *_polar(x, y), np.ones(sub.size, dtype=bool))
         assert np.array_equal(ref[0][sub], got[0]) and np.array_equal(ref[1][sub], got[1])
     tested = np.zeros(sub.size, dtype=bool)
     tested[::2] = True
@@ -426,3 +440,63 @@ def test_fit_subsample_draws_and_canonical_dtype():
     assert a.dtype == np.float32 and a.dtype is not np.dtype(np.float32)
     v = _as_points(a)
     assert v.dtype is np.dtype(np.float32) and np.shares_memory(v, a)
+
+
+def test_fit_subsample_indices_and_histogram_rows():
+    """The subsample's indices from the sorted draws are those of the direct comparison;
+    the sweep histogram (one flat running sum) counts each line's points as a direct count
+    does."""
+    import math
+
+    from lidar_registration.ground import _sweep_histogram, _uniform, _uniform_below
+
+    for n in (100, 5000, 140_000, 300_000):
+        for t in (0.0, 0.002, 0.05, 0.3, 0.95):
+            ref = np.flatnonzero(_uniform(n) < t)
+            assert np.array_equal(np.sort(_uniform_below(n, t)), ref)
+    rng = np.random.default_rng(3)
+    s = rng.integers(0, 6, 3000)
+    dr = (rng.random(3000) * 40 + 0.5).astype(np.float32)
+    dz = rng.normal(0, 1.5, 3000).astype(np.float32)
+    t_min, step, n_bins = math.radians(-10), math.radians(0.5), 41
+    got = _sweep_histogram(s, dr, dz.copy(), 0.1, t_min, step, n_bins, 6)
+    th = np.float32(t_min) + np.float32(step) * np.arange(n_bins, dtype=np.float32)
+    ref = np.zeros((6, n_bins), dtype=np.int64)
+    for k in range(n_bins):              # per line: points within ±0.1 m of it
+        lo = np.arctan((dz - np.float32(0.1)) / dr)
+        hi = np.arctan((dz + np.float32(0.1)) / dr)
+        inside = (lo <= th[k] + 1e-6) & (hi >= th[k] - 1e-6)
+        ref[:, k] = np.bincount(s[inside], minlength=6)
+    assert np.abs(got - ref).max() <= 2 and (got == ref).mean() > 0.98   # bin edges only
+    assert got.sum() > 1000
+
+
+def test_column_points_match_a_per_cell_reference():
+    """The column test (raised points counted per cell, the relative test only in the cells
+    of candidates below the road line) equals a direct per-cell evaluation."""
+    from lidar_registration.ground import _column_points
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    x = rng.uniform(-3, 3, n).astype(np.float32)
+    y = rng.uniform(-3, 3, n).astype(np.float32)
+    h = rng.choice([-0.4, -0.1, 0.0, 0.1, 0.3, 0.6, 2.5], n).astype(np.float32)
+    h += rng.normal(0, 0.02, n).astype(np.float32)
+    cand = h <= 0.2
+    cfg = GroundConfig()
+    got = _column_points(x, y, h, cand, cfg)
+    cell = np.floor((np.stack([x, y], 1) + cfg.step_extent_m) / cfg.step_cell_m).astype(int)
+    key = cell[:, 0] * 100_000 + cell[:, 1]
+    rise = cfg.ground_tolerance_m + cfg.column_height_m
+    ref = np.zeros(n, dtype=bool)
+    for c in np.unique(key):
+        idx = np.flatnonzero(key == c)
+        n_high = np.count_nonzero((h[idx] > rise) & (h[idx] < cfg.column_top_m))
+        for i in idx[cand[idx]]:
+            if n_high >= 2:
+                ref[i] = True
+            elif n_high == 1 and h[i] < 0:
+                low = h[idx][h[idx] <= rise]
+                ref[i] = bool(low.max() > h[i] + rise)
+    assert ref.sum() > 50 and (ref & (h < 0)).sum() > 5
+    assert np.array_equal(got, ref)

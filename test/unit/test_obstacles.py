@@ -409,3 +409,35 @@ def test_single_and_double_precision_detections_agree():
     b = detect_obstacles(pts.astype(np.float32), cfg, n_frames=6)
     assert a.n_objects == b.n_objects >= 1
     np.testing.assert_allclose(a.centers, b.centers, atol=0.01)
+
+
+@pytest.mark.parametrize("mode", ["forward", "360"])
+def test_shadow_of_obstacle_cells_from_their_corners(mode):
+    """The cells behind an obstacle cell (cached per-cell corner bearings and ranges) are
+    those a direct evaluation of the corners finds: per bearing bin the nearest obstacle
+    cell's range; a cell around the origin casts no shadow."""
+    import math
+
+    from lidar_registration.obstacles import _shadowed
+
+    cfg = ObstacleDetectionConfig(mode=mode)
+    nx, ny = cfg.grid_shape
+    rng = np.random.default_rng(2)
+    obstacle = rng.random((nx, ny)) < 0.01
+    got = _shadowed(obstacle, cfg)
+    step = math.radians(cfg.gap_fill_shadow_deg)
+    nearest = np.full(int(math.ceil(2 * math.pi / step)) + 1, np.inf)
+    for i, j in zip(*np.nonzero(obstacle)):
+        cx = cfg.x_min_m + (i + np.array([0, 1, 0, 1])) * cfg.cell_length_m
+        cy = -cfg.lateral_m + (j + np.array([0, 0, 1, 1])) * cfg.cell_width_m
+        ang = np.arctan2(cy, cx)
+        if ang.max() - ang.min() >= 0.5 * np.pi:
+            continue
+        b = np.arange(int((ang.min() + np.pi) / step), int((ang.max() + np.pi) / step) + 1)
+        nearest[b] = np.minimum(nearest[b], np.hypot(cx, cy).min())
+    xc = cfg.x_min_m + (np.arange(nx) + 0.5) * cfg.cell_length_m
+    yc = -cfg.lateral_m + (np.arange(ny) + 0.5) * cfg.cell_width_m
+    bc = ((np.arctan2(yc[None, :], xc[:, None]) + np.pi) / step).astype(int)
+    ref = np.hypot(xc[:, None], yc[None, :]) > nearest[bc]
+    assert ref.sum() > 100
+    assert np.array_equal(got, ref)
