@@ -59,7 +59,6 @@ from lidar_registration.registration import (
     icp,
 )
 from lidar_registration.se3 import (
-    _quat_of_matrix,
     invert_T,
     se3_exp,
     se3_fraction_apply,
@@ -258,11 +257,8 @@ def _Tr(p: np.ndarray) -> np.ndarray:
 
 
 def _vec(T: np.ndarray) -> np.ndarray:
-    """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation).
-
-    Through se3's quaternion of one matrix: ``Rotation.from_matrix`` costs 0.1-0.3 ms a
-    call (three per scan), four times the quaternion path."""
-    rv = Rotation.from_quat(_quat_of_matrix(T[:3, :3])).as_rotvec()
+    """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation)."""
+    rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
     return np.concatenate([rv, T[:3, 3]])
 
 
