@@ -331,17 +331,27 @@ def _map_and_tracks(run_dir: Path) -> tuple[Path | None, Path | None]:
             _plot_tracks(run_dir, run_dir / "report_tracks.png"))
 
 
+def _gnss_and_timing(series: dict[str, Any], summary: dict[str, Any], run_dir: Path
+                     ) -> tuple[Path | None, Path | None]:
+    """The GNSS and timing pictures (drawn beside the quality picture, see write_report)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    return (_plot_gnss(series, run_dir / "report_gnss.png"),
+            _plot_timing(summary, run_dir / "report_timing.png"))
+
+
 class Pictures:
-    """The map and obstacle-track pictures being drawn in a forked process.
+    """Pictures being drawn in a forked process (by default the map and obstacle tracks).
 
     :func:`start_pictures` starts them as soon as the product files exist (``process``
     does so while it still merges the recordings); :func:`write_report` collects them.
     """
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: Path, fn: Any = _map_and_tracks, args: tuple = ()) -> None:
         self.run_dir = Path(run_dir)
         self._pool = mp.get_context("fork").Pool(1)
-        self._pending = self._pool.apply_async(_map_and_tracks, (self.run_dir,))
+        self._pending = self._pool.apply_async(fn, args or (self.run_dir,))
 
     def result(self) -> tuple[Path | None, Path | None] | None:
         """The two PNG paths (None for a picture without data); None if the process
@@ -384,9 +394,15 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
     if pictures is None:
         pictures = start_pictures(run_dir, jobs)
     series = load_run_series(run_dir, messages=series_messages)
-    rest = (_plot_gnss(series, run_dir / "report_gnss.png"),
-            _plot_quality(summary, run_dir / "report_quality.png", run_dir),
-            _plot_timing(summary, run_dir / "report_timing.png"))
+    # with a second CPU, the GNSS and timing pictures are drawn in a forked process
+    # while this one draws the quality picture (the same PNGs either way, tested)
+    side = Pictures(run_dir, _gnss_and_timing, (series, summary, run_dir)) \
+        if pictures is not None else None
+    quality_png = _plot_quality(summary, run_dir / "report_quality.png", run_dir)
+    gnss_timing = side.result() if side is not None else None
+    if gnss_timing is None:
+        gnss_timing = _gnss_and_timing(series, summary, run_dir)
+    rest = (gnss_timing[0], quality_png, gnss_timing[1])
     drawn = pictures.result() if pictures is not None else None
     if drawn is None:
         drawn = _map_and_tracks(run_dir)
