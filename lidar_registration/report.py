@@ -342,16 +342,22 @@ def _gnss_and_timing(series: dict[str, Any], summary: dict[str, Any], run_dir: P
 
 
 class Pictures:
-    """Pictures being drawn in a forked process (by default the map and obstacle tracks).
+    """The map and obstacle-track pictures being drawn in a forked process (and what
+    :meth:`also` queues after them).
 
     :func:`start_pictures` starts them as soon as the product files exist (``process``
     does so while it still merges the recordings); :func:`write_report` collects them.
     """
 
-    def __init__(self, run_dir: Path, fn: Any = _map_and_tracks, args: tuple = ()) -> None:
+    def __init__(self, run_dir: Path) -> None:
         self.run_dir = Path(run_dir)
         self._pool = mp.get_context("fork").Pool(1)
-        self._pending = self._pool.apply_async(fn, args or (self.run_dir,))
+        self._pending = self._pool.apply_async(_map_and_tracks, (self.run_dir,))
+
+    def also(self, fn: Any, args: tuple) -> Any:
+        """Queue ``fn(*args)`` in the same process, after the pictures (an AsyncResult;
+        no second copy of the caller's memory is forked)."""
+        return self._pool.apply_async(fn, args)
 
     def result(self) -> tuple[Path | None, Path | None] | None:
         """The two PNG paths (None for a picture without data); None if the process
@@ -394,12 +400,18 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
     if pictures is None:
         pictures = start_pictures(run_dir, jobs)
     series = load_run_series(run_dir, messages=series_messages)
-    # with a second CPU, the GNSS and timing pictures are drawn in a forked process
-    # while this one draws the quality picture (the same PNGs either way, tested)
-    side = Pictures(run_dir, _gnss_and_timing, (series, summary, run_dir)) \
+    # with a second CPU, the GNSS and timing pictures are drawn by the pictures' process
+    # (after the map and tracks) while this one draws the quality picture (the same PNGs
+    # either way, tested)
+    side = pictures.also(_gnss_and_timing, (series, summary, run_dir)) \
         if pictures is not None else None
     quality_png = _plot_quality(summary, run_dir / "report_quality.png", run_dir)
-    gnss_timing = side.result() if side is not None else None
+    gnss_timing = None
+    if side is not None:
+        try:
+            gnss_timing = side.get(timeout=600)
+        except Exception as exc:  # noqa: BLE001 - drawn here instead
+            log.warning("report: the picture process failed (%s); drawing here", exc)
     if gnss_timing is None:
         gnss_timing = _gnss_and_timing(series, summary, run_dir)
     rest = (gnss_timing[0], quality_png, gnss_timing[1])
