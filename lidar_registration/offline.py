@@ -395,7 +395,6 @@ class _ChildMerge(threading.Thread):
         self.result: dict[str, Any] | None = None
         self.merge_s = 0.0
         self.error: BaseException | None = None
-        from lidar_registration.io.bags import read_mcap_stream  # noqa: F401 - import now
 
     def run(self) -> None:
         try:

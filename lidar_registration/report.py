@@ -359,14 +359,20 @@ class Pictures:
         no second copy of the caller's memory is forked)."""
         return self._pool.apply_async(fn, args)
 
-    def result(self) -> tuple[Path | None, Path | None] | None:
-        """The two PNG paths (None for a picture without data); None if the process
-        failed (the caller draws them itself)."""
+    @staticmethod
+    def wait(pending: Any) -> Any:
+        """A queued job's result, or None if the process failed (the caller draws it)."""
         try:
-            return self._pending.get(timeout=600)
+            return pending.get(timeout=600)
         except Exception as exc:  # noqa: BLE001 - drawn by the caller instead
             log.warning("report: the picture process failed (%s); drawing here", exc)
             return None
+
+    def result(self) -> tuple[Path | None, Path | None] | None:
+        """The two PNG paths (None for a picture without data); None if the process
+        failed (the caller draws them itself). Ends the process."""
+        try:
+            return self.wait(self._pending)
         finally:
             self._pool.terminate()
             self._pool.join()
@@ -388,8 +394,9 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
 
     ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs): the map
     and the obstacle tracks, drawn from the product files, are drawn in a forked process
-    (``pictures``, when :func:`start_pictures` already started it) while this one draws
-    the rest; the PNGs are the same either way. ``series_messages``: the recording's
+    (``pictures``, when :func:`start_pictures` already started it), then the GNSS and
+    timing pictures in the same process, while this one draws the quality picture; the
+    PNGs are the same either way. ``series_messages``: the recording's
     messages of :data:`SERIES_TOPICS`, if the caller kept them (see :func:`load_run_series`).
     """
     import matplotlib
@@ -406,12 +413,7 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
     side = pictures.also(_gnss_and_timing, (series, summary, run_dir)) \
         if pictures is not None else None
     quality_png = _plot_quality(summary, run_dir / "report_quality.png", run_dir)
-    gnss_timing = None
-    if side is not None:
-        try:
-            gnss_timing = side.get(timeout=600)
-        except Exception as exc:  # noqa: BLE001 - drawn here instead
-            log.warning("report: the picture process failed (%s); drawing here", exc)
+    gnss_timing = Pictures.wait(side) if side is not None else None
     if gnss_timing is None:
         gnss_timing = _gnss_and_timing(series, summary, run_dir)
     rest = (gnss_timing[0], quality_png, gnss_timing[1])

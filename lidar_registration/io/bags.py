@@ -339,6 +339,7 @@ class McapWriter:
         self.tapped: list[BagMessage] = []
         self._closed = False
         self._thread = None
+        self._error: BaseException | None = None  # the background thread's
         if self.background:
             import threading
             from collections import deque
@@ -346,7 +347,6 @@ class McapWriter:
             self._pending: deque = deque()
             self._pending_bytes = 0
             self._cond = threading.Condition()
-            self._error: BaseException | None = None
             self._thread = threading.Thread(target=self._drain_pending, daemon=True,
                                             name=f"mcap-writer:{self.path.name}")
             self._thread.start()
@@ -403,26 +403,25 @@ class McapWriter:
                   publish_time_ns: int | None = None) -> None:
         """Write already-serialised CDR bytes (with ``background``, from any thread)."""
         data = bytes(data)
+        t, t_pub = int(log_time_ns), int(publish_time_ns or log_time_ns)
         if self._thread is None:
             seq = self.counts.get(topic, 0)
-            self._add(topic, typename, data, int(log_time_ns),
-                      int(publish_time_ns or log_time_ns), seq)
-        else:
-            with self._cond:
-                seq = self.counts.get(topic, 0)
-                item = (topic, typename, data, int(log_time_ns),
-                        int(publish_time_ns or log_time_ns), seq)
-                if self._error is not None:
-                    raise RuntimeError(f"writing {self.path} failed: {self._error}") \
-                        from self._error
-                while self._pending_bytes > self.background_max_bytes:
-                    self._cond.wait()
-                self._pending.append(item)
-                self._pending_bytes += len(item[2])
-                self._cond.notify_all()
-                self._count(topic, seq, log_time_ns, typename, data)
+            self._add(topic, typename, data, t, t_pub, seq)
+            self._count(topic, seq, t, typename, data)
             return
-        self._count(topic, seq, log_time_ns, typename, data)
+        with self._cond:
+            self._raise_thread_error()
+            while self._pending_bytes > self.background_max_bytes:
+                self._cond.wait()
+            seq = self.counts.get(topic, 0)  # after the wait: another thread may have written
+            self._pending.append((topic, typename, data, t, t_pub, seq))
+            self._pending_bytes += len(data)
+            self._cond.notify_all()
+            self._count(topic, seq, t, typename, data)
+
+    def _raise_thread_error(self) -> None:
+        if self._error is not None:
+            raise RuntimeError(f"writing {self.path} failed: {self._error}") from self._error
 
     def _count(self, topic: str, seq: int, log_time_ns: int, typename: str,
                data: bytes) -> None:
@@ -454,9 +453,7 @@ class McapWriter:
             self._join()
             self._closed = True
             try:
-                if getattr(self, "_error", None) is not None:
-                    raise RuntimeError(f"writing {self.path} failed: {self._error}") \
-                        from self._error
+                self._raise_thread_error()
                 self._writer.finish()
             finally:
                 self._stream.close()
