@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["finite_rows"]
+__all__ = ["BLAS_SERIAL_MNK", "finite_rows"]
+
+#: the largest matrix product (m n k multiply-adds) OpenBLAS runs on one thread; above, it
+#: hands the product to all its threads, which on the shared cores costs more than it saves
+#: (the planar map's RANSAC and the mapper's scan transform work on blocks below it)
+BLAS_SERIAL_MNK = 1 << 18
 
 
 def finite_rows(points: np.ndarray) -> np.ndarray:

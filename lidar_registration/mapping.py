@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from lidar_registration.arrays import BLAS_SERIAL_MNK as _BLAS_SERIAL_MNK
 from lidar_registration.arrays import finite_rows
 from lidar_registration.registration import (
     RegistrationConfig,
@@ -227,11 +228,6 @@ class OutageRecord:
     distance_m: float = 0.0
     drift_m: float | None = None  # correction change measured at reacquisition
     drift_percent: float | None = None
-
-
-#: the largest matrix product (m n k multiply-adds) OpenBLAS runs on one thread; above, it
-#: hands the product to all its threads, which on the shared cores costs more than it saves
-_BLAS_SERIAL_MNK = 1 << 18
 
 
 def _rigid_apply(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -37,6 +37,7 @@ import time
 import numpy as np
 from scipy import ndimage
 
+from lidar_registration.arrays import BLAS_SERIAL_MNK as _BLAS_SERIAL_MNK
 from lidar_registration.arrays import finite_rows
 
 LOG = logging.getLogger(__name__)
@@ -45,8 +46,6 @@ __all__ = ["OnlinePlanarMap", "Plane", "PlanarMapConfig", "planes_to_markers"]
 
 SCHEMA = "lidar_registration/planes/1"
 _S = np.sqrt(0.5)
-#: the largest matrix product (m n k multiply-adds) OpenBLAS runs on one thread
-_BLAS_SERIAL_MNK = 1 << 18
 _HULL_DIRS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [_S, _S], [-_S, -_S], [_S, -_S],
                        [-_S, _S]])
 
