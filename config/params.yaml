@@ -253,6 +253,7 @@ map_building:
     map_publish_period_s: 5.0        # `map` throttle (0: never)
     map_publish_points_per_voxel: 1
     planes_publish_period_s: 1.0     # map/planes at most this often, on change (0: every update)
+    planes_worker: false             # planar-map EM in a worker process (same planes; process: on with 2+ CPUs)
     odometry_buffer_s: 10.0
     max_wait_s: 1.0                  # bag time a cloud may wait for odometry
     voxel_map:

@@ -107,6 +107,9 @@ class MapBuildingConfig:
     # every applied planar-map update); the markers and their serialisation cost as much
     # as a scan's registration, and a viewer needs no 10 Hz
     planes_publish_period_s: float = 1.0
+    # the planar map's EM steps in a worker process (lidar_registration.planes_worker): the
+    # same planes; the registration no longer waits for them (with a second CPU)
+    planes_worker: bool = False
     odometry_buffer_s: float = 10.0
     max_wait_s: float = 1.0
     voxel_map: VoxelMapConfig = VoxelMapConfig()
@@ -323,13 +326,27 @@ class Mapper:
         self._reacquired = False
         self._last_key_pos: np.ndarray | None = None
         self.planar_map = None
-        self.planes_version = 0  # planar-map updates applied (the node republishes on change)
         if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
-            self.planar_map = OnlinePlanarMap(self.config.planes)
+            if self.config.planes_worker:
+                from lidar_registration.planes_worker import PlanarMapWorker
+
+                self.planar_map = PlanarMapWorker(self.config.planes)
+            else:
+                self.planar_map = OnlinePlanarMap(self.config.planes)
         self.distance_m = 0.0
         self._first_prior_ns: int | None = None
         self._started = False
         self._cov_wait: np.ndarray | None = None  # prior covariance while waiting
+
+    @property
+    def planes_version(self) -> int:
+        """Planar-map updates applied (the node republishes the planes on change)."""
+        return self.planar_map.steps if self.planar_map is not None else 0
+
+    def close(self) -> None:
+        """Release the planar map's worker process, if any (the map stays readable)."""
+        if self.planar_map is not None and hasattr(self.planar_map, "close"):
+            self.planar_map.close()
 
     # ------------------------------------------------------------------ helpers
     def _predict_cv(self, stamp_ns: int) -> np.ndarray | None:
@@ -576,9 +593,8 @@ class Mapper:
                 self.path.append((int(stamp_ns), T_map_base.copy()))
             # (row-major for the planar map: its row-wise passes are slower on the
             # column-major transform result)
-            if self.planar_map is not None and len(pts_map) \
-                    and self.planar_map.update(np.ascontiguousarray(pts_map), pos):
-                self.planes_version += 1
+            if self.planar_map is not None and len(pts_map):
+                self.planar_map.update(np.ascontiguousarray(pts_map), pos)
         self._T_hist = (self._T_hist + [(int(stamp_ns), T_map_base.copy())])[-2:]
         self._n_scans += 1
         self._last_stamp = int(stamp_ns)

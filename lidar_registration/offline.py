@@ -48,7 +48,8 @@ INPUT_TYPES: dict[str, tuple[str, bool]] = {
 #: and map_building also builds the compact planar map (planes.json, map/planes)
 PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
     "georeference": {"offline_smoothing": True},
-    "map_building": {"planes.enabled": True},
+    # the planar map's EM in a worker process beside the registration (the same planes)
+    "map_building": {"planes.enabled": True, "planes_worker": (os.cpu_count() or 1) > 1},
 }
 
 #: recorded 1 in n by default (``record_all`` keeps all): the fused cloud is K times the

@@ -202,6 +202,16 @@ def _pair_sums(ii: np.ndarray, kk: np.ndarray, r: np.ndarray, P: np.ndarray, K: 
     return W, S1, S2
 
 
+@dataclasses.dataclass
+class PlanarBatch:
+    """A prepared update of the planar map (:meth:`OnlinePlanarMap.prepare`)."""
+
+    points_local: np.ndarray   # (N, 3) voxel-subsampled new points, minus map_origin
+    viewpoint: np.ndarray      # sensor origin minus map_origin
+    map_origin: np.ndarray     # the planar map's origin (the first keyframe's sensor origin)
+    prepare_s: float = 0.0
+
+
 class OnlinePlanarMap:
     """Online EM map of rectangular planar surfaces (see the module docstring)."""
 
@@ -301,34 +311,61 @@ class OnlinePlanarMap:
             "planes": [p.as_dict() for p in self.planes],
         }
 
+    @property
+    def steps(self) -> int:
+        """Updates applied so far (the map changes with each)."""
+        return self._step
+
     def update(self, points_map: np.ndarray, origin_map: np.ndarray) -> bool:
         """One online EM step with new points (N, 3) seen from the sensor at ``origin_map``.
 
-        Returns False when the update was skipped: bad input, or (keyframe policy) the
-        sensor moved less than ``keyframe_distance_m`` since the last applied update.
+        Returns False when the update was skipped: bad input, no finite point, or
+        (keyframe policy) the sensor moved less than ``keyframe_distance_m`` since the last
+        applied update. The same as :meth:`prepare` then :meth:`apply` (which
+        :class:`lidar_registration.planes_worker.PlanarMapWorker` runs in two processes).
         """
+        batch = self.prepare(points_map, origin_map)
+        if batch is None:
+            return False
+        self.apply(batch)
+        return True
+
+    def prepare(self, points_map: np.ndarray, origin_map: np.ndarray) -> PlanarBatch | None:
+        """The first half of :meth:`update`: the keyframe policy and the voxel subsample of
+        the new points (None: skipped). Needs only the policy's state (last keyframe, map
+        origin), not the surfaces."""
         t0 = time.perf_counter()
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin_map, dtype=np.float64).reshape(3)
         if not np.all(np.isfinite(origin)):
             LOG.warning("planar map: non-finite sensor origin, update skipped")
-            return False
+            return None
         kd = self.config.keyframe_distance_m
         if self._last_key is not None and kd > 0:
             moved = float(np.linalg.norm(origin - self._last_key))
             skip_ok = 0 < self.config.keyframe_max_skip <= self._skipped and moved >= 0.25 * kd
             if moved < kd and not skip_ok:
                 self._skipped += 1
-                return False
+                return None
         self._skipped = 0
         pts = np.compress(finite_rows(pts), pts, axis=0)
-        if len(pts) == 0 and len(self._P) == 0:
-            return False
+        if len(pts) == 0:
+            return None
         self._last_key = origin.copy()
         if self._origin is None:
             self._origin = origin.copy()
-        viewpoint = origin - self._origin
         new = voxel_downsample(pts - self._origin, self.config.voxel_m)
+        return PlanarBatch(points_local=new, viewpoint=origin - self._origin,
+                           map_origin=self._origin.copy(), prepare_s=time.perf_counter() - t0)
+
+    def apply(self, batch: PlanarBatch) -> None:
+        """The second half of :meth:`update`: the EM step and the model selection with a
+        prepared batch (batches in the order :meth:`prepare` made them)."""
+        t0 = time.perf_counter() - batch.prepare_s
+        if self._origin is None:
+            self._origin = np.asarray(batch.map_origin, np.float64).copy()
+        viewpoint = np.asarray(batch.viewpoint, np.float64)
+        new = batch.points_local
         self._seen += len(new)
         self._P = np.vstack([self._P, new])
         self._ml_id = np.concatenate([self._ml_id, np.full(len(new), -2, np.int64)])
@@ -363,7 +400,6 @@ class OnlinePlanarMap:
             "retire_s": t4 - t3, "total_s": t4 - t0, "active": len(self._P),
             "planes": len(self._ids),
         }
-        return True
 
     # ------------------------------------------------------------------ internals
     def _support(self) -> np.ndarray:

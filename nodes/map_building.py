@@ -252,6 +252,9 @@ class MapBuildingNode(Node):
             d.level(WARN, "map and GNSS disagree: correction clamped to the covariance gate")
         elif rec.mode == "lidar_odometry":
             d.level(WARN, "GNSS lost: LiDAR odometry")
+        elif getattr(self.mapper.planar_map, "error", None):
+            d.set("planes_worker", self.mapper.planar_map.error)
+            d.level(WARN, "planar-map worker failed: planes computed in this process")
         else:
             d.level(OK, f"mapping ({rec.mode})")
 
@@ -336,11 +339,19 @@ class MapBuildingNode(Node):
                 f"{v:.6f}" for v in (*r.T_map_base[:3, 3], *q)))
         (output_dir / "trajectory_mapped.tum").write_text("\n".join(rows) + "\n")
         out["trajectory_mapped"] = "trajectory_mapped.tum"
+        # the final map, path and planes on their (latched) topics: offline, the clouds
+        # come in the georeference node's finalize, after the last timer
+        self.publish_map()
+        self.publish_planes()
         return out
 
     def summary(self) -> dict[str, Any]:
         """Mapper summary (scans, modes, fitness, outages with drift, map size)."""
         return self.mapper.summary()
+
+    def destroy_node(self) -> None:
+        self.mapper.close()  # the planar map's worker process, if any
+        super().destroy_node()
 
 
 def _json_default(o: Any) -> Any:

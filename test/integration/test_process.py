@@ -57,6 +57,15 @@ def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: 
         assert out_topics["/points/georeferenced"].count > 0
         assert out_topics["/odometry/georeferenced"].count > 0
     assert out_topics["/diagnostics"].count > 0
+    if "map_building" in _available_nodes():
+        # the final map, keyframe path and planes (offline the clouds come after the last
+        # timer: map_building's finalize publishes them)
+        for topic in ("/map", "/map/path", "/map/planes", "/odometry/mapped"):
+            assert out_topics[topic].count >= 1, topic
+        last_map = list(BagReader(processed_run / "output.mcap").messages(topics=["/map"]))[-1]
+        from lidar_registration.msgs import pointcloud2 as pc2
+
+        assert len(pc2.read_points_numpy(last_map.message())) > 1000
     if "obstacle_detection" in _available_nodes():
         # the decimated ground clouds are those of the recorded fused clouds
         times = {t: [m.log_time_ns for m in BagReader(processed_run / "output.mcap")
