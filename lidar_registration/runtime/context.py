@@ -9,6 +9,7 @@ the ROS 2 wire) and ``rclpy_backend.RclpyContext`` (real rclpy, on robots).
 from __future__ import annotations
 
 import abc
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
@@ -66,6 +67,13 @@ class Context(abc.ABC):
 
     @abc.abstractmethod
     def now_ns(self) -> int: ...
+
+    def backdated(self, stamp_ns: int) -> contextlib.AbstractContextManager:
+        """A block whose publications happen, as far as the backend can, at ``stamp_ns``
+        (a past bag time). Replay: the clock reads ``stamp_ns`` inside the block (its
+        subscribers' callbacks included), so recordings log the messages there, and no
+        timer fires; live backends: nothing (their clock is the wall's or /clock's)."""
+        return contextlib.nullcontext()
 
     def spin(self) -> None:
         """Process callbacks until shutdown (live backends)."""

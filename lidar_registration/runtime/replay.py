@@ -19,10 +19,11 @@ No threads, no wall clock: the same bag and parameters give the same outputs.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import logging
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,6 +163,20 @@ class ReplayContext(Context):
     # -- Context interface -------------------------------------------------------
     def now_ns(self) -> int:
         return self._now_ns
+
+    @contextlib.contextmanager
+    def backdated(self, stamp_ns: int) -> Iterator[None]:
+        """See :meth:`Context.backdated`: publications from a node's finalize (offline
+        smoothing publishes its clouds and odometry after the bag's end) are then recorded
+        at their own time, where a viewer's timeline expects them. Only into the past (a
+        later stamp leaves the clock); what is queued is delivered inside the block."""
+        saved = self._now_ns
+        self._now_ns = min(int(stamp_ns), saved)
+        try:
+            yield
+            self._drain()
+        finally:
+            self._now_ns = saved
 
     def create_publisher(self, node: Any, typename: str, topic: str,
                          qos: QoS) -> PublisherHandle:

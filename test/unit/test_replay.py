@@ -331,3 +331,32 @@ def test_injected_message_objects_are_recorded_too(tmp_path):
     ctx.close()
     got = [(m.log_time_ns, m.message().data) for m in BagReader(out).messages()]
     assert got == [(T0, "direct"), (T0 + MS, "raw")]
+
+
+def test_backdated_publications_happen_at_their_own_time(tmp_path):
+    """A node's finalize publishing past results (offline smoothing): inside
+    ``backdated`` the clock, its subscribers' callbacks and the recording are at the
+    stamp; no timer fires; afterwards the clock is back; a future stamp leaves it."""
+    out = tmp_path / "back.mcap"
+    ctx = ReplayContext(record_path=out, start_ns=T0)
+    src = Node("src", context=ctx, diagnostics_period_s=0)
+    pub = src.create_publisher(STRING, "/late", QoS.default())
+    Relay("relay", "/late", "/late2", copies=1, context=ctx)
+    log = Logger("log", ["/late", "/late2"], context=ctx)
+    fired = []
+    src.create_timer(0.05, lambda: fired.append(ctx.now_ns()))
+    ctx.spin_until(T0 + 120 * MS)
+    assert fired == [T0 + 50 * MS, T0 + 100 * MS]
+    for t in (T0 + 10 * MS, T0 + 60 * MS, T0 + 500 * MS):
+        with ctx.backdated(t):
+            pub.publish(s(str(t)))
+        assert ctx.now_ns() == T0 + 120 * MS
+    assert fired == [T0 + 50 * MS, T0 + 100 * MS]  # no timer fired on the way
+    want = [T0 + 10 * MS, T0 + 60 * MS, T0 + 120 * MS]  # the future one: at "now"
+    assert [c for topic, _, c in log.log if topic == "/late"] == want
+    assert [c for topic, _, c in log.log if topic == "/late2"] == want
+    ctx.close()
+    rec = {}
+    for m in BagReader(out).messages():
+        rec.setdefault(m.topic, []).append(m.log_time_ns)
+    assert rec["/late"] == want and rec["/late2"] == want
