@@ -22,6 +22,7 @@ georeference:
     publish_tf: true
     offline_smoothing: false     # true: RTS-smoothed trajectory, clouds published at the end
     spool_memory_mb: 1024.0      # offline: clouds held in memory up to this, beyond on disk (.npy)
+    finalize_worker: true        # offline: finalize's georeferencing ahead in a forked worker
     output_dir: ""
     calibration:
       lever_arm_m: [0.0, 0.0, 0.0]

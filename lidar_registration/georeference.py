@@ -42,6 +42,7 @@ __all__ = [
     "GeoreferenceConfig",
     "georeference_points",
     "georeferenced_array",
+    "georeferenced_dtype",
     "load_calibration_yaml",
 ]
 
@@ -159,6 +160,10 @@ class GeoreferenceConfig:
     #: offline mode: clouds wait for finalize() in memory up to this many MB (as decoded
     #: point arrays), beyond it on disk (.npy in a temporary folder)
     spool_memory_mb: float = 1024.0
+    #: offline mode: finalize() georeferences the spooled clouds ahead in a forked worker
+    #: process (numpy only, results through shared memory) while this process publishes
+    #: them; the outputs are the same bytes. False, or a failed worker: all in this process
+    finalize_worker: bool = True
     output_dir: str = ""
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
@@ -280,6 +285,20 @@ def georeference_points(trajectory: PoseTrajectory, points_lidar: np.ndarray,
     return out, valid
 
 
+def georeferenced_dtype(dtype_in: np.dtype) -> np.dtype:
+    """The record dtype of :func:`georeferenced_array` for input points of ``dtype_in``:
+    x/y/z ``<f8``, the other input fields (little-endian, packed), ``t_abs`` ``<f8``."""
+    descr = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    for n in dtype_in.names:
+        if n in ("x", "y", "z", "t_abs"):
+            continue
+        base, shape = dtype_in.fields[n][0].base, dtype_in.fields[n][0].shape
+        descr.append((n, base.newbyteorder("<"), shape) if shape else
+                     (n, base.newbyteorder("<")))
+    descr.append(("t_abs", "<f8"))
+    return np.dtype(descr)
+
+
 def georeferenced_array(array_in: np.ndarray, points_map: np.ndarray,
                         stamps_ns: np.ndarray) -> np.ndarray:
     """The output record array: the input's fields kept, x/y/z float64 map coordinates,
@@ -288,13 +307,7 @@ def georeferenced_array(array_in: np.ndarray, points_map: np.ndarray,
     Same point order and count as the input (invalid points are NaN, not dropped).
     """
     names = [n for n in array_in.dtype.names if n not in ("x", "y", "z", "t_abs")]
-    descr = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
-    for n in names:
-        base, shape = array_in.dtype.fields[n][0].base, array_in.dtype.fields[n][0].shape
-        descr.append((n, base.newbyteorder("<"), shape) if shape else
-                     (n, base.newbyteorder("<")))
-    descr.append(("t_abs", "<f8"))
-    out = np.empty(array_in.shape[0], dtype=np.dtype(descr))
+    out = np.empty(array_in.shape[0], dtype=georeferenced_dtype(array_in.dtype))
     out["x"] = points_map[:, 0]
     out["y"] = points_map[:, 1]
     out["z"] = points_map[:, 2]

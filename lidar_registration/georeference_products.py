@@ -42,14 +42,17 @@ def write_trajectory_products(output_dir: Path, frame: LocalFrame, stamps_ns: np
     csv = output_dir / "trajectory.csv"
     cols = ("stamp_ns,lat_deg,lon_deg,height_m,roll_deg,pitch_deg,yaw_deg,sigma_east_m,"
             "sigma_north_m,sigma_up_m,sigma_roll_deg,sigma_pitch_deg,sigma_yaw_deg")
+    # rows from Python numbers (the same values and formats as numpy's scalars, ~3x faster)
+    cols_val = zip(stamps_ns.tolist(), np.asarray(lat, float).reshape(-1).tolist(),
+                   np.asarray(lon, float).reshape(-1).tolist(),
+                   np.asarray(h, float).reshape(-1).tolist(), rpy.tolist(),
+                   sig[:, :3].tolist(), np.degrees(sig[:, 3:6]).tolist())
     with csv.open("w") as fh:
         fh.write("\n".join(head) + "\n" + cols + "\n")
-        for i in range(len(stamps_ns)):
-            fh.write(f"{stamps_ns[i]},{lat[i]:.10f},{lon[i]:.10f},{h[i]:.4f},"
-                     f"{rpy[i, 0]:.5f},{rpy[i, 1]:.5f},{rpy[i, 2]:.5f},"
-                     f"{sig[i, 0]:.4f},{sig[i, 1]:.4f},{sig[i, 2]:.4f},"
-                     f"{np.degrees(sig[i, 3]):.5f},{np.degrees(sig[i, 4]):.5f},"
-                     f"{np.degrees(sig[i, 5]):.5f}\n")
+        fh.write("".join(
+            f"{t},{la:.10f},{lo:.10f},{hh:.4f},{r[0]:.5f},{r[1]:.5f},{r[2]:.5f},"
+            f"{sp[0]:.4f},{sp[1]:.4f},{sp[2]:.4f},{sa[0]:.5f},{sa[1]:.5f},{sa[2]:.5f}\n"
+            for t, la, lo, hh, r, sp, sa in cols_val))
     return {"trajectory_tum": tum.name, "trajectory_csv": csv.name}
 
 

@@ -170,8 +170,9 @@ def _skew(w: np.ndarray) -> np.ndarray:
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:
     """Rodrigues: rotation matrix of the rotation vector ``w`` (scalar fast path)."""
-    th2 = float(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    K = _skew(w)
+    w0, w1, w2 = w.tolist()
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
     if th2 < 1e-16:
         return _I3 + K + 0.5 * (K @ K)
     th = math.sqrt(th2)
@@ -239,13 +240,12 @@ class _History:
         self.p = np.zeros((capacity, 3))
         self.v = np.zeros((capacity, 3))
         self.R = np.zeros((capacity, 3, 3))
-        self.sig = np.zeros((capacity, 6))
         self.cov = np.zeros((capacity, 6, 6))
 
     def _grow(self) -> None:
         live = self.n - self.start
         cap = max(2 * live, 4096)
-        for name in ("t", "p", "v", "R", "sig", "cov"):
+        for name in ("t", "p", "v", "R", "cov"):
             arr = getattr(self, name)
             new = np.zeros((cap,) + arr.shape[1:], arr.dtype)
             new[:live] = arr[self.start:self.n]
@@ -265,9 +265,7 @@ class _History:
         self.p[i] = p
         self.v[i] = v
         self.R[i] = R
-        cov = P[_POSE_IX]
-        self.cov[i] = cov
-        self.sig[i] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        self.cov[i] = P[_POSE_IX]
 
     def trim_before(self, t_ns: int) -> None:
         k = int(np.searchsorted(self.t[self.start:self.n], t_ns)) - 1
@@ -276,8 +274,10 @@ class _History:
 
     def view(self) -> NavTrajectory:
         s = slice(self.start, self.n)
+        cov = self.cov[s].copy()
+        sig = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
         return NavTrajectory(self.t[s].copy(), self.p[s].copy(), self.v[s].copy(),
-                             self.R[s].copy(), self.sig[s].copy(), self.cov[s].copy())
+                             self.R[s].copy(), sig, cov)
 
     def at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Interpolated (position, R) at ``t_ns`` (nearest-epoch rotation; for late fixes)."""
@@ -354,7 +354,7 @@ class GnssInsFusion:
         # w_m dt (rad, base frame) and of dt (s)
         self._gyro_sum = np.zeros(3)
         self._gyro_t = 0.0
-        self._eye_nx = np.eye(self.nx)
+        self._F = np.eye(self.nx)
         self._q_key: object = None         # _Q of the last IMU interval, reused
         self._q_last: np.ndarray | None = None
         self.init_info: dict = {}
@@ -376,7 +376,7 @@ class GnssInsFusion:
         """Add one IMU sample (specific force m/s^2, angular rate rad/s, in the IMU frame)."""
         a = np.asarray(accel, float).reshape(3)
         w = np.asarray(gyro, float).reshape(3)
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(w))):
+        if not (np.isfinite(a).all() and np.isfinite(w).all()):
             return Rejection("non_finite", f"IMU sample at {stamp_ns} has NaN/inf")
         last = self._last_imu[0] if self._last_imu is not None else (
             self._pre_imu[-1][0] if self._pre_imu else None)
@@ -715,7 +715,8 @@ class GnssInsFusion:
         self.R = self.R @ dR
         # error-state transition
         S = _skew(Ra)
-        F = self._eye_nx.copy()
+        # one F for every step: the blocks below are rewritten, the rest stays identity
+        F = self._F
         F[_P, _V] = _I3 * dt
         F[_P, _TH] = -0.5 * dt * dt * S
         F[_V, _TH] = -S * dt
@@ -782,21 +783,25 @@ class GnssInsFusion:
         P = self.kf.P
         self._hist.append(self.t_ns, self.p, self.v, self.R, P)
         if self._store is not None:
+            # the nominal state's arrays and P are replaced, never changed in place (each
+            # step and update assigns new ones; the one in-place change of P, a gate
+            # reset, is followed by the update whose posterior replaces the stored P):
+            # kept without copies. delta / Qx: None for zero (most epochs)
             s = self._store
             s["t"].append(self.t_ns)
-            s["p"].append(self.p.copy())
-            s["v"].append(self.v.copy())
-            s["R"].append(self.R.copy())
-            s["ba"].append(self.ba.copy())
-            s["bg"].append(self.bg.copy())
-            s["P"].append(P.copy())
+            s["p"].append(self.p)
+            s["v"].append(self.v)
+            s["R"].append(self.R)
+            s["ba"].append(self.ba)
+            s["bg"].append(self.bg)
+            s["P"].append(P.copy() if first else P)
             if Fb is None:
                 s["Fb"].append((np.zeros((3, 3)), np.eye(3), 0.0))
             else:
                 s["Fb"].append(Fb)
-            s["delta"].append(np.zeros(self.nx))
-            s["Qx"].append(np.zeros((self.nx, self.nx)))
-            s["gbv"].append(self._gb_var.copy())
+            s["delta"].append(None)
+            s["Qx"].append(None)
+            s["gbv"].append(self._gb_var.copy() if self.gm else self._gb_var)
 
     def _check_outage(self) -> None:
         age = self.outage_age_s()
@@ -895,7 +900,10 @@ class GnssInsFusion:
             extra = np.diag(np.r_[y * y, 0.0][:3]) if len(y) == 2 else np.diag(y * y)
             kf.P[_P, _P] += extra
             if self._store is not None:  # the smoother must know about the inflation
-                self._store["Qx"][-1][_P, _P] += extra
+                qx = self._store["Qx"]
+                if qx[-1] is None:
+                    qx[-1] = np.zeros((self.nx, self.nx))
+                qx[-1][_P, _P] += extra
             self.gate_resets_ns.append(int(m.stamp_ns))
         if m.kind == "fix":
             self._gated_in_row = 0
@@ -933,15 +941,16 @@ class GnssInsFusion:
             self.gb = self.gb + dx[_GB]
         self.kf.x[:] = 0.0
         self._hist.append(self.t_ns, self.p, self.v, self.R, self.kf.P)
-        if self._store is not None:
+        if self._store is not None:  # new arrays, as in _record: no copies
             s = self._store
-            s["p"][-1] = self.p.copy()
-            s["v"][-1] = self.v.copy()
-            s["R"][-1] = self.R.copy()
-            s["ba"][-1] = self.ba.copy()
-            s["bg"][-1] = self.bg.copy()
-            s["P"][-1] = self.kf.P.copy()
-            s["delta"][-1] = s["delta"][-1] + dx
+            s["p"][-1] = self.p
+            s["v"][-1] = self.v
+            s["R"][-1] = self.R
+            s["ba"][-1] = self.ba
+            s["bg"][-1] = self.bg
+            s["P"][-1] = self.kf.P
+            d = s["delta"][-1]
+            s["delta"][-1] = (np.zeros(self.nx) if d is None else d) + dx
 
     # ---------------------------------------------------------------- smoothing
     def smooth(self) -> NavTrajectory:
@@ -960,8 +969,15 @@ class GnssInsFusion:
         t = np.asarray(s["t"], np.int64)
         n = len(t)
         P = np.asarray(s["P"])
-        delta = np.asarray(s["delta"])
         nx = self.nx
+        delta = np.zeros((n, nx))
+        for k, d in enumerate(s["delta"]):
+            if d is not None:
+                delta[k] = d
+        Qx = np.zeros((n, nx, nx))
+        for k, q in enumerate(s["Qx"]):
+            if q is not None:
+                Qx[k] = q
         # the per-epoch transition blocks and process noise, batched over the epochs (the
         # same entries as _propagate / _Q build one step at a time)
         S = np.array([fb[0] for fb in s["Fb"]])
@@ -981,7 +997,7 @@ class GnssInsFusion:
             Fs[:, _GB, _GB] = _I3 * np.exp(-dt / self.cfg.gnss_error_tau_s)[:, None, None]
         # batched: P-_{k+1} and the gains
         Fn = Fs[1:]
-        Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:] + np.asarray(s["Qx"])[1:]
+        Pprior = Fn @ P[:-1] @ np.swapaxes(Fn, 1, 2) + Qs[1:] + Qx[1:]
         C = P[:-1] @ np.swapaxes(Fn, 1, 2) @ np.linalg.inv(Pprior)
         e = np.zeros((n, nx))
         Ps = P.copy()

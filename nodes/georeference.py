@@ -15,12 +15,18 @@ config.
 from __future__ import annotations
 
 import dataclasses
+import gc
+import logging
 import math
+import mmap
+import os
 import shutil
+import struct
+import sys
 import tempfile
+import traceback
 from collections import deque
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -33,6 +39,7 @@ from lidar_registration.georeference import (
     GeoreferenceConfig,
     georeference_points,
     georeferenced_array,
+    georeferenced_dtype,
 )
 from lidar_registration.gnss_ins import GnssInsFusion
 from lidar_registration.msgs import pointcloud2 as pc2
@@ -40,6 +47,8 @@ from lidar_registration.msgs.convert import make_odometry
 from lidar_registration.runtime import Node, QoS, run_node
 
 __all__ = ["GeoreferenceNode", "main"]
+
+log = logging.getLogger(__name__)
 
 #: IMU samples beyond these are rejected 'implausible' (docs/RELIABILITY.md, F1)
 IMU_MAX_ACCEL_MPS2 = 16 * 9.80665
@@ -166,15 +175,17 @@ class GeoreferenceNode(Node):
     def on_imu(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
         a, w = msg.linear_acceleration, msg.angular_velocity
-        v = np.array([a.x, a.y, a.z, w.x, w.y, w.z], float)
-        if np.all(np.isfinite(v)) and (np.abs(v[:3]).max() > IMU_MAX_ACCEL_MPS2
-                                       or np.abs(v[3:]).max() > IMU_MAX_RATE_RADPS):
-            # beyond any IMU's range (16 g, 2000 deg/s): one such sample wrecks the filter
-            self.inputs.rejected("imu/data", "implausible",
-                                 f"|a| {np.abs(v[:3]).max():.3g} m/s^2, |w| "
-                                 f"{np.abs(v[3:]).max():.3g} rad/s")
-            return
-        rej = self.fusion.add_imu(stamp, [a.x, a.y, a.z], [w.x, w.y, w.z])
+        acc = [float(a.x), float(a.y), float(a.z)]
+        gyr = [float(w.x), float(w.y), float(w.z)]
+        if all(map(math.isfinite, acc)) and all(map(math.isfinite, gyr)):
+            a_max, w_max = max(map(abs, acc)), max(map(abs, gyr))
+            if a_max > IMU_MAX_ACCEL_MPS2 or w_max > IMU_MAX_RATE_RADPS:
+                # beyond any IMU's range (16 g, 2000 deg/s): one such sample wrecks the
+                # filter
+                self.inputs.rejected("imu/data", "implausible",
+                                     f"|a| {a_max:.3g} m/s^2, |w| {w_max:.3g} rad/s")
+                return
+        rej = self.fusion.add_imu(stamp, acc, gyr)
         if rej is not None:
             self.inputs.rejected("imu/data", rej.reason, rej.detail)
             return
@@ -312,23 +323,35 @@ class GeoreferenceNode(Node):
         msg, arr, stamps, t_min, t_max, _ = item
         self._mounting(msg.header.frame_id)
         nav_all = self.fusion.trajectory() if nav_all is None else nav_all
+        if not self._covered(nav_all, t_min, t_max, reject=True):
+            return
+        pts_enu, valid = _cloud_points(nav_all, arr, stamps, t_min, t_max, self.T_base_lidar,
+                                       self.calib.lidar_clock_offset_s, self.cfg.slice_s)
+        self._publish_cloud(msgs.stamp_to_ns(msg.header.stamp),
+                            self._output_array(arr, stamps, pts_enu, valid))
+
+    def _covered(self, nav_all: Any, t_min: int, t_max: int, reject: bool) -> bool:
+        """Does the trajectory reach the cloud's time span? (``reject``: say why not)."""
         start = int(nav_all.stamps_ns[0]) if len(nav_all) else None
         if start is None or t_max < start:
-            self.inputs.rejected("points", "before_trajectory",
-                                 f"cloud ends {t_max} before the trajectory start {start}")
-            return
+            if reject:
+                self.inputs.rejected("points", "before_trajectory",
+                                     f"cloud ends {t_max} before the trajectory start {start}")
+            return False
         if t_min > int(nav_all.stamps_ns[-1]):
-            self.inputs.rejected("points", "no_trajectory",
-                                 f"cloud starts {t_min} after the trajectory end")
-            return
-        nav = nav_all.slice_ns(t_min, t_max)
-        traj = nav.pose_trajectory()
-        xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
-        pts_enu, valid = georeference_points(traj, xyz, stamps, self.T_base_lidar,
-                                             self.calib.lidar_clock_offset_s, self.cfg.slice_s)
+            if reject:
+                self.inputs.rejected("points", "no_trajectory",
+                                     f"cloud starts {t_min} after the trajectory end")
+            return False
+        return True
+
+    def _output_array(self, arr: np.ndarray, stamps: np.ndarray, pts_enu: np.ndarray,
+                      valid: np.ndarray) -> np.ndarray:
         pts = self._to_output(pts_enu) if valid.any() else pts_enu
-        out = georeferenced_array(arr, pts, stamps)
-        header = msgs.make_header(msgs.stamp_to_ns(msg.header.stamp), self.cfg.map_frame)
+        return georeferenced_array(arr, pts, stamps)
+
+    def _publish_cloud(self, stamp_ns: int, out: np.ndarray) -> None:
+        header = msgs.make_header(stamp_ns, self.cfg.map_frame)
         self.pub_points.publish(pc2.create_cloud_from_array(header, out, is_dense=False))
         self.clouds_out += 1
         self.inputs.used("points")
@@ -522,39 +545,345 @@ class GeoreferenceNode(Node):
         self._spool.append((header, pa, ps, t_min, t_max))
 
     def _georeference_spool(self, smoothed: Any) -> None:
-        """Offline mode: georeference every spooled cloud with the smoothed trajectory."""
+        """Offline mode: georeference every spooled cloud with the smoothed trajectory.
+
+        With ``finalize_worker`` the clouds the trajectory covers are georeferenced ahead
+        in a forked worker (:class:`_AheadWorker`) while this process publishes the
+        smoothed odometry and the clouds in the same order as without it (and its
+        subscribers, map_building, work on them): the same bytes, less work here."""
         spool, self._spool = self._spool, []
         self._spool_bytes = 0
         self._smoothed_idx = 0
         self._smoothed_last_ns: int | None = None
         self._smoothed_quat: np.ndarray | None = None
+        worker = None
         try:
-            for header, arr, stamps, t_min, t_max in spool:
+            if smoothed is not None and self.cfg.finalize_worker and len(spool) >= 4:
+                worker = self._start_worker(spool, smoothed)
+            for k, (header, arr, stamps, t_min, t_max) in enumerate(spool):
                 if smoothed is None:
                     self.inputs.rejected("points", "no_trajectory",
                                          f"cloud at {msgs.stamp_to_ns(header.stamp)}: the "
                                          "fusion never initialised")
                     continue
+                self._publish_smoothed_until(smoothed, t_max + 200_000_000)
+                self._mounting(header.frame_id)
+                if not self._covered(smoothed, t_min, t_max, reject=True):
+                    continue
+                got = worker.take(k) if worker is not None else None
+                if got is not None and not np.array_equal(got[0], self.T_base_lidar):
+                    got = None  # the mounting changed since the worker started: redo here
                 if isinstance(arr, Path):
-                    arr_path, arr = arr, np.load(arr, allow_pickle=False)
-                    stamps_path, stamps = stamps, np.load(stamps, allow_pickle=False)
+                    arr_path, stamps_path = arr, stamps
+                    if got is None or not self._enu_out:
+                        arr = np.load(arr_path, allow_pickle=False)
+                        stamps = np.load(stamps_path, allow_pickle=False)
                     arr_path.unlink()
                     stamps_path.unlink()
-                self._publish_smoothed_until(smoothed, t_max + 200_000_000)
-                self._georeference((SimpleNamespace(header=header), arr, stamps, t_min, t_max,
-                                    0), smoothed)
+                if got is None:
+                    pts_enu, valid = _cloud_points(smoothed, arr, stamps, t_min, t_max,
+                                                   self.T_base_lidar,
+                                                   self.calib.lidar_clock_offset_s,
+                                                   self.cfg.slice_s)
+                    out = self._output_array(arr, stamps, pts_enu, valid)
+                elif self._enu_out:
+                    out = got[1][0]
+                else:
+                    out = self._output_array(arr, stamps, got[1][0], got[1][1])
+                self._publish_cloud(msgs.stamp_to_ns(header.stamp), out)
             if smoothed is not None and len(smoothed):
                 self._publish_smoothed_until(smoothed, int(smoothed.stamps_ns[-1]))
         finally:
+            if worker is not None:
+                worker.close()
+                log.info("georeference: %d of %d clouds georeferenced by the finalize worker",
+                         worker.used, len(worker.keys))
             if self._spool_dir is not None:
                 shutil.rmtree(self._spool_dir, ignore_errors=True)
                 self._spool_dir = None
+
+    @property
+    def _enu_out(self) -> bool:
+        return self.out_frame is self.enu
+
+    def _start_worker(self, spool: list, smoothed: Any) -> _AheadWorker | None:
+        """Fork the worker for the spooled clouds the smoothed trajectory covers, each with
+        the mounting this process will have when it gets there (the /tf_static lookups
+        of :meth:`_mounting`, without its side effects; checked again at each cloud)."""
+        T = self.T_base_lidar
+        jobs: dict[int, tuple] = {}
+        frames: dict[str, np.ndarray | None] = {}
+        for k, (header, arr, stamps, t_min, t_max) in enumerate(spool):
+            if not self._calib_from_config and self.cfg.use_tf_static:
+                fid = header.frame_id
+                if fid not in frames:
+                    frames[fid] = self.tf_buffer().lookup(self.cfg.base_frame, fid)
+                if frames[fid] is not None:
+                    T = frames[fid]
+            if not self._covered(smoothed, t_min, t_max, reject=False):
+                continue
+            if isinstance(arr, Path):  # the .npy header only
+                head = np.load(arr, mmap_mode="r", allow_pickle=False)
+                n, dtype = len(head), head.dtype
+                del head
+            else:
+                n, dtype = len(arr), arr.dtype
+            # ENU: the worker makes the output records; else the ENU points and their
+            # validity (the map projection stays here: the worker runs numpy code only)
+            nbytes = n * georeferenced_dtype(dtype).itemsize if self._enu_out else \
+                n * 24 + -(-n // 8) * 8
+            jobs[k] = (arr, stamps, t_min, t_max, T, nbytes)
+        if len(jobs) < 4:
+            return None
+        offset, slice_s, enu = self.calib.lidar_clock_offset_s, self.cfg.slice_s, \
+            self._enu_out
+
+        def compute(job: tuple) -> list[np.ndarray]:
+            arr, stamps, t_min, t_max, T_job, _ = job
+            if isinstance(arr, Path):
+                arr = np.load(arr, allow_pickle=False)
+                stamps = np.load(stamps, allow_pickle=False)
+            pts_enu, valid = _cloud_points(smoothed, arr, stamps, t_min, t_max, T_job, offset,
+                                           slice_s)
+            if enu:
+                return [georeferenced_array(arr, pts_enu, stamps)]
+            return [pts_enu, valid]
+
+        return _AheadWorker.start(jobs, compute, {k: job[4] for k, job in jobs.items()})
 
     def destroy_node(self) -> None:
         if self._spool_dir is not None:
             shutil.rmtree(self._spool_dir, ignore_errors=True)
             self._spool_dir = None
         super().destroy_node()
+
+
+def _cloud_points(nav_all: Any, arr: np.ndarray, stamps: np.ndarray, t_min: int, t_max: int,
+                  T_base_lidar: np.ndarray, clock_offset_s: float, slice_s: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (N, 3) float64 ENU, valid (N,))`` of one cloud, with the trajectory's
+    epochs over its time span (the same code in this process and in the worker)."""
+    traj = nav_all.slice_ns(t_min, t_max).pose_trajectory()
+    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
+    return georeference_points(traj, xyz, stamps, T_base_lidar, clock_offset_s, slice_s)
+
+
+class _AheadWorker:
+    """A forked process computing ``compute(job)`` for ``jobs`` (``{key: job}``, in key
+    order) ahead of the caller, who takes the results in the same order (:meth:`take`).
+
+    The worker runs numpy code only (no logging, no files but the spool's, no message
+    objects): the parent has other threads (the recording's writer, a merge), whose
+    locks a forked child must never touch. Results go through a shared anonymous mmap of
+    ``slots`` slots (each as large as the largest job's ``job[-1]`` bytes, together about
+    :attr:`RING_BYTES`), used in turn; a small message per result on a pipe says where;
+    the caller copies a result out and gives its slot back (a credit). The caller waits
+    only for the job the worker is on: a job the worker has not started when the caller
+    needs it is computed by the caller (None), who tells the worker to go on past it, so
+    the two share the work when the caller is the faster one and none is done twice. Any
+    failure (fork, the worker's exception or death, no result within :attr:`TIMEOUT_S`)
+    is logged as an error and :meth:`take` returns None from then on: the caller
+    computes in-process.
+    """
+
+    RING_BYTES = 16 * 1024 * 1024
+    TIMEOUT_S = 60.0
+    _MSG = struct.Struct("<qq")  # caller -> worker: (slots given back, first job wanted)
+
+    def __init__(self, pid: int, conn: Any, shm: mmap.mmap, slot_bytes: int, slots: int,
+                 keys: list[int], tags: dict[int, Any]) -> None:
+        self.pid, self.conn, self.shm = pid, conn, shm
+        self.slot_bytes, self.slots = slot_bytes, slots
+        self.keys, self.tags = keys, tags
+        self.index = {k: j for j, k in enumerate(keys)}
+        self.failed = False
+        self.ended = False  # the worker has sent all it will send
+        self.used = 0       # results taken from the worker (the rest: computed here)
+        self.started = -1   # the job the worker said it is on (or has done)
+
+    @classmethod
+    def start(cls, jobs: dict[int, tuple], compute: Any, tags: dict[int, Any]
+              ) -> _AheadWorker | None:
+        """Fork the worker; ``jobs[k][-1]``: an upper bound of job k's result bytes;
+        ``tags``: what :meth:`take` returns beside each result (here: its mounting)."""
+        from multiprocessing.connection import Pipe
+
+        keys = sorted(jobs)
+        slot_bytes = max(max(int(jobs[k][-1]) for k in keys), 1)
+        slot_bytes = -(-slot_bytes // 64) * 64  # every slot starts 64-byte aligned
+        slots = int(min(max(cls.RING_BYTES // slot_bytes, 2), len(keys)))
+        opened: list = []
+        try:
+            shm = mmap.mmap(-1, slot_bytes * slots)  # MAP_SHARED | MAP_ANONYMOUS
+            opened.append(shm)
+            here, there = Pipe(duplex=True)
+            opened += [here, there]
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+        except (OSError, ValueError) as exc:
+            for h in opened:
+                h.close()
+            log.error("georeference: cannot start the finalize worker (%s): georeferencing "
+                      "in this process", exc)
+            return None
+        if pid == 0:  # the worker
+            code = 1
+            try:
+                # no collection here: a finaliser of the parent's garbage (a file's flush)
+                # must not run in this copy of it
+                gc.disable()
+                here.close()
+                # none of the parent's files (the recording, other workers' pipes: their
+                # end-of-file must not wait for this process) but this pipe
+                fd = there.fileno()
+                os.closerange(3, fd)
+                os.closerange(fd + 1, 1 << 16)
+                code = cls._serve(there, shm, slot_bytes, slots, [jobs[k] for k in keys],
+                                  compute)
+            except BaseException:  # noqa: BLE001 - the parent falls back, it logs
+                pass
+            finally:
+                os._exit(code)
+        there.close()
+        return cls(pid, here, shm, slot_bytes, slots, keys, tags)
+
+    @classmethod
+    def _serve(cls, conn: Any, shm: mmap.mmap, slot_bytes: int, slots: int, jobs: list,
+               compute: Any) -> int:
+        credits, want, sent, j = slots, 0, 0, 0
+        while True:
+            while conn.poll(0):  # the caller's credits and progress, without waiting
+                c, w = cls._MSG.unpack(conn.recv_bytes())
+                credits, want = credits + c, max(want, w)
+            j = max(j, want)  # the jobs before want the caller did itself
+            if j >= len(jobs):
+                return 0
+            if credits == 0:  # every slot holds a result the caller has not taken yet
+                c, w = cls._MSG.unpack(conn.recv_bytes())
+                credits, want = credits + c, max(want, w)
+                continue
+            conn.send(("start", j, None))  # the caller waits for this one, takes no other
+            try:
+                arrays = [np.ascontiguousarray(a) for a in compute(jobs[j])]
+                need = sum(-(-a.nbytes // 8) * 8 for a in arrays)
+                if need > slot_bytes:
+                    raise ValueError(f"result of {need} bytes > slot of {slot_bytes}")
+            except Exception:  # noqa: BLE001 - said to the parent, which redoes the rest
+                conn.send(("error", j, traceback.format_exc(limit=4)))
+                return 1
+            pos = (sent % slots) * slot_bytes
+            layout = []
+            for a in arrays:
+                view = np.ndarray(a.shape, a.dtype, buffer=shm, offset=pos)
+                if a.dtype.names is not None:  # a structured array: copied as bytes
+                    view.reshape(-1).view(np.uint8)[...] = a.reshape(-1).view(np.uint8)
+                else:
+                    view[...] = a
+                del view
+                layout.append((a.dtype, a.shape, pos))
+                pos += -(-a.nbytes // 8) * 8
+            conn.send(("ok", j, layout))
+            sent += 1
+            credits -= 1
+            j += 1
+
+    def take(self, key: int) -> tuple[Any, list[np.ndarray]] | None:
+        """``(tag, arrays)`` for job ``key`` (the arrays copied out), or None: compute it
+        here. Waits only for the job the worker is on; a job it has not started yet is
+        left to the caller (and the worker goes on past it)."""
+        if self.failed or self.ended:
+            return None
+        j = self.index.get(key)
+        if j is None:
+            return self._fail(f"cloud {key} is not one of its jobs")
+        try:
+            while True:
+                if not self.conn.poll(0):
+                    if self.started != j:  # not started: done here, the worker skips it
+                        self.conn.send_bytes(self._MSG.pack(0, j + 1))
+                        return None
+                    if not self.conn.poll(self.TIMEOUT_S):
+                        return self._fail(f"no result for cloud {key} within "
+                                          f"{self.TIMEOUT_S:.0f} s")
+                kind, jj, payload = self.conn.recv()
+                if kind == "start":
+                    self.started = jj
+                    continue
+                if kind != "ok":
+                    return self._fail(f"cloud {self.keys[jj]}: {payload}")
+                got = None
+                if jj == j:
+                    got = []
+                    for dtype, shape, pos in payload:
+                        src = np.ndarray(shape, dtype, buffer=self.shm, offset=pos)
+                        got.append(pc2.copy_points(src) if dtype.names is not None
+                                   else src.copy())
+                        del src
+                self.conn.send_bytes(self._MSG.pack(1, j))  # its slot is free again
+                if jj == j:
+                    self.used += 1
+                    return self.tags[key], got
+                if jj > j:  # cannot happen: the worker skips only jobs done here
+                    return self._fail(f"result {jj} before {j}")
+        except (EOFError, OSError) as exc:
+            self._ended(exc)
+        return None
+
+    def _ended(self, exc: BaseException) -> None:
+        """The worker's pipe closed: it is done (every job taken or computed here) or died."""
+        self.ended = True
+        status = None
+        try:
+            pid, st = os.waitpid(self.pid, 0)
+            status = os.waitstatus_to_exitcode(st) if pid else None
+            self.pid = 0
+        except ChildProcessError:
+            self.pid = 0
+        if status != 0:
+            why = f"it ended with status {status} ({exc!r})"
+            try:  # the worker's own account of it, if it left one
+                while self.conn.poll(0):
+                    kind, jj, payload = self.conn.recv()
+                    if kind == "error":
+                        why = f"cloud {self.keys[jj]}: {payload}"
+            except (EOFError, OSError):
+                pass
+            self._fail(why)
+
+    def _fail(self, why: str) -> None:
+        log.error("georeference: the finalize worker failed (%s): georeferencing the rest "
+                  "in this process", why)
+        self.failed = True
+        self.close()
+        return None
+
+    def close(self) -> None:
+        """End the worker (killed if still running) and free the shared memory."""
+        if self.pid:
+            import signal
+
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+            try:
+                pid, _ = os.waitpid(self.pid, os.WNOHANG)
+                if pid == 0:
+                    os.kill(self.pid, signal.SIGKILL)
+                    os.waitpid(self.pid, 0)
+            except ChildProcessError:
+                pass
+            self.pid = 0
+        else:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+        try:
+            self.shm.close()
+        except BufferError:  # a view still exported: the garbage collector frees it
+            pass
 
 
 NODE_CLASS = GeoreferenceNode

@@ -14,6 +14,7 @@ from __future__ import annotations
 from functools import cache
 from typing import Any
 
+import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 __all__ = [
@@ -91,9 +92,39 @@ def typename_of(msg: Any) -> str:
     return msg.__msgtype__
 
 
+_POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+
+
 def serialize(msg: Any, typename: str | None = None) -> bytes:
     """CDR bytes (with encapsulation header) of a message."""
-    return bytes(TYPESTORE.serialize_cdr(msg, typename or msg.__msgtype__))
+    typename = typename or msg.__msgtype__
+    if typename == _POINTCLOUD2:
+        out = _serialize_cloud(msg)
+        if out is not None:
+            return out
+    return bytes(TYPESTORE.serialize_cdr(msg, typename))
+
+
+def _serialize_cloud(msg: Any) -> bytes | None:
+    """A PointCloud2's CDR written once into the returned bytes: the message without its
+    point data through rosbags (small), the data spliced in before the last field. The
+    rosbags path builds the whole message in a buffer and copies it into bytes: two
+    allocations of the cloud's size, whose page faults cost more than the copies (~0.5 ms
+    a 1 MB cloud). None when the data is not a contiguous uint8 array (the caller then
+    takes the general path); byte-identical to it (tested)."""
+    data = msg.data
+    if not (isinstance(data, np.ndarray) and data.dtype == np.uint8 and data.ndim == 1
+            and data.flags.c_contiguous):
+        return None
+    head = TYPESTORE.serialize_cdr(type(msg)(
+        header=msg.header, height=msg.height, width=msg.width, fields=msg.fields,
+        is_bigendian=msg.is_bigendian, point_step=msg.point_step, row_step=msg.row_step,
+        data=_EMPTY_U8, is_dense=msg.is_dense), _POINTCLOUD2)
+    # the empty data: its uint32 length (aligned, last before is_dense), then is_dense
+    return b"".join((head[:-5], len(data).to_bytes(4, "little"), data, head[-1:]))
+
+
+_EMPTY_U8 = np.zeros(0, np.uint8)
 
 
 def deserialize(data: bytes | memoryview, typename: str) -> Any:
