@@ -429,8 +429,9 @@ class GeoreferenceNode(Node):
                     cov = self._floor_covariance(nav.cov_pose[i])
                 else:
                     cov = self._floor_covariance(np.diag(np.asarray(nav.sigmas[i], float) ** 2))
-                self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
-                                    np.zeros((6, 6)), self._smoothed_quat[i])
+                with self.context.backdated(t):  # recorded at its own time
+                    self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
+                                        np.zeros((6, 6)), self._smoothed_quat[i])
             i += 1
         self._smoothed_idx = i
 
@@ -590,7 +591,11 @@ class GeoreferenceNode(Node):
                     out = got[1][0]
                 else:
                     out = self._output_array(arr, stamps, got[1][0], got[1][1])
-                self._publish_cloud(msgs.stamp_to_ns(header.stamp), out)
+                stamp_ns = msgs.stamp_to_ns(header.stamp)
+                # at the cloud's own time (its subscribers' work and publications too):
+                # output.mcap's timeline then shows it with its input
+                with self.context.backdated(stamp_ns):
+                    self._publish_cloud(stamp_ns, out)
             if smoothed is not None and len(smoothed):
                 self._publish_smoothed_until(smoothed, int(smoothed.stamps_ns[-1]))
         finally:

@@ -57,6 +57,17 @@ def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: 
         assert out_topics["/points/georeferenced"].count > 0
         assert out_topics["/odometry/georeferenced"].count > 0
     assert out_topics["/diagnostics"].count > 0
+    if "georeference" in _available_nodes():
+        # offline smoothing publishes in finalize, backdated: logged at their own stamps
+        for topic in ("/points/georeferenced", "/odometry/georeferenced", "/tf",
+                      "/odometry/mapped"):
+            msgs_ = list(BagReader(processed_run / "output.mcap").messages(topics=[topic]))
+            if topic == "/tf":
+                stamps = [m.message().transforms[0].header.stamp for m in msgs_]
+            else:
+                stamps = [m.message().header.stamp for m in msgs_]
+            assert [m.log_time_ns for m in msgs_] == \
+                [s.sec * 1_000_000_000 + s.nanosec for s in stamps], topic
     if "map_building" in _available_nodes():
         # the final map, keyframe path and planes (offline the clouds come after the last
         # timer: map_building's finalize publishes them)
@@ -132,7 +143,7 @@ def test_parts_in_two_processes_give_the_same_outputs(processed_run: Path, short
     from lidar_registration.offline import process_bag
 
     summary2 = json.loads((processed_run / "summary.json").read_text())
-    one = process_bag(short_drive, tmp_path, progress=False, report=False, jobs=1)
+    one = process_bag(short_drive, tmp_path, progress=False, jobs=1)
     assert one["replay"]["processes"] == 1
     if len(_available_nodes()) == len(NODE_MODULES):
         assert summary2["replay"]["processes"] == 2
@@ -162,6 +173,10 @@ def test_parts_in_two_processes_give_the_same_outputs(processed_run: Path, short
                 _numbers(y.message(), ny)
                 np.testing.assert_allclose(nx, ny, rtol=1e-9, atol=1e-9, err_msg=topic)
     assert not list(processed_run.glob(".part*")), "part files left behind"
+    # the pictures of bit-identical inputs too (in one part, the obstacle tracks are drawn
+    # when obstacle_detection has finalized, in two when its process has ended)
+    for name in ("report_tracks.png", "report_gnss.png"):
+        assert (tmp_path / name).read_bytes() == (processed_run / name).read_bytes(), name
 
 
 def test_failed_part_is_rerun_in_process(short_drive: Path, tmp_path: Path,
@@ -179,7 +194,7 @@ def test_failed_part_is_rerun_in_process(short_drive: Path, tmp_path: Path,
         return pid
 
     monkeypatch.setattr(offline, "_part_in_child", dying_child)
-    s = offline.process_bag(short_drive, tmp_path, progress=False, report=False, jobs=2)
+    s = offline.process_bag(short_drive, tmp_path, progress=False, jobs=2)
     if len(_available_nodes()) == len(NODE_MODULES):
         assert s["replay"]["processes"] == 1 and len(s["replay"]["parts"]) == 2
     assert set(s["nodes"]) == set(_available_nodes())
@@ -189,6 +204,9 @@ def test_failed_part_is_rerun_in_process(short_drive: Path, tmp_path: Path,
     if "obstacle_detection" in s["nodes"]:
         assert topics["/points/obstacles"].count > 0
     assert not list(tmp_path.glob(".part*"))
+    # the report too, its pictures drawn once the part rerun here has ended
+    assert (tmp_path / "report.html").exists()
+    assert "report" in s["products"]["report"]
 
 
 def test_graph_components_follow_topics() -> None:
@@ -250,22 +268,57 @@ def test_report_renders_in_headless_chromium(processed_run: Path, tmp_path: Path
     assert (saturation > 60).mean() > 0.01
 
 
-def test_report_pictures_same_in_one_or_two_processes(processed_run: Path,
-                                                      tmp_path: Path) -> None:
+_PICTURES = ["report_map.png", "report_tracks.png", "report_gnss.png", "report_quality.png",
+             "report_timing.png"]
+
+
+def _copy_run(processed_run: Path, run: Path, drop: tuple[str, ...] = ()) -> Path:
+    """A copy of the run without its pictures (and without the files ``drop``)."""
+    shutil.copytree(processed_run, run)
+    for n in _PICTURES + list(drop):
+        (run / n).unlink(missing_ok=True)
+    return run
+
+
+def _report_again(run: Path, **kwargs) -> dict[str, bytes]:
+    """The report's pictures drawn again by write_report."""
     from lidar_registration.report import write_report
 
-    names = ["report_map.png", "report_tracks.png", "report_gnss.png",
-             "report_quality.png", "report_timing.png"]
-    pics = {}
-    for jobs in (1, 2):
-        run = tmp_path / f"jobs{jobs}"
-        shutil.copytree(processed_run, run)
-        for n in names:
-            (run / n).unlink(missing_ok=True)
-        write_report(run, jobs=jobs)
-        pics[jobs] = {n: (run / n).read_bytes() for n in names if (run / n).exists()}
-    assert set(pics[1]) == set(names)
+    write_report(run, **kwargs)
+    return {n: (run / n).read_bytes() for n in _PICTURES if (run / n).exists()}
+
+
+def test_report_pictures_same_wherever_drawn(processed_run: Path, tmp_path: Path) -> None:
+    """The same PNGs drawn here (jobs=1), by the pictures' processes (jobs=2), and by
+    ``process`` (whose processes draw each picture as soon as its inputs exist, from what
+    the run keeps in memory)."""
+    pics = {jobs: _report_again(_copy_run(processed_run, tmp_path / f"jobs{jobs}"), jobs=jobs)
+            for jobs in (1, 2)}
+    assert set(pics[1]) == set(_PICTURES)
     assert pics[1] == pics[2]
+    assert pics[1] == {n: (processed_run / n).read_bytes() for n in _PICTURES}
+
+
+def test_report_pictures_drawn_here_when_early_or_failed(processed_run: Path,
+                                                        tmp_path: Path) -> None:
+    """A map queued before the recording is written, for a run without trajectory products,
+    is drawn again from the recording; a picture whose process failed is drawn here: the
+    same PNGs as a report drawn in one process."""
+    from lidar_registration.report import LATER, picture_inputs, start_pictures
+
+    drop = ("trajectory.tum", "trajectory_mapped.tum")  # the map's tracks: from output.mcap
+    want = _report_again(_copy_run(processed_run, tmp_path / "one", drop), jobs=1)
+    pictures = start_pictures(_copy_run(processed_run, tmp_path / "two", drop), jobs=2)
+    if pictures is None:
+        pytest.skip("one CPU: no pictures' processes")
+    early_map = picture_inputs("map", recorded=False)
+    pictures.draw("map", *early_map)
+    assert pictures.result("map") == LATER  # it needs the recording's odometry
+    pictures.draw("map", *early_map)  # again: write_report finds it so
+    pictures.draw("quality", "not a summary")  # fails in the pictures' process
+    got = _report_again(tmp_path / "two", pictures=pictures)
+    assert set(want) == set(_PICTURES)
+    assert got == want
 
 
 def test_report_series_kept_while_recording_equal_the_files(processed_run: Path) -> None:
