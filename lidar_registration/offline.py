@@ -252,9 +252,11 @@ def _build_nodes(names: list[str], ctx: Any, setup: _Setup
 
 
 def _run_part(built: dict[str, Any], ctx: Any, bag: str | Path, plan: TopicPlan,
-              out_dir: Path, progress: Callable[[Any], None] | None = None) -> dict[str, Any]:
-    """Replay the bag through one part of the graph, finalize its nodes; a picklable
-    result (what summary.json needs of these nodes)."""
+              out_dir: Path, progress: Callable[[Any], None] | None = None,
+              on_finalized: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Replay the bag through one part of the graph, finalize its nodes (then
+    ``on_finalized(name)``: its products are written); a picklable result (what
+    summary.json needs of these nodes)."""
     from lidar_registration.io.bags import BagReader
 
     t_replay = time.perf_counter()
@@ -285,6 +287,11 @@ def _run_part(built: dict[str, Any], ctx: Any, bag: str | Path, plan: TopicPlan,
             "diagnostics": node.diagnostics.as_dict(),
             "summary": node_summary,
         })
+        if on_finalized is not None:
+            try:
+                on_finalized(name)
+            except Exception as exc:  # noqa: BLE001 - the report is a view
+                log.warning("after the finalize of %s: %s", name, exc)
     # a last /diagnostics after finalize, so what was settled there is on the record too
     for node in built.values():
         try:
@@ -390,9 +397,11 @@ class _ChildMerge(threading.Thread):
     the compression and the file writes of the recording's writer thread release the
     GIL). A failed child leaves ``result`` None (the part is then rerun here)."""
 
-    def __init__(self, pid: int, out_dir: Path, tag: str, ctx: Any) -> None:
+    def __init__(self, pid: int, out_dir: Path, tag: str, ctx: Any,
+                 on_ended: Callable[[], None] | None = None) -> None:
         super().__init__(name=f"merge:{tag}", daemon=True)
         self.pid, self.out_dir, self.tag, self.ctx = pid, out_dir, tag, ctx
+        self.on_ended = on_ended  # called here once the child has ended well
         self.result: dict[str, Any] | None = None
         self.merge_s = 0.0
         self.error: BaseException | None = None
@@ -402,11 +411,58 @@ class _ChildMerge(threading.Thread):
             _, status = os.waitpid(self.pid, 0)
             self.result = _child_result(self.pid, status, self.out_dir, self.tag)
             if self.result is not None:
+                if self.on_ended is not None:
+                    try:
+                        self.on_ended()
+                    except Exception as exc:  # noqa: BLE001 - the report is a view
+                        log.warning("after the part in process %d: %s", self.pid, exc)
                 t0 = time.perf_counter()
                 _merge_recording(self.out_dir / f".{self.tag}.mcap", self.ctx)
                 self.merge_s = time.perf_counter() - t0
         except BaseException as exc:  # noqa: BLE001 - reported by the main thread
             self.error = exc
+
+
+#: open3d's module that imports plotly and dash (see :func:`_import_open3d_lightly`)
+_O3D_PLOTLY = "open3d.visualization.draw_plotly"
+
+
+def _import_open3d_lightly() -> None:
+    """Import open3d without its ``visualization.draw_plotly`` module, whose imports of
+    plotly and dash (for a browser viewer nothing here uses) are ~0.3 s of ``process``'s
+    start: while open3d is imported, that module is a stand-in whose functions import the
+    real module when first called (then it is left to the normal import). Nothing is
+    done if open3d is imported already; open3d is imported as usual if this fails."""
+    if "open3d" in sys.modules or _O3D_PLOTLY in sys.modules:
+        return
+    import importlib
+    import types
+
+    stub = types.ModuleType(_O3D_PLOTLY)
+
+    def stand_in(attr: str) -> Callable[..., Any]:
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            if sys.modules.get(_O3D_PLOTLY) is stub:
+                del sys.modules[_O3D_PLOTLY]
+            return getattr(importlib.import_module(_O3D_PLOTLY), attr)(*args, **kwargs)
+
+        call.__name__ = call.__qualname__ = attr
+        return call
+
+    stub.__getattr__ = stand_in  # type: ignore[method-assign]
+    sys.modules[_O3D_PLOTLY] = stub
+    try:
+        import open3d  # noqa: F401
+    except Exception as exc:  # noqa: BLE001 - the normal import then says what is wrong
+        log.debug("open3d without draw_plotly: %s", exc)
+        for name in [m for m in sys.modules if m == "open3d" or m.startswith("open3d.")]:
+            del sys.modules[name]
+    finally:
+        if sys.modules.get(_O3D_PLOTLY) is stub:
+            del sys.modules[_O3D_PLOTLY]
 
 
 def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
@@ -433,9 +489,10 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     from lidar_registration.runtime.replay import ReplayContext
 
     wall0 = time.perf_counter()
+    _import_open3d_lightly()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    reader = BagReader(bag)
+    reader = BagReader(bag, exact_spans=False)  # names, types and counts: the summary's
     plan = discover_topics(reader, topics)
     if "/points" in plan.missing:
         log.warning("%s: no sensor_msgs/msg/PointCloud2 topic: only the trajectory is "
@@ -484,113 +541,138 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
         record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
         child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
                                record_every, PART_COMPRESSION, "part1")
-    # after the fork: the recording's writer thread is this process's alone
-    from lidar_registration.report import SERIES_TOPICS
+    from lidar_registration.report import SERIES_TOPICS, picture_inputs, start_pictures
 
-    # the report's time series are kept while recording (not read back from output.mcap)
-    ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
-                        record_compression=compression, record_tap=SERIES_TOPICS)
-    merger = None
-    if child is not None:
-        merger = _ChildMerge(child, out_dir, "part1", ctx)
-        merger.start()
-    built, _ = _build_nodes(here, ctx, setup)
-    phases = {"setup_s": time.perf_counter() - wall0}
+    # the report's pictures are drawn by processes forked now, before this process starts
+    # a thread; they wait for a free CPU and for their inputs (see report.Pictures)
+    pictures = start_pictures(out_dir) if report else None
+    try:
+        # the report's time series are kept while recording (not read back from output.mcap)
+        ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
+                            record_compression=compression, record_tap=SERIES_TOPICS)
+        merger = None
+        if child is not None:
+            on_ended = None
+            if pictures is not None:
+                def on_ended() -> None:
+                    # the other CPU is free: the pictures' processes get ready, and the
+                    # obstacle tracks (that part's product) are drawn now
+                    pictures.warm_up()
+                    if "obstacle_detection" in elsewhere:
+                        pictures.draw("tracks", *picture_inputs("tracks"))
+            merger = _ChildMerge(child, out_dir, "part1", ctx, on_ended)
+            merger.start()
+        elif pictures is not None:
+            pictures.warm_up()  # one part: the other CPU is free from the start
+        built, _ = _build_nodes(here, ctx, setup)
+        phases = {"setup_s": time.perf_counter() - wall0}
 
-    points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
-    n_scans = reader.topics()[points_topic].count if points_topic else 0
-    bar = ProgressBar(n_scans, enabled=progress)
+        points_topic = next((b for b, g in plan.remap.items() if g == "/points"), None)
+        n_scans = reader.topics()[points_topic].count if points_topic else 0
+        bar = ProgressBar(n_scans, enabled=progress)
 
-    def on_message(bm: Any) -> None:
-        if bm.topic == points_topic:
-            bar.step()
+        def on_message(bm: Any) -> None:
+            if bm.topic == points_topic:
+                bar.step()
 
-    pictures = None
-    t_parts = time.perf_counter()
-    results = [_run_part(built, ctx, bag, plan, out_dir, on_message)]
-    phases["part_here_s"] = time.perf_counter() - t_parts
-    if merger is not None:
-        t_wait = time.perf_counter()
-        merger.join()
-        # the rest of the merge after this part ended, and all of it
-        phases["wait_for_child_s"] = time.perf_counter() - t_wait
-        phases["merge_recording_s"] = merger.merge_s
-        if merger.error is not None:
-            raise merger.error
-        other = merger.result
-        processes = 2 if other is not None else 1
-        if other is None:  # the child failed: the same part, here, after ours
-            other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir, record_topics,
-                                       record_every, PART_COMPRESSION, "part1")
-            t_merge = time.perf_counter()
-            _merge_recording(out_dir / ".part1.mcap", ctx)
-            phases["merge_recording_s"] = time.perf_counter() - t_merge
-        elif report:
-            # every product file exists now: the map and track pictures can start while
-            # the recording is written out
-            from lidar_registration.report import start_pictures
+        def on_finalized(name: str) -> None:
+            if pictures is not None and name == "obstacle_detection":  # in this part
+                pictures.draw("tracks", *picture_inputs("tracks"))  # (obstacles.json)
 
-            pictures = start_pictures(out_dir)
-        results.append(other)
-    t_close = time.perf_counter()
-    ctx.close()
-    phases["close_recording_s"] = time.perf_counter() - t_close
+        t_parts = time.perf_counter()
+        results = [_run_part(built, ctx, bag, plan, out_dir, on_message, on_finalized)]
+        phases["part_here_s"] = time.perf_counter() - t_parts
+        if merger is not None:
+            t_wait = time.perf_counter()
+            merger.join()
+            # the rest of the merge after this part ended, and all of it
+            phases["wait_for_child_s"] = time.perf_counter() - t_wait
+            phases["merge_recording_s"] = merger.merge_s
+            if merger.error is not None:
+                raise merger.error
+            other = merger.result
+            processes = 2 if other is not None else 1
+            if other is None:  # the child failed: the same part, here, after ours
+                other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir,
+                                           record_topics, record_every, PART_COMPRESSION,
+                                           "part1")
+                t_merge = time.perf_counter()
+                _merge_recording(out_dir / ".part1.mcap", ctx)
+                phases["merge_recording_s"] = time.perf_counter() - t_merge
+            results.append(other)
 
-    order = {n: i for i, n in enumerate(wanted)}
+        order = {n: i for i, n in enumerate(wanted)}
 
-    def merged(key: str) -> dict[str, Any]:
-        out = {k: v for r in results for k, v in r[key].items()}
-        return dict(sorted(out.items(), key=lambda kv: order.get(kv[0], len(order))))
+        def merged(key: str) -> dict[str, Any]:
+            out = {k: v for r in results for k, v in r[key].items()}
+            return dict(sorted(out.items(), key=lambda kv: order.get(kv[0], len(order))))
 
-    node_summaries, products = merged("nodes"), merged("products")
-    configs, effective = merged("configs"), merged("effective_parameters")
-    stats = results[0]["stats"]  # the part here played every message of the bag
-    replay_s = max(r["replay_s"] for r in results)
-    record_skipped = {t: n for r in results for t, n in r["record_skipped"].items()}
-    (out_dir / "params_effective.yaml").write_text(dump_yaml(configs))
-    span = (stats["start_ns"], stats["end_ns"])
-    bag_duration_s = (span[1] - span[0]) * 1e-9 if span[0] is not None else 0.0
-    wall_s = time.perf_counter() - wall0
-    summary = {
-        "software": {"name": "lidar_registration", "version": __version__},
-        "bag": str(bag),
-        "output_dir": str(out_dir),
-        "topics": plan.as_dict(),
-        "modes": {"lidar_only": lidar_only, "automatic": auto,
-                  "remappings": remaps},
-        "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
-                    "ignored_topics": plan.ignored},
-        "replay": {"recorded_one_in": record_every, "compression": compression,
-                   "not_recorded": record_skipped, "processes": processes,
-                   "parts": [here] + ([elsewhere] if elsewhere else []),
-                   "bag_messages": stats["bag_messages"],
-                   "delivered": sum(r["stats"]["delivered"] for r in results),
-                   "published": sum(r["stats"]["published"] for r in results),
-                   "timers_fired": sum(r["stats"]["timers_fired"] for r in results),
-                   "by_topic": stats["by_topic"], "bag_duration_s": bag_duration_s,
-                   "replay_wall_s": replay_s, "total_wall_s": wall_s,
-                   "phases_s": phases,
-                   "speed_x_realtime": bag_duration_s / replay_s if replay_s > 0 else None},
-        "nodes": node_summaries,
-        "products": products,
-        "effective_config": "params_effective.yaml",
-        "effective_parameters": effective,
-    }
-    (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-    if report:
-        try:
-            from lidar_registration.report import write_report
+        node_summaries, products = merged("nodes"), merged("products")
+        if pictures is not None:
+            # every node has finalized: every product file exists, and what the quality
+            # and timing pictures read of summary.json is known (as written there); the
+            # GNSS picture waits for the recording's series (write_report)
+            nodes_json = {"nodes": json.loads(json.dumps(_jsonable(node_summaries)))}
+            for name in ("map", "quality", "timing", "tracks"):
+                pictures.draw(name, *picture_inputs(name, nodes_json, recorded=False))
+        t_close = time.perf_counter()
+        ctx.close()
+        phases["close_recording_s"] = time.perf_counter() - t_close
 
-            t_report = time.perf_counter()
-            summary["products"]["report"] = {
-                "report": write_report(out_dir, pictures=pictures,
-                                       series_messages=ctx.recorded_tap).name}
-            phases["report_s"] = time.perf_counter() - t_report
-            summary["replay"]["total_wall_s"] = time.perf_counter() - wall0
-            (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-        except Exception as exc:  # the report is a view: its failure keeps the results
-            log.error("report failed: %s\n%s", exc, traceback.format_exc())
-    return summary
+        configs, effective = merged("configs"), merged("effective_parameters")
+        stats = results[0]["stats"]  # the part here played every message of the bag
+        replay_s = max(r["replay_s"] for r in results)
+        record_skipped = {t: n for r in results for t, n in r["record_skipped"].items()}
+        (out_dir / "params_effective.yaml").write_text(dump_yaml(configs))
+        span = (stats["start_ns"], stats["end_ns"])
+        bag_duration_s = (span[1] - span[0]) * 1e-9 if span[0] is not None else 0.0
+        wall_s = time.perf_counter() - wall0
+        summary = {
+            "software": {"name": "lidar_registration", "version": __version__},
+            "bag": str(bag),
+            "output_dir": str(out_dir),
+            "topics": plan.as_dict(),
+            "modes": {"lidar_only": lidar_only, "automatic": auto,
+                      "remappings": remaps},
+            "skipped": {"missing_inputs": plan.missing, "nodes": skipped_nodes,
+                        "ignored_topics": plan.ignored},
+            "replay": {"recorded_one_in": record_every, "compression": compression,
+                       "not_recorded": record_skipped, "processes": processes,
+                       "parts": [here] + ([elsewhere] if elsewhere else []),
+                       "bag_messages": stats["bag_messages"],
+                       "delivered": sum(r["stats"]["delivered"] for r in results),
+                       "published": sum(r["stats"]["published"] for r in results),
+                       "timers_fired": sum(r["stats"]["timers_fired"] for r in results),
+                       "by_topic": stats["by_topic"], "bag_duration_s": bag_duration_s,
+                       "replay_wall_s": replay_s, "total_wall_s": wall_s,
+                       "phases_s": phases,
+                       "speed_x_realtime": bag_duration_s / replay_s if replay_s > 0
+                       else None},
+            "nodes": node_summaries,
+            "products": products,
+            "effective_config": "params_effective.yaml",
+            "effective_parameters": effective,
+        }
+        (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+        if report:
+            try:
+                from lidar_registration.report import write_report
+
+                t_report = time.perf_counter()
+                summary["products"]["report"] = {
+                    "report": write_report(out_dir, pictures=pictures,
+                                           series_messages=ctx.recorded_tap).name}
+                phases["report_s"] = time.perf_counter() - t_report
+                summary["replay"]["total_wall_s"] = time.perf_counter() - wall0
+                (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary),
+                                                                 indent=2))
+            except Exception as exc:  # the report is a view: its failure keeps the results
+                log.error("report failed: %s\n%s", exc, traceback.format_exc())
+        return summary
+    except BaseException:
+        if pictures is not None:
+            pictures.close()  # (write_report ends them otherwise)
+        raise
 
 
 def _jsonable(obj: Any) -> Any:

@@ -13,17 +13,20 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Pictures", "load_run_series", "start_pictures", "write_report"]
+__all__ = ["PICTURES", "Pictures", "load_run_series", "picture_inputs", "start_pictures",
+           "write_report"]
 
 log = logging.getLogger(__name__)
 
 _ODOM_TOPICS = ("/odometry/georeferenced", "/odometry/mapped", "/odom")
 _MAP_TOPICS = ("/odometry/georeferenced", "/odometry/mapped")  # drawn over the map
+_GNSS_TOPICS = ("/gnss/fix", "/odometry/georeferenced")  # the GNSS picture's
 #: the topics of the report's time series (what :func:`load_run_series` reads)
 SERIES_TOPICS = frozenset(_ODOM_TOPICS) | {"/gnss/fix", "/diagnostics"}
 
@@ -120,10 +123,13 @@ def height_raster(points_map: np.ndarray, max_cells: int = 700
     return grid.reshape(shape), extent, cell
 
 
-def _map_tracks_xy(run_dir: Path) -> dict[str, np.ndarray]:
+def _map_tracks_xy(run_dir: Path, messages: list[Any] | None = None,
+                   products_only: bool = False) -> dict[str, np.ndarray] | None:
     """The trajectories drawn over the map: the run's products ``trajectory.tum`` (the
     georeferenced trajectory) and ``trajectory_mapped.tum`` (after registration), east and
-    north (N, 2); read from ``output.mcap``'s odometry when the products are absent."""
+    north (N, 2); when the products are absent, the recording's odometry (from the kept
+    ``messages``, else from ``output.mcap``, see :func:`load_run_series`;
+    ``products_only``: None then, the recording is not written yet)."""
     from lidar_registration.georeference_products import read_trajectory_tum
 
     out: dict[str, np.ndarray] = {}
@@ -138,7 +144,9 @@ def _map_tracks_xy(run_dir: Path) -> dict[str, np.ndarray]:
             if len(T_map_base):
                 out[label] = T_map_base[:, :2, 3]
     if not out:
-        series = load_run_series(run_dir, topics=_MAP_TOPICS)
+        if products_only:
+            return None
+        series = load_run_series(run_dir, topics=_MAP_TOPICS, messages=messages)
         for topic in _MAP_TOPICS:
             tr = series.get(topic)
             if tr is not None and len(tr):
@@ -146,9 +154,21 @@ def _map_tracks_xy(run_dir: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _plot_map(run_dir: Path, out: Path) -> Path | None:
+#: what an early map picture returns when it needs the recording (see ``_plot_map``)
+LATER = "later"
+#: :meth:`Pictures.result` of a picture to draw here instead
+FAILED = "failed"
+
+
+def _plot_map(run_dir: Path, out: Path, messages: list[Any] | None = None,
+              products_only: bool = False) -> Path | None | str:
+    """The map picture; ``products_only``: :data:`LATER` instead when the trajectories
+    are to come from the recording (no trajectory product), drawn once it is written."""
     import matplotlib.pyplot as plt
 
+    tracks = _map_tracks_xy(run_dir, messages, products_only)
+    if tracks is None:
+        return LATER
     pts = _map_points(run_dir)
     fig, ax = plt.subplots(figsize=(8, 7))
     drew = False
@@ -160,7 +180,7 @@ def _plot_map(run_dir: Path, out: Path) -> Path | None:
         fig.colorbar(im, ax=ax, label=f"highest point per {cell:.2g} m cell: height (m)",
                      shrink=0.8)
         drew = True
-    for (label, xy), style in zip(_map_tracks_xy(run_dir).items(), ("r-", "k--")):
+    for (label, xy), style in zip(tracks.items(), ("r-", "k--")):
         ax.plot(xy[:, 0], xy[:, 1], style, lw=1.2, label=label)
         drew = True
     if not drew:
@@ -321,69 +341,138 @@ def _table(rows: list[tuple[str, str]]) -> str:
     return f"<table>{body}</table>"
 
 
-def _map_and_tracks(run_dir: Path) -> tuple[Path | None, Path | None]:
-    """The two pictures drawn from the product files alone (map.ply, the trajectories,
-    obstacles.json): they need neither ``output.mcap`` nor ``summary.json``."""
+#: the report's pictures: name -> (PNG file, caption), in the report's order
+PICTURES: dict[str, tuple[str, str]] = {
+    "map": ("report_map.png", "Map coloured by height, with trajectory"),
+    "gnss": ("report_gnss.png", "GNSS quality and outages"),
+    "quality": ("report_quality.png", "Registration quality per scan"),
+    "tracks": ("report_tracks.png", "Obstacle tracks"),
+    "timing": ("report_timing.png", "Per-stage timing"),
+}
+
+
+def _draw(name: str, run_dir: Path, args: tuple) -> Path | None | str:
+    """Draw picture ``name`` into ``run_dir`` from its inputs ``args`` (see
+    :func:`picture_inputs`); here or in a pictures process."""
     import matplotlib
 
     matplotlib.use("Agg")
-    return (_plot_map(run_dir, run_dir / "report_map.png"),
-            _plot_tracks(run_dir, run_dir / "report_tracks.png"))
+    out = run_dir / PICTURES[name][0]
+    if name == "map":
+        return _plot_map(run_dir, out, *args)
+    if name == "gnss":
+        return _plot_gnss(load_run_series(run_dir, topics=_GNSS_TOPICS, messages=args[0]), out)
+    if name == "quality":
+        return _plot_quality(args[0], out, run_dir)
+    if name == "tracks":
+        return _plot_tracks(run_dir, out)
+    return _plot_timing(args[0], out)
 
 
-def _gnss_and_timing(series: dict[str, Any], summary: dict[str, Any], run_dir: Path
-                     ) -> tuple[Path | None, Path | None]:
-    """The GNSS and timing pictures (drawn beside the quality picture, see write_report)."""
+def picture_inputs(name: str, summary: dict[str, Any] | None = None,
+                   messages: list[Any] | None = None, recorded: bool = True) -> tuple:
+    """What picture ``name`` is drawn from, besides the run's product files: ``summary``
+    (as in summary.json; quality: its ``nodes.map_building``, timing: every node's
+    ``timing``); the recording's time series (the GNSS picture; the map's trajectories
+    without trajectory products), decoded where the picture is drawn from ``messages``
+    (the recording's messages of :data:`SERIES_TOPICS`, kept while recording; None: read
+    from ``output.mcap``); ``recorded=False``: the recording is not written yet (an early
+    map picture then returns :data:`LATER` if it needs it)."""
+
+    def only(topics: tuple[str, ...]) -> list[Any] | None:
+        return None if messages is None else [m for m in messages if m.topic in topics]
+
+    if name == "map":
+        return (only(_MAP_TOPICS) if recorded else None, not recorded)
+    if name == "gnss":
+        return (only(_GNSS_TOPICS),)
+    if name in ("quality", "timing"):
+        return (summary,)
+    return ()
+
+
+def _warm_up() -> None:
+    """Import pyplot and draw a small figure (Agg, fonts): what the first picture of a
+    process would otherwise wait for (~0.4 s)."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
-    return (_plot_gnss(series, run_dir / "report_gnss.png"),
-            _plot_timing(summary, run_dir / "report_timing.png"))
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [0, 1], label="σ")
+    ax.legend()
+    ax.set_title("warm-up")
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=50)
+    plt.close(fig)
 
 
 class Pictures:
-    """The map and obstacle-track pictures being drawn in a forked process (and what
-    :meth:`also` queues after them).
+    """The report's pictures drawn by forked processes (two by default), each picture
+    as soon as its inputs exist: :meth:`draw` queues one (the first free process draws
+    it), :func:`write_report` queues the rest and collects them all.
 
-    :func:`start_pictures` starts them as soon as the product files exist (``process``
-    does so while it still merges the recordings); :func:`write_report` collects them.
+    ``process`` forks them during its set-up (before any thread of its own starts),
+    warms them up (pyplot, fonts) once a CPU is free, draws the obstacle tracks when
+    obstacle_detection's part has ended (or the node has finalized, in its own process),
+    the map, quality and timing pictures as soon as every node has finalized and the GNSS
+    one when the recording is closed: at the end only what was drawn last is waited for.
+    A picture is the same PNG wherever it is drawn (tested).
     """
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: str | Path, processes: int = 2) -> None:
         self.run_dir = Path(run_dir)
-        self._pool = mp.get_context("fork").Pool(1)
-        self._pending = self._pool.apply_async(_map_and_tracks, (self.run_dir,))
+        self.processes = int(processes)
+        self._pool = mp.get_context("fork").Pool(self.processes)
+        self._queued: dict[str, Any] = {}
+        self._warm = False
+        self._lock = threading.Lock()  # queued from the main thread and from a merge thread
 
-    def also(self, fn: Any, args: tuple) -> Any:
-        """Queue ``fn(*args)`` in the same process, after the pictures (an AsyncResult;
-        no second copy of the caller's memory is forked)."""
-        return self._pool.apply_async(fn, args)
+    def warm_up(self) -> None:
+        """Have every process import pyplot and draw a small figure (once)."""
+        with self._lock:
+            if not self._warm:
+                self._warm = True
+                for _ in range(self.processes):  # each takes one: the other is busy
+                    self._pool.apply_async(_warm_up)
 
-    @staticmethod
-    def wait(pending: Any) -> Any:
-        """A queued job's result, or None if the process failed (the caller draws it)."""
+    def draw(self, name: str, *args: Any) -> None:
+        """Queue picture ``name`` with its inputs (:func:`picture_inputs`), unless it is
+        queued already (and not yet collected by :meth:`result`)."""
+        self.warm_up()
+        with self._lock:
+            if name not in self._queued:
+                self._queued[name] = self._pool.apply_async(_draw, (name, self.run_dir, args))
+
+    def result(self, name: str) -> Path | None | str:
+        """Picture ``name``'s PNG (None: no data for it; :data:`LATER`: an early map
+        that needs the recording); :data:`FAILED` if its process failed or it was
+        never queued (the caller then draws it)."""
+        pending = self._queued.pop(name, None)
+        if pending is None:
+            return FAILED
         try:
             return pending.get(timeout=600)
         except Exception as exc:  # noqa: BLE001 - drawn by the caller instead
-            log.warning("report: the picture process failed (%s); drawing here", exc)
-            return None
+            log.warning("report: the picture process failed on %s (%s); drawing here",
+                        name, exc)
+            return FAILED
 
-    def result(self) -> tuple[Path | None, Path | None] | None:
-        """The two PNG paths (None for a picture without data); None if the process
-        failed (the caller draws them itself). Ends the process."""
-        try:
-            return self.wait(self._pending)
-        finally:
-            self._pool.terminate()
-            self._pool.join()
+    def close(self) -> None:
+        """End the processes (what was queued and not collected is dropped)."""
+        self._pool.terminate()
+        self._pool.join()
 
 
 def start_pictures(run_dir: str | Path, jobs: int | None = None) -> Pictures | None:
-    """Start drawing the map and track pictures in a forked process (None: one CPU, or no
-    fork on this platform: :func:`write_report` draws them)."""
+    """Fork the pictures' processes (None: one CPU, or no fork on this platform:
+    :func:`write_report` draws the pictures itself)."""
     jobs = min(2, os.cpu_count() or 1) if jobs is None else int(jobs)
     if jobs > 1 and "fork" in mp.get_all_start_methods():
-        return Pictures(Path(run_dir))
+        return Pictures(Path(run_dir), processes=min(jobs, 2))
     return None
 
 
@@ -392,42 +481,33 @@ def write_report(run_dir: str | Path, jobs: int | None = None,
                  series_messages: list[Any] | None = None) -> Path:
     """Write ``report.html`` and ``report_*.png`` into ``run_dir``; returns the HTML path.
 
-    ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs): the map
-    and the obstacle tracks, drawn from the product files, are drawn in a forked process
-    (``pictures``, when :func:`start_pictures` already started it), then the GNSS and
-    timing pictures in the same process, while this one draws the quality picture; the
-    PNGs are the same either way. ``series_messages``: the recording's
-    messages of :data:`SERIES_TOPICS`, if the caller kept them (see :func:`load_run_series`).
+    ``jobs``: processes for the pictures (default: 2 when the machine has 2 CPUs), see
+    :class:`Pictures`; ``pictures``: processes already started (:func:`start_pictures`),
+    maybe with pictures already queued, which this ends; the PNGs are the same either
+    way (tested). ``series_messages``: the recording's messages of :data:`SERIES_TOPICS`,
+    if the caller kept them (see :func:`load_run_series`).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     run_dir = Path(run_dir)
-    summary = json.loads((run_dir / "summary.json").read_text())
     if pictures is None:
         pictures = start_pictures(run_dir, jobs)
-    series = load_run_series(run_dir, messages=series_messages)
-    # with a second CPU, the GNSS and timing pictures are drawn by the pictures' process
-    # (after the map and tracks) while this one draws the quality picture (the same PNGs
-    # either way, tested)
-    side = pictures.also(_gnss_and_timing, (series, summary, run_dir)) \
-        if pictures is not None else None
-    quality_png = _plot_quality(summary, run_dir / "report_quality.png", run_dir)
-    gnss_timing = Pictures.wait(side) if side is not None else None
-    if gnss_timing is None:
-        gnss_timing = _gnss_and_timing(series, summary, run_dir)
-    rest = (gnss_timing[0], quality_png, gnss_timing[1])
-    drawn = pictures.result() if pictures is not None else None
-    if drawn is None:
-        drawn = _map_and_tracks(run_dir)
-    map_png, tracks_png = drawn
-    pics = [
-        ("Map coloured by height, with trajectory", map_png),
-        ("GNSS quality and outages", rest[0]),
-        ("Registration quality per scan", rest[1]),
-        ("Obstacle tracks", tracks_png),
-        ("Per-stage timing", rest[2]),
-    ]
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if pictures is not None:  # the longest first
+            for name in ("map", "quality", "timing", "gnss", "tracks"):
+                pictures.draw(name, *picture_inputs(name, summary, series_messages))
+        drawn: dict[str, Path | None] = {}
+        for name in PICTURES:
+            png = pictures.result(name) if pictures is not None else FAILED
+            if png == LATER:  # an early map without trajectory products: now with series
+                pictures.draw(name, *picture_inputs(name, summary, series_messages))
+                png = pictures.result(name)
+            if png in (FAILED, LATER):
+                png = _draw(name, run_dir, picture_inputs(name, summary, series_messages))
+            drawn[name] = png
+    finally:
+        if pictures is not None:
+            pictures.close()
+    pics = [(caption, drawn[name]) for name, (_, caption) in PICTURES.items()]
     rep = summary.get("replay", {})
     overview = [
         ("bag", summary.get("bag", "")),

@@ -95,10 +95,14 @@ class BagReader:
 
     ``topics()`` lists topics with types, counts and time span; ``messages(topics=...,
     start_ns=..., end_ns=...)`` iterates :class:`BagMessage` in log-time order.
+    ``exact_spans=False``: an MCAP's ``topics()`` come from its summary whatever its size
+    (exact counts; per-topic first/last times to a chunk), for a caller that needs only
+    names, types and counts (``process``: 3 ms instead of ~1 s for a 120 MB bag).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, exact_spans: bool = True) -> None:
         self.path = Path(path)
+        self.exact_spans = exact_spans
         if not self.path.exists():
             raise FileNotFoundError(f"no bag at {self.path}")
         mcaps = sorted(self.path.glob("*.mcap")) if self.path.is_dir() else []
@@ -148,14 +152,18 @@ class BagReader:
                     info = topics.setdefault(bm.topic, TopicInfo(bm.topic, bm.typename))
                     self._count(info, bm.log_time_ns)
                 continue
-            if f.stat().st_size > self.FAST_SUMMARY_BYTES and summary.statistics is not None:
+            if (not self.exact_spans or f.stat().st_size > self.FAST_SUMMARY_BYTES) \
+                    and summary.statistics is not None:
                 stats = summary.statistics
-                for cid, channel in summary.channels.items():
+                for cid, channel in summary.channels.items():  # in first-write order
+                    count = stats.channel_message_counts.get(cid, 0)
+                    if not count:  # a channel with no message: no topic (as when read)
+                        continue
                     schema = summary.schemas.get(channel.schema_id)
                     info = topics.setdefault(channel.topic, TopicInfo(
                         channel.topic, schema.name if schema else "",
                         qos=channel.metadata.get("offered_qos_profiles", "")))
-                    info.count += stats.channel_message_counts.get(cid, 0)
+                    info.count += count
                     for chunk in summary.chunk_indexes:
                         if cid in chunk.message_index_offsets:
                             a, b = chunk.message_start_time, chunk.message_end_time

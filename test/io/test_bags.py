@@ -129,6 +129,44 @@ def test_mcap_topics_counts_and_span(tmp_path):
     assert reader.topics_of_type("sensor_msgs/msg/PointCloud2") == ["/points"]
 
 
+def test_mcap_topics_from_the_summary_alone_match_reading_every_message(tmp_path,
+                                                                         monkeypatch):
+    """``exact_spans=False`` (what ``process`` asks for): the topics, types, counts and
+    order of reading every message, from the summary alone; spans to a chunk (they hold
+    the exact ones); a channel without messages is no topic either way."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "out.mcap"
+    write_sample(path, chunk_size=2000)  # several chunks
+    exact = BagReader(path).topics()
+    import mcap.reader
+
+    def no_reading(*args, **kwargs):
+        raise AssertionError("read the messages")
+
+    with monkeypatch.context() as m:  # the summary alone: no message is read
+        m.setattr(mcap.reader.SeekingReader, "iter_messages", no_reading)
+        m.setattr(mcap.reader.NonSeekingReader, "iter_messages", no_reading)
+        fast = BagReader(path, exact_spans=False).topics()
+        with pytest.raises(AssertionError, match="read the messages"):
+            BagReader(path).topics()
+    assert [(k, v.typename, v.count) for k, v in fast.items()] == \
+        [(k, v.typename, v.count) for k, v in exact.items()]
+    for k, v in fast.items():
+        assert v.first_ns <= exact[k].first_ns and v.last_ns >= exact[k].last_ns, k
+    empty = tmp_path / "empty_channel.mcap"
+    with open(empty, "wb") as stream:
+        w = Writer(stream)
+        w.start()
+        sid = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        w.register_channel("/declared", "cdr", sid)
+        used = w.register_channel("/chatter", "cdr", sid)
+        w.add_message(used, T0, msgs.serialize(string("hi")), T0)
+        w.finish()
+    for reader in (BagReader(empty), BagReader(empty, exact_spans=False)):
+        assert {k: v.count for k, v in reader.topics().items()} == {"/chatter": 1}
+
+
 def test_topic_filter_and_inclusive_time_window(tmp_path):
     path = tmp_path / "out.mcap"
     items = write_sample(path)

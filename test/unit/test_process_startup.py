@@ -1,0 +1,58 @@
+"""``process``'s start: open3d is imported without plotly and dash (its draw_plotly viewer),
+which still work when called."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+
+def _run(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_open3d_imported_without_plotly_and_dash_which_still_work():
+    pytest.importorskip("open3d")
+    r = _run("""
+        import sys
+        from lidar_registration.offline import _import_open3d_lightly
+
+        _import_open3d_lightly()
+        import open3d as o3d
+        import numpy as np
+
+        assert "plotly" not in sys.modules and "dash" not in sys.modules, "imported"
+        assert "open3d.visualization.draw_plotly" not in sys.modules  # no stand-in left
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.eye(3)))
+        assert len(o3d.geometry.KDTreeFlann(pc).search_knn_vector_3d(pc.points[0], 2)[1]) == 2
+        from importlib.util import find_spec
+
+        if find_spec("plotly") is None or find_spec("dash") is None:
+            print("no plotly")
+            raise SystemExit(0)
+        fig = o3d.visualization.get_plotly_fig([pc])  # the real function, imported now
+        assert type(fig).__name__ == "Figure", type(fig)
+        print("ok")
+    """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() in ("ok", "no plotly")
+
+
+def test_open3d_imported_already_is_left_alone():
+    pytest.importorskip("open3d")
+    r = _run("""
+        import sys
+        import open3d
+        from lidar_registration.offline import _import_open3d_lightly
+
+        before = dict(sys.modules)
+        _import_open3d_lightly()
+        assert sys.modules == before
+        assert sys.modules["open3d.visualization.draw_plotly"].__file__
+        print("ok")
+    """)
+    assert r.returncode == 0, r.stderr
