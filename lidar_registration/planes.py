@@ -206,9 +206,10 @@ def _pair_sums(ii: np.ndarray, kk: np.ndarray, r: np.ndarray, P: np.ndarray, K: 
 class PlanarBatch:
     """A prepared update of the planar map (:meth:`OnlinePlanarMap.prepare`)."""
 
-    points_local: np.ndarray   # (N, 3) voxel-subsampled new points, minus map_origin
+    points_local: np.ndarray   # (N, 3) the new (finite) points, minus map_origin
     viewpoint: np.ndarray      # sensor origin minus map_origin
     map_origin: np.ndarray     # the planar map's origin (the first keyframe's sensor origin)
+    subsampled: bool = True    # points_local already voxel-subsampled (else apply() does)
     prepare_s: float = 0.0
 
 
@@ -330,10 +331,11 @@ class OnlinePlanarMap:
         self.apply(batch)
         return True
 
-    def prepare(self, points_map: np.ndarray, origin_map: np.ndarray) -> PlanarBatch | None:
-        """The first half of :meth:`update`: the keyframe policy and the voxel subsample of
-        the new points (None: skipped). Needs only the policy's state (last keyframe, map
-        origin), not the surfaces."""
+    def prepare(self, points_map: np.ndarray, origin_map: np.ndarray,
+                subsample: bool = True) -> PlanarBatch | None:
+        """The first half of :meth:`update`: the keyframe policy and (``subsample``) the
+        voxel subsample of the new points (None: skipped; else :meth:`apply` subsamples).
+        Needs only the policy's state (last keyframe, map origin), not the surfaces."""
         t0 = time.perf_counter()
         pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
         origin = np.asarray(origin_map, dtype=np.float64).reshape(3)
@@ -354,9 +356,12 @@ class OnlinePlanarMap:
         self._last_key = origin.copy()
         if self._origin is None:
             self._origin = origin.copy()
-        new = voxel_downsample(pts - self._origin, self.config.voxel_m)
+        new = pts - self._origin
+        if subsample:
+            new = voxel_downsample(new, self.config.voxel_m)
         return PlanarBatch(points_local=new, viewpoint=origin - self._origin,
-                           map_origin=self._origin.copy(), prepare_s=time.perf_counter() - t0)
+                           map_origin=self._origin.copy(), subsampled=subsample,
+                           prepare_s=time.perf_counter() - t0)
 
     def apply(self, batch: PlanarBatch) -> None:
         """The second half of :meth:`update`: the EM step and the model selection with a
@@ -366,6 +371,8 @@ class OnlinePlanarMap:
             self._origin = np.asarray(batch.map_origin, np.float64).copy()
         viewpoint = np.asarray(batch.viewpoint, np.float64)
         new = batch.points_local
+        if not batch.subsampled:
+            new = voxel_downsample(new, self.config.voxel_m)
         self._seen += len(new)
         self._P = np.vstack([self._P, new])
         self._ml_id = np.concatenate([self._ml_id, np.full(len(new), -2, np.int64)])

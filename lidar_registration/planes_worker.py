@@ -2,8 +2,8 @@
 
 The online planar map (:mod:`lidar_registration.planes`) only consumes the registered
 keyframes: nothing of the registration waits for it. :class:`PlanarMapWorker` keeps the
-map's keyframe policy and the voxel subsample here (:meth:`OnlinePlanarMap.prepare`) and
-sends each prepared batch to a worker process that applies the EM step
+map's keyframe policy here (:meth:`OnlinePlanarMap.prepare`) and sends each batch of
+new points to a worker process that subsamples them and applies the EM step
 (:meth:`OnlinePlanarMap.apply`), in order; reading the planes (``planes``, ``steps``,
 ``to_json``) waits until the worker has applied every batch sent so far. The planes are
 therefore the same as with the map in this process, update for update (tested).
@@ -12,7 +12,9 @@ The worker is a fresh interpreter (``python -m lidar_registration.planes_worker 
 fork of a process with threads, no re-import of the caller's ``__main__``), connected by
 a socket pair, started by the first update (a map that is never fed costs no process);
 batches wait here until it is ready (~0.5 s of imports), so the caller never blocks on
-its start. It ends when the socket closes (this process ended, or :meth:`close`).
+its start (a sender thread here writes to the socket: the caller never waits for the
+worker to take a batch). It ends when the socket closes (this process ended, or
+:meth:`close`).
 If it cannot start, or dies, or an update fails in it, the map goes on in this process
 from the last snapshot plus the batches sent since (kept here, up to
 ``history_max_bytes``, then a snapshot is fetched): nothing accepted is lost; the reason
@@ -46,9 +48,9 @@ class PlanarMapWorker:
     """
 
     def __init__(self, config: PlanarMapConfig | None = None,
-                 history_max_bytes: int = 64 * 2**20) -> None:
+                 history_max_bytes: int = 256 * 2**20) -> None:
         self.config = config or PlanarMapConfig()
-        self._policy = OnlinePlanarMap(self.config)   # keyframe policy + subsample only
+        self._policy = OnlinePlanarMap(self.config)   # the keyframe policy only
         self._local: OnlinePlanarMap | None = None    # the map, once running here
         self._snapshot: bytes | None = None           # pickled map before _history
         self._history: list[PlanarBatch] = []
@@ -59,13 +61,18 @@ class PlanarMapWorker:
         self.error: str | None = None
         self._conn: Connection | None = None
         self._proc: subprocess.Popen | None = None
-        self._ready = False
-        self._waiting: list[PlanarBatch] = []   # until the worker is ready
+        # what goes to the worker goes through a sender thread (in order): the caller
+        # never waits for the worker to take a batch
+        self._outbox: queue.SimpleQueue | None = None
+        self._sender: threading.Thread | None = None
+        self._ready = threading.Event()   # the worker's first message arrived (or failed)
+        self._send_error: str | None = None
 
     # ------------------------------------------------------------------ public API
     def update(self, points_map: Any, origin_map: Any) -> bool:
         """Queue one update (the keyframe policy decides here: False when skipped)."""
-        batch = self._policy.prepare(points_map, origin_map)
+        # the subsample too is the worker's (12 ms for a 120k-point HDL-64 keyframe)
+        batch = self._policy.prepare(points_map, origin_map, subsample=False)
         if batch is None:
             return False
         if self._local is not None:
@@ -77,9 +84,9 @@ class PlanarMapWorker:
         try:
             if self._conn is None:
                 self._start()
-            self._waiting.append(batch)
-            if self._ready or self._conn.poll():
-                self._flush()
+            if self._send_error is not None:
+                raise RuntimeError(self._send_error)
+            self._outbox.put(("apply", batch))
             if self._history_bytes > self.history_max_bytes:
                 self._take_snapshot()
         except Exception as exc:  # noqa: BLE001 - the map goes on here
@@ -155,25 +162,42 @@ class PlanarMapWorker:
             there.close()
         self._conn = here
         here.send(self.config)
+        self._outbox = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_loop, args=(here, self._outbox),
+                                        daemon=True, name="planes-worker-sender")
+        self._sender.start()
 
-    def _flush(self) -> None:
-        """The worker is ready (its first message): send it the batches waiting here."""
-        if not self._ready:
-            kind, payload = self._conn.recv()
+    def _send_loop(self, conn: Connection, outbox: queue.SimpleQueue) -> None:
+        """The sender thread: wait for the worker's ready, then send what is queued (its
+        socket writes release the GIL while the worker reads)."""
+        try:
+            kind, payload = conn.recv()
             if kind != "ready":
                 raise RuntimeError(f"planar-map worker: {payload}")
-            self._ready = True
-        for batch in self._waiting:
-            self._conn.send(("apply", batch))
-        self._waiting.clear()
+        except Exception as exc:  # noqa: BLE001 - reported to the caller's thread
+            self._send_error = f"did not start: {exc}"
+            self._ready.set()
+            return
+        self._ready.set()
+        while True:
+            item = outbox.get()
+            if item is None:
+                return
+            try:
+                conn.send(item)
+            except Exception as exc:  # noqa: BLE001 - reported to the caller's thread
+                self._send_error = str(exc)
+                return
 
     def _request(self, request: tuple) -> Any:
         """Send ``request`` and wait for its reply (None and in-process if it failed)."""
         try:
             if self._conn is None:
                 self._start()
-            self._flush()
-            self._conn.send(request)
+            self._outbox.put(request)
+            self._ready.wait()  # the sender thread reads the worker's first message
+            if self._send_error is not None:
+                raise RuntimeError(self._send_error)
             kind, payload = self._conn.recv()
         except Exception as exc:  # noqa: BLE001 - the map goes on here
             self._fail(f"planar-map worker lost: {exc}")
@@ -213,16 +237,20 @@ class PlanarMapWorker:
             except Exception as exc:  # noqa: BLE001 - the failing update is dropped
                 LOG.error("planar-map update dropped: %s", exc)
         self._local = local
-        self._history, self._history_bytes, self._waiting = [], 0, []
+        self._history, self._history_bytes = [], 0
 
     def _stop(self) -> None:
+        if self._outbox is not None:
+            self._outbox.put(None)
+        if self._sender is not None and self._sender is not threading.current_thread():
+            self._sender.join(timeout=5.0)
+        self._outbox, self._sender = None, None
         conn, self._conn = self._conn, None
         if conn is not None:
             try:
                 conn.close()
             except OSError:
                 pass
-        self._ready = False
         proc, self._proc = self._proc, None
         if proc is not None:
             try:
@@ -233,26 +261,15 @@ class PlanarMapWorker:
 
 
 def _serve(conn: Connection) -> None:
-    """The worker: a reader thread queues what arrives (the sender never waits for an EM
-    step), this thread applies the batches and answers the requests, in order."""
+    """The worker: apply the batches and answer the requests, in the order they come."""
     config = conn.recv()
     pmap = OnlinePlanarMap(config)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
     conn.send(("ready", None))
-
-    def read() -> None:
-        while True:
-            try:
-                inbox.put(conn.recv())
-            except (EOFError, OSError):
-                inbox.put(None)
-                return
-
-    threading.Thread(target=read, daemon=True).start()
     failed: str | None = None
     while True:
-        item = inbox.get()
-        if item is None:
+        try:
+            item = conn.recv()
+        except (EOFError, OSError):
             return
         kind = item[0]
         if kind == "apply":
