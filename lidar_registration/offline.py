@@ -298,12 +298,19 @@ def _run_part(built: dict[str, Any], ctx: Any, bag: str | Path, plan: TopicPlan,
             node.publish_diagnostics()
         except Exception as exc:  # noqa: BLE001 - diagnostics must not lose the products
             log.error("final diagnostics of %s failed: %s", node.get_name(), exc)
-    return {"stats": dataclasses.asdict(stats), "replay_s": replay_s, "products": products,
-            "nodes": node_summaries, "record_skipped": dict(ctx.record_skipped),
-            "configs": {name: node._config for name, node in built.items()
-                        if getattr(node, "_config", None) is not None},
-            "effective_parameters": {name: _jsonable(node.effective_parameters())
-                                     for name, node in built.items()}}
+    result = {"stats": dataclasses.asdict(stats), "replay_s": replay_s, "products": products,
+              "nodes": node_summaries, "record_skipped": dict(ctx.record_skipped),
+              "configs": {name: node._config for name, node in built.items()
+                          if getattr(node, "_config", None) is not None},
+              "effective_parameters": {name: _jsonable(node.effective_parameters())
+                                       for name, node in built.items()}}
+    # the part is done: its nodes release what they hold (a planar-map worker process)
+    for node in built.values():
+        try:
+            node.destroy_node()
+        except Exception as exc:  # noqa: BLE001 - the results are taken already
+            log.warning("destroying %s failed: %s", node.get_name(), exc)
+    return result
 
 
 def _run_recorded_part(names: list[str], setup: _Setup, bag: str | Path, plan: TopicPlan,
