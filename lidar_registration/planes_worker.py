@@ -153,6 +153,10 @@ class PlanarMapWorker:
         # CPU is the point of the worker)
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         env.setdefault("OMP_NUM_THREADS", "1")
+        # this package where this process found it (a source tree, not only an install)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get(
+            "PYTHONPATH", "").split(os.pathsep) if p])
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "lidar_registration.planes_worker",
