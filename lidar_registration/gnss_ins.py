@@ -170,9 +170,9 @@ def _skew(w: np.ndarray) -> np.ndarray:
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:
     """Rodrigues: rotation matrix of the rotation vector ``w`` (scalar fast path)."""
-    w0, w1, w2 = w.tolist()
+    w0, w1, w2 = wf = w.tolist()  # Python floats: the scalar arithmetic is faster
     th2 = w0 * w0 + w1 * w1 + w2 * w2
-    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    K = _skew(wf)
     if th2 < 1e-16:
         return _I3 + K + 0.5 * (K @ K)
     th = math.sqrt(th2)

@@ -59,12 +59,7 @@ from lidar_registration.registration import (
     downsample,
     icp,
 )
-from lidar_registration.se3 import (
-    invert_T,
-    se3_exp,
-    se3_fraction_apply,
-    se3_log,
-)
+from lidar_registration.se3 import invert_T, se3_exp, se3_fraction_apply, se3_log
 from lidar_registration.voxel_map import VoxelHashMap, VoxelMapConfig
 
 try:  # the planar map (issue 8) is optional: the hook is used when the module exists
@@ -257,8 +252,7 @@ def _Tr(p: np.ndarray) -> np.ndarray:
 
 def _vec(T: np.ndarray) -> np.ndarray:
     """Small-motion 6-vector [rx, ry, rz, tx, ty, tz] of a transform (left perturbation)."""
-    rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    return np.concatenate([rv, T[:3, 3]])
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
 def _mat(v: np.ndarray) -> np.ndarray:

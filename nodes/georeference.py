@@ -147,10 +147,17 @@ class GeoreferenceNode(Node):
             return xyz_enu
         return self.enu.convert_to(self.out_frame, xyz_enu)
 
+    def _tf_mounting(self, lidar_frame: str) -> np.ndarray | None:
+        """T_base_lidar from /tf_static when the mounting comes from there (None: it does
+        not, or no transform yet)."""
+        if self._calib_from_config or not self.cfg.use_tf_static:
+            return None
+        return self.tf_buffer().lookup(self.cfg.base_frame, lidar_frame)
+
     def _mounting(self, lidar_frame: str) -> None:
         if self._calib_from_config or not self.cfg.use_tf_static:
             return
-        T = self.tf_buffer().lookup(self.cfg.base_frame, lidar_frame)
+        T = self._tf_mounting(lidar_frame)
         if T is not None:
             if self.mounting_source != "tf_static":
                 self.get_logger().info(f"mounting {self.cfg.base_frame}->{lidar_frame} "
@@ -619,12 +626,11 @@ class GeoreferenceNode(Node):
         jobs: dict[int, tuple] = {}
         frames: dict[str, np.ndarray | None] = {}
         for k, (header, arr, stamps, t_min, t_max) in enumerate(spool):
-            if not self._calib_from_config and self.cfg.use_tf_static:
-                fid = header.frame_id
-                if fid not in frames:
-                    frames[fid] = self.tf_buffer().lookup(self.cfg.base_frame, fid)
-                if frames[fid] is not None:
-                    T = frames[fid]
+            fid = header.frame_id
+            if fid not in frames:
+                frames[fid] = self._tf_mounting(fid)
+            if frames[fid] is not None:
+                T = frames[fid]
             if not self._covered(smoothed, t_min, t_max, reject=False):
                 continue
             if isinstance(arr, Path):  # the .npy header only
