@@ -229,6 +229,9 @@ class MapBuildingNode(Node):
 
     def _diagnostics(self, rec: Any) -> None:
         d = self.diagnostics
+        worker_error = getattr(self.mapper.planar_map, "error", None)
+        if worker_error:  # whatever the mapping mode (the level says the worse of the two)
+            d.set("planes_worker", worker_error)
         d.set("mode", rec.mode)
         d.set("icp_fitness", round(rec.fitness, 4))
         d.set("inlier_rmse_m", round(rec.inlier_rmse_m, 4))
@@ -252,8 +255,7 @@ class MapBuildingNode(Node):
             d.level(WARN, "map and GNSS disagree: correction clamped to the covariance gate")
         elif rec.mode == "lidar_odometry":
             d.level(WARN, "GNSS lost: LiDAR odometry")
-        elif getattr(self.mapper.planar_map, "error", None):
-            d.set("planes_worker", self.mapper.planar_map.error)
+        elif worker_error:
             d.level(WARN, "planar-map worker failed: planes computed in this process")
         else:
             d.level(OK, f"mapping ({rec.mode})")

@@ -198,3 +198,22 @@ def test_prior_is_the_slerp_between_the_odometry_poses():
     assert np.allclose(node._prior(T0 + 3 * SCAN_NS // 4)[1], covs[1])
     assert np.allclose(node._prior(T0 + SCAN_NS)[0], Tb)
     assert node._prior(T0 - 1) is None and node._prior(T0 + 5 * SCAN_NS) is None
+
+
+def test_planes_worker_failure_is_on_diagnostics_in_every_mode():
+    """A planar-map worker that failed is named on /diagnostics, also while the mapping
+    mode itself warns (GNSS lost): the key is set whatever the mode."""
+    from types import SimpleNamespace
+
+    node = MapBuildingNode(context=ReplayContext(),
+                           parameter_overrides={"planes.enabled": True, "planes_worker": True})
+    node.mapper.planar_map.error = "planar-map worker lost: killed"
+    rec = SimpleNamespace(mode="lidar_odometry", fitness=0.9, inlier_rmse_m=0.02,
+                          q_a_m=0.01, q_r_rad=0.001, quality_regime="ok", correction_m=0.0,
+                          correction_deg=0.0, degenerate=False, min_eig_translation=0.5,
+                          drift_sigma_m=0.1, time_ms=5.0, gated=False)
+    node._diagnostics(rec)
+    d = node.diagnostics.as_dict()
+    assert d["values"]["planes_worker"] == "planar-map worker lost: killed"
+    assert d["level"] == "WARN" and "GNSS lost" in d["message"]
+    node.destroy_node()
