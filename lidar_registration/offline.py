@@ -432,44 +432,60 @@ class _ChildMerge(threading.Thread):
 
 #: open3d's module that imports plotly and dash (see :func:`_import_open3d_lightly`)
 _O3D_PLOTLY = "open3d.visualization.draw_plotly"
+#: filterpy's statistics module: imports scipy.stats (see :func:`_import_filterpy_lightly`)
+_FILTERPY_STATS = "filterpy.stats"
 
 
-def _import_open3d_lightly() -> None:
-    """Import open3d without its ``visualization.draw_plotly`` module, whose imports of
-    plotly and dash (for a browser viewer nothing here uses) are ~0.3 s of ``process``'s
-    start: while open3d is imported, that module is a stand-in whose functions import the
-    real module when first called (then it is left to the normal import). Nothing is
-    done if open3d is imported already; open3d is imported as usual if this fails."""
-    if "open3d" in sys.modules or _O3D_PLOTLY in sys.modules:
+def _import_lightly(package: str, heavy: str) -> None:
+    """Import ``package`` with its submodule ``heavy`` as a stand-in whose functions import
+    the real module when first called (then it is left to the normal import). Nothing is
+    done if either is imported already; ``package`` is imported as usual if this fails.
+    Only for a ``heavy`` module of which ``package`` imports functions, never constants."""
+    if package in sys.modules or heavy in sys.modules:
         return
     import importlib
     import types
 
-    stub = types.ModuleType(_O3D_PLOTLY)
+    stub = types.ModuleType(heavy)
 
     def stand_in(attr: str) -> Callable[..., Any]:
         if attr.startswith("__"):
             raise AttributeError(attr)
 
         def call(*args: Any, **kwargs: Any) -> Any:
-            if sys.modules.get(_O3D_PLOTLY) is stub:
-                del sys.modules[_O3D_PLOTLY]
-            return getattr(importlib.import_module(_O3D_PLOTLY), attr)(*args, **kwargs)
+            if sys.modules.get(heavy) is stub:
+                del sys.modules[heavy]
+            return getattr(importlib.import_module(heavy), attr)(*args, **kwargs)
 
         call.__name__ = call.__qualname__ = attr
         return call
 
     stub.__getattr__ = stand_in  # type: ignore[method-assign]
-    sys.modules[_O3D_PLOTLY] = stub
+    sys.modules[heavy] = stub
     try:
-        import open3d  # noqa: F401
+        importlib.import_module(package)
     except Exception as exc:  # noqa: BLE001 - the normal import then says what is wrong
-        log.debug("open3d without draw_plotly: %s", exc)
-        for name in [m for m in sys.modules if m == "open3d" or m.startswith("open3d.")]:
+        log.debug("%s without %s: %s", package, heavy, exc)
+        for name in [m for m in sys.modules if m == package or m.startswith(package + ".")]:
             del sys.modules[name]
     finally:
-        if sys.modules.get(_O3D_PLOTLY) is stub:
-            del sys.modules[_O3D_PLOTLY]
+        if sys.modules.get(heavy) is stub:
+            del sys.modules[heavy]
+
+
+def _import_open3d_lightly() -> None:
+    """Import open3d without its ``visualization.draw_plotly`` module, whose imports of
+    plotly and dash (for a browser viewer nothing here uses) are ~0.3 s of ``process``'s
+    start (see :func:`_import_lightly`)."""
+    _import_lightly("open3d", _O3D_PLOTLY)
+
+
+def _import_filterpy_lightly() -> None:
+    """Import filterpy without its ``stats`` module, whose import of scipy.stats (its
+    distributions' docstrings are built at import) is ~0.8 s of ``process``'s start: the
+    Kalman filters import only ``logpdf`` from it, for their likelihood, which nothing
+    here reads (see :func:`_import_lightly`)."""
+    _import_lightly("filterpy", _FILTERPY_STATS)
 
 
 def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | None = None,
@@ -497,6 +513,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
 
     wall0 = time.perf_counter()
     _import_open3d_lightly()
+    _import_filterpy_lightly()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     reader = BagReader(bag, exact_spans=False)  # names, types and counts: the summary's

@@ -56,3 +56,53 @@ def test_open3d_imported_already_is_left_alone():
         print("ok")
     """)
     assert r.returncode == 0, r.stderr
+
+
+def test_filterpy_imported_without_scipy_stats_whose_functions_still_work():
+    r = _run("""
+        import sys
+        from lidar_registration.offline import _import_filterpy_lightly
+
+        _import_filterpy_lightly()
+        import numpy as np
+        from filterpy.kalman import KalmanFilter
+
+        assert "scipy.stats" not in sys.modules, "imported"
+        assert "filterpy.stats" not in sys.modules  # no stand-in left
+        kf = KalmanFilter(dim_x=2, dim_z=1)
+        kf.x = np.zeros((2, 1))
+        kf.F = np.array([[1.0, 1.0], [0.0, 1.0]])
+        kf.H = np.array([[1.0, 0.0]])
+        kf.predict()
+        kf.update(np.array([[1.0]]))
+        # the likelihood calls filterpy.stats.logpdf: the real one, imported now
+        from scipy.stats import multivariate_normal
+
+        expected = multivariate_normal.logpdf(1.0, 0.0, float(kf.S[0, 0]))
+        assert abs(kf.log_likelihood - expected) < 1e-12, (kf.log_likelihood, expected)
+        import filterpy.stats
+
+        assert filterpy.stats.logpdf.__module__ == "filterpy.stats.stats"
+        print("ok")
+    """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
+
+
+def test_process_builds_every_node_without_scipy_stats():
+    r = _run("""
+        import sys
+        from lidar_registration.offline import _import_filterpy_lightly, _import_open3d_lightly
+
+        _import_open3d_lightly()
+        _import_filterpy_lightly()
+        from lidar_registration.nodes import NODE_MODULES, node_class
+
+        for name in NODE_MODULES:
+            node_class(name)
+        import lidar_registration.report  # noqa: F401
+        assert "scipy.stats" not in sys.modules, "a node imports scipy.stats"
+        print("ok")
+    """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "ok"
