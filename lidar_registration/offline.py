@@ -436,6 +436,32 @@ _O3D_PLOTLY = "open3d.visualization.draw_plotly"
 _FILTERPY_STATS = "filterpy.stats"
 
 
+#: glibc malloc for a batch run (see :func:`keep_freed_memory`): arrays up to 64 MB come
+#: from the heap, which keeps up to 256 MB freed at its top (and grows by 64 MB at once)
+_MALLOPT = {-3: 64 << 20, -1: 256 << 20, -2: 64 << 20}  # M_MMAP_THRESHOLD, M_TRIM_, M_TOP_PAD
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for reuse in this process (and the processes
+    it forks) instead of returning it to the kernel: ``process`` allocates and frees
+    clouds of 1-10 MB at every scan, which by default are mapped and unmapped each time,
+    every page faulted in and zeroed again (~140-220k page faults per part of the graph on
+    the 30 s vlp16 drive, 0.3-0.5 s of system CPU; ~60k with this, peak memory the same).
+    Returns False where there is no glibc ``mallopt`` (nothing is changed then)."""
+    try:
+        import ctypes
+        import ctypes.util
+
+        name = ctypes.util.find_library("c")
+        mallopt = getattr(ctypes.CDLL(name), "mallopt", None) if name else None
+        if mallopt is None:
+            return False
+        return all(mallopt(param, value) == 1 for param, value in _MALLOPT.items())
+    except (OSError, AttributeError, TypeError) as exc:
+        log.debug("mallopt: %s", exc)
+        return False
+
+
 def _import_lightly(package: str, heavy: str) -> None:
     """Import ``package`` with its submodule ``heavy`` as a stand-in whose functions import
     the real module when first called (then it is left to the normal import). Nothing is

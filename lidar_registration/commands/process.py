@@ -47,8 +47,10 @@ def default_params_file() -> Path | None:
 def run(args: argparse.Namespace) -> int:
     import yaml
 
-    from lidar_registration.offline import process_bag
+    from lidar_registration.offline import keep_freed_memory, process_bag
     from lidar_registration.params import ParameterError
+
+    keep_freed_memory()  # a batch job: freed clouds are reused, not unmapped
 
     bag = Path(args.bag)
     out = Path(args.out) if args.out else Path("runs") / bag.stem

@@ -106,3 +106,52 @@ def test_process_builds_every_node_without_scipy_stats():
     """)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "ok"
+
+
+def test_keep_freed_memory_sets_mallopt_where_glibc_has_it():
+    r = _run("""
+        import ctypes.util
+        import numpy as np
+        from lidar_registration.offline import keep_freed_memory
+
+        ok = keep_freed_memory()
+        assert ok == (ctypes.util.find_library("c") is not None
+                      and hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "mallopt")), ok
+        for _ in range(20):  # allocations work as before
+            a = np.ones(3_000_000)
+            assert a.sum() == 3_000_000
+            del a
+        print("ok" if ok else "no glibc")
+    """)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() in ("ok", "no glibc")
+
+
+def test_keep_freed_memory_halves_page_faults_of_a_cloud_loop():
+    # the effect it is there for: a loop that allocates and frees three 5 MB arrays at a
+    # time (glibc trims its heap once more than twice its mmap threshold is free at the
+    # top) faults in fresh pages at every turn by default, and reuses them with it
+    code = """
+        import resource, sys
+        import numpy as np
+        from lidar_registration.offline import keep_freed_memory
+
+        if sys.argv[1] == "on" and not keep_freed_memory():
+            print("no glibc")
+            raise SystemExit(0)
+        a = np.ones(10)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(50):
+            a, b, c = np.ones(650_000), np.ones(650_000), np.ones(650_000)
+            del a, b, c
+        print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    """
+    faults = {}
+    for mode in ("off", "on"):
+        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code), mode],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        faults[mode] = r.stdout.strip()
+    if faults["on"] == "no glibc":
+        pytest.skip("no glibc mallopt")
+    assert int(faults["on"]) * 2 < int(faults["off"]), faults
