@@ -330,15 +330,15 @@ def _run_recorded_part(names: list[str], setup: _Setup, bag: str | Path, plan: T
 
 
 def _merge_recording(part: Path, ctx: Any) -> None:
-    """Copy a part's recording into ``ctx``'s, then delete it.
-
-    Read front to back: a replay recording is written in log-time order, so the file
-    order is the time order without the indexed reader's merge by time (0.6 vs 0.9 s
-    for 430 MB)."""
+    """Copy a part's recording into ``ctx``'s, then delete it: its chunks spliced in as
+    they are (``ReplayContext.splice_recording``), else message by message, read front
+    to back (a replay recording is written in log-time order, so the file order is the
+    time order without the indexed reader's merge by time: 0.6 vs 0.9 s for 430 MB)."""
     from lidar_registration.io.bags import read_mcap_stream
 
-    for bm in read_mcap_stream(part):
-        ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
+    if not ctx.splice_recording(part):
+        for bm in read_mcap_stream(part):
+            ctx.record_raw(bm.topic, bm.typename, bm.data, bm.log_time_ns)
     part.unlink(missing_ok=True)
 
 

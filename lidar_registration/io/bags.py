@@ -35,6 +35,12 @@ log = logging.getLogger(__name__)
 
 #: topics written with transient-local QoS metadata
 LATCHED_TOPICS = ("/tf_static", "/map", "map")
+#: a background writer's queue item that is a spliced chunk (see ``McapWriter.splice``)
+_SPLICE = object()
+#: the mcap ``Writer`` internals ``McapWriter.splice`` appends chunks through (mcap 1.6)
+_WRITER_INTERNALS = ("finalize_chunk", "flush", "stream", "record_builder", "statistics",
+                     "chunk_indices", "compression", "enable_crcs", "index_types",
+                     "enable_data_crcs")
 
 
 @dataclass
@@ -328,6 +334,7 @@ class McapWriter:
     tap_topics: frozenset[str] = frozenset()
     _channels: dict[tuple[str, str], int] = field(default_factory=dict, init=False)
     _schemas: dict[str, int] = field(default_factory=dict, init=False)
+    _channel_info: dict[int, tuple] = field(default_factory=dict, init=False)
     counts: dict[str, int] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -342,6 +349,9 @@ class McapWriter:
         self._writer = Writer(self._stream, chunk_size=self.chunk_size, compression=comp,
                               **extra)
         self._writer.start(profile="ros2", library="lidar_registration")
+        #: chunks may be written directly (see ``_write_chunk``)
+        self._direct = self.can_splice()
+        self._in_file: set[int] = set()  # channels whose records a direct chunk holds
         self.first_ns: int | None = None
         self.last_ns: int | None = None
         self.tapped: list[BagMessage] = []
@@ -370,7 +380,10 @@ class McapWriter:
                 return
             if self._error is None:
                 try:
-                    self._add(*item)
+                    if item[0] is _SPLICE:  # (_SPLICE, chunk, its bytes, state)
+                        self._splice_chunk(item[1], item[3])
+                    else:
+                        self._add(*item)
                 except BaseException as exc:  # noqa: BLE001 - raised again by close()
                     self._error = exc
             with self._cond:
@@ -379,9 +392,20 @@ class McapWriter:
 
     def _add(self, topic: str, typename: str, data: bytes, log_time_ns: int,
              publish_time_ns: int, seq: int) -> None:
-        self._writer.add_message(channel_id=self._channel(topic, typename),
-                                 log_time=log_time_ns, data=data,
-                                 publish_time=publish_time_ns, sequence=seq)
+        cid = self._channel(topic, typename)
+        if len(data) < self.chunk_size or not self._direct:
+            self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=data,
+                                     publish_time=publish_time_ns, sequence=seq)
+            return
+        # a message larger than a chunk (a cloud) is a chunk of its own, written from
+        # its bytes as they are: the mcap Writer would copy them ~4 times on the way
+        import struct
+
+        head = self._announced(cid)
+        record = struct.pack("<BQHIQQ", 0x05, 22 + len(data), cid, seq & 0xFFFFFFFF,
+                             log_time_ns, publish_time_ns)
+        self._write_chunk([head, record, data], {cid: [(log_time_ns, len(head))]},
+                          log_time_ns, log_time_ns)
 
     def _channel(self, topic: str, typename: str) -> int:
         key = (topic, typename)
@@ -398,6 +422,7 @@ class McapWriter:
             cid = self._writer.register_channel(topic=topic, message_encoding="cdr",
                                                 schema_id=sid, metadata=meta)
             self._channels[key] = cid
+            self._channel_info[cid] = (topic, typename, sid, meta)
         return cid
 
     def write(self, topic: str, msg: Any, log_time_ns: int, typename: str | None = None,
@@ -430,6 +455,209 @@ class McapWriter:
     def _raise_thread_error(self) -> None:
         if self._error is not None:
             raise RuntimeError(f"writing {self.path} failed: {self._error}") from self._error
+
+    # -- splicing a scratch recording's chunks ---------------------------------------
+    def can_splice(self) -> bool:
+        """Can :meth:`splice` copy chunks with this mcap version? (It appends them through
+        the mcap ``Writer``'s own chunk bookkeeping: indexes, statistics, CRCs.)"""
+        w = self._writer
+        return all(hasattr(w, f"_Writer__{a}") for a in _WRITER_INTERNALS) \
+            and not w._Writer__enable_data_crcs  # (chunks written directly skip its CRC)
+
+    def splice(self, path: str | Path) -> int:
+        """Append every message of the MCAP at ``path`` (a recording of this class,
+        ``scratch`` or not) chunk by chunk: each chunk's records are copied as they are,
+        with their channel ids (and sequence numbers) renumbered into this file's, its
+        message indexes rebuilt, and it is compressed as this file's chunks are; nothing
+        is decoded and re-added message by message (what merging a part of the graph
+        recorded by another process cost: ~1 s of CPU per GB, holding the GIL). The
+        chunks are processed where messages are (with ``background``, by the writer's
+        thread, in order with the other writes). To every reader the file is the same as
+        one written message by message (tested: mcap's indexed and stream readers,
+        rosbags). A source cut short (a crash) gives what was complete, as
+        :func:`read_mcap_stream`. Returns the chunks appended. See :meth:`can_splice`."""
+        from mcap.exceptions import McapError
+        from mcap.records import Chunk
+        from mcap.stream_reader import StreamReader
+
+        if not self.can_splice():
+            raise ValueError("this mcap version's Writer cannot splice chunks")
+        with open(path, "rb") as head:
+            if head.read(8) != b"\x89MCAP0\r\n":
+                raise ValueError(f"{path} is not an MCAP file (bad magic)")
+        state: tuple[dict, dict] = ({}, {})  # the source's schemas and channels
+        n = 0
+        with open(path, "rb") as stream:
+            try:
+                for record in StreamReader(stream, skip_magic=False, emit_chunks=True).records:
+                    if isinstance(record, Chunk):
+                        self._queue_or_write((_SPLICE, record, record.data, state))
+                        n += 1
+            except (McapError, EOFError, ValueError) as exc:
+                log.info("MCAP %s ends early (%s): spliced what was complete", path, exc)
+        return n
+
+    def _queue_or_write(self, item: tuple) -> None:
+        """A spliced chunk: processed here, or handed to the background thread."""
+        if self._thread is None:
+            self._splice_chunk(item[1], item[3])
+            return
+        with self._cond:
+            self._raise_thread_error()
+            while self._pending_bytes > self.background_max_bytes:
+                self._cond.wait()
+            self._pending.append(item)
+            self._pending_bytes += len(item[2])
+            self._cond.notify_all()
+
+    def _splice_chunk(self, chunk: Any, state: tuple[dict, dict]) -> None:
+        """One source chunk (in the writing thread): its schemas and channels learnt
+        (ours registered), then its message records copied, renumbered, after our
+        schema and channel records of the channels new in it."""
+        import io
+        import struct
+
+        from mcap.data_stream import ReadDataStream
+        from mcap.opcode import Opcode
+        from mcap.records import Channel, Schema
+
+        schemas, ids = state  # source schema id -> name; channel -> (ours, topic, type)
+        src = memoryview(_chunk_records(chunk))
+        spans: list[tuple[int, int]] = []  # (start, end) of each message record
+        new_channels: list[int] = []  # the source's, first met in this chunk
+        off = 0
+        while off + 9 <= len(src):
+            op, length = src[off], struct.unpack_from("<Q", src, off + 1)[0]
+            body = off + 9
+            if op == Opcode.SCHEMA:
+                rec = Schema.read(ReadDataStream(io.BytesIO(src[body:body + length])))
+                schemas[rec.id] = rec.name
+            elif op == Opcode.CHANNEL:
+                rec = Channel.read(ReadDataStream(io.BytesIO(src[body:body + length])))
+                if rec.id not in ids:
+                    typename = schemas.get(rec.schema_id, "")
+                    ids[rec.id] = (self._channel(rec.topic, typename), rec.topic, typename)
+                    new_channels.append(rec.id)
+            elif op == Opcode.MESSAGE:
+                spans.append((off, body + length))
+            off = body + length
+        if not spans:
+            return
+        # our schema and channel records, then the message records (the source's own
+        # schema and channel records are not copied: their ids are the source's), each
+        # a new header (our channel id, our sequence number) and the source's bytes
+        head = b"".join(self._announced(ids[c][0]) for c in new_channels)
+        parts: list[Any] = [head]
+        at = len(head)
+        index: dict[int, list[tuple[int, int]]] = {}
+        t_lo = t_hi = None
+        with self._cond_or_none():  # ``counts`` are shared with the callers' threads
+            for start, end in spans:
+                cid, _seq, log_time, publish_time = struct.unpack_from("<HIQQ", src,
+                                                                       start + 9)
+                ours, topic, typename = ids[cid]
+                seq = self.counts.get(topic, 0)
+                parts.append(struct.pack("<BQHIQQ", 0x05, end - start - 9, ours,
+                                         seq & 0xFFFFFFFF, log_time, publish_time))
+                parts.append(src[start + 31:end])
+                index.setdefault(ours, []).append((log_time, at))
+                at += end - start
+                t_lo = log_time if t_lo is None else min(t_lo, log_time)
+                t_hi = log_time if t_hi is None else max(t_hi, log_time)
+                payload = bytes(src[start + 31:end]) if topic in self.tap_topics else b""
+                self._count(topic, seq, log_time, typename, payload)
+        self._write_chunk(parts, index, t_lo, t_hi)
+
+    def _cond_or_none(self) -> Any:
+        """The background thread's lock, or a no-op without one."""
+        import contextlib
+
+        return self._cond if self._thread is not None else contextlib.nullcontext()
+
+    def _announced(self, cid: int) -> bytes:
+        """Our schema and channel record of ``cid`` for a chunk written directly, the
+        first time (a stream reader must meet them before the channel's first message;
+        the Writer's own copies come with its next chunk: identical records, as MCAP
+        allows); afterwards nothing."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Channel, Schema
+
+        if cid in self._in_file:
+            return b""
+        self._in_file.add(cid)
+        topic, typename, sid, meta = self._channel_info[cid]
+        head = RecordBuilder()
+        Schema(id=sid, name=typename, encoding="ros2msg",
+               data=msgs.msgdef(typename).encode()).write(head)
+        Channel(id=cid, topic=topic, message_encoding="cdr", metadata=meta,
+                schema_id=sid).write(head)
+        return head.end()
+
+    def _write_chunk(self, parts: list[Any], index: dict[int, list[tuple[int, int]]],
+                     t_lo: int, t_hi: int) -> None:
+        """Write one chunk whose records are the buffers ``parts`` (message ``index`` by
+        our channel id, offsets into their concatenation) as the mcap Writer writes its
+        own (``Writer.__finalize_chunk``: the chunk record, its message indexes, its
+        chunk index and the statistics); uncompressed, the buffers are written as they
+        are (no copy)."""
+        import struct
+        import zlib
+
+        from mcap.records import ChunkIndex, MessageIndex
+        from mcap.writer import CompressionType, IndexType
+
+        w = self._writer
+        get = lambda name: getattr(w, f"_Writer__{name}")  # noqa: E731
+        get("finalize_chunk")()  # the chunk in progress first (the file's order)
+        get("flush")()
+        rb, stream, stats = get("record_builder"), get("stream"), get("statistics")
+        size = sum(len(p) for p in parts)
+        crc = 0
+        if get("enable_crcs"):
+            for p in parts:
+                crc = zlib.crc32(p, crc)
+        comp = get("compression")
+        if comp == CompressionType.NONE:
+            compression, stored = "", parts
+        else:
+            joined = b"".join(parts)
+            if comp == CompressionType.LZ4:
+                import lz4.frame
+
+                compression, stored = "lz4", [lz4.frame.compress(joined)]
+            else:
+                import zstandard
+
+                compression, stored = "zstd", [zstandard.compress(joined)]
+        stored_size = sum(len(p) for p in stored)
+        name = compression.encode()
+        fields = struct.pack("<QQQII", t_lo, t_hi, size, crc, len(name)) + name + \
+            struct.pack("<Q", stored_size)
+        start = stream.tell()
+        stream.write(struct.pack("<BQ", 0x06, len(fields) + stored_size) + fields)
+        for p in stored:
+            stream.write(p)
+        length = stream.tell() - start
+        offsets: dict[int, int] = {}
+        if get("index_types") & IndexType.MESSAGE:
+            for cid, records in index.items():
+                offsets[cid] = start + length + rb.count
+                MessageIndex(channel_id=cid, records=records).write(rb)
+        index_length = rb.count
+        get("flush")()
+        get("chunk_indices").append(ChunkIndex(
+            message_start_time=t_lo, message_end_time=t_hi, chunk_start_offset=start,
+            chunk_length=length, message_index_offsets=offsets,
+            message_index_length=index_length, compression=compression,
+            compressed_size=stored_size, uncompressed_size=size))
+        n = sum(len(r) for r in index.values())
+        stats.message_start_time = t_lo if stats.message_count == 0 else \
+            min(stats.message_start_time, t_lo)
+        stats.message_end_time = max(stats.message_end_time, t_hi)
+        stats.message_count += n
+        stats.chunk_count += 1
+        for cid, records in index.items():
+            stats.channel_message_counts[cid] += len(records)
 
     def _count(self, topic: str, seq: int, log_time_ns: int, typename: str,
                data: bytes) -> None:
@@ -471,6 +699,16 @@ class McapWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _chunk_records(chunk: Any) -> bytes:
+    """A chunk record's records (decompressed by mcap's reader if compressed)."""
+    if not chunk.compression:
+        return chunk.data
+    from mcap.stream_reader import get_chunk_data_stream
+
+    stream, length = get_chunk_data_stream(chunk)
+    return stream.read(length)
 
 
 def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:

@@ -336,6 +336,16 @@ class ReplayContext(Context):
         if self._recorder is not None:
             self._recorder.write_raw(topic, typename, data, log_time_ns)
 
+    def splice_recording(self, path: str | Path) -> bool:
+        """Append a recording made elsewhere (another process's part of the graph, an
+        uncompressed MCAP of :class:`~lidar_registration.io.bags.McapWriter`) chunk by
+        chunk (``McapWriter.splice``); False if this recorder cannot (nothing written:
+        use :meth:`record_raw` per message then)."""
+        if self._recorder is None or not self._recorder.can_splice():
+            return False
+        self._recorder.splice(path)
+        return True
+
     def wants(self, topic: str) -> bool:
         return bool(self._subs.get(topic))
 
