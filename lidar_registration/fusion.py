@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from lidar_registration import motion, se3
 from lidar_registration.msgs import pointcloud2 as pc2
@@ -85,6 +86,11 @@ class PoseBuffer:
     Interpolation is :class:`lidar_registration.se3.PoseTrajectory` (slerp + linear);
     beyond the newest sample the pose is extrapolated at the last velocity for at
     most ``max_extrapolation_ns``.
+
+    Samples come as 4x4 poses (:meth:`add`) or as an Odometry message's unit quaternion
+    and position (:meth:`add_quat`, the node's path): those become matrices only when a
+    query needs them (two per cloud, in one batch, instead of a ``Rotation`` per message),
+    with the same numbers as ``add(stamp, msgs.convert.pose_to_matrix(pose))``.
     """
 
     def __init__(self, buffer_s: float = 5.0, max_extrapolation_s: float = 0.05,
@@ -93,7 +99,9 @@ class PoseBuffer:
         self.buffer_ns = int(buffer_s * 1e9)
         self.max_extrapolation_ns = int(max_extrapolation_s * 1e9)
         self._stamps: deque[int] = deque()
-        self._poses: deque[np.ndarray] = deque()
+        # per sample: the 4x4 pose, or (unit quaternion, scaled position) of add_quat until a
+        # query turns it into the pose (_pose_pair)
+        self._poses: deque[np.ndarray | tuple[np.ndarray, np.ndarray]] = deque()
         self._stamps_arr: np.ndarray | None = None     # self._stamps as an array (cached)
 
     def __len__(self) -> int:
@@ -110,19 +118,63 @@ class PoseBuffer:
         T[:3, 3] *= self.odom_scale
         if not np.all(np.isfinite(T)) or (self._stamps and stamp_ns <= self._stamps[-1]):
             return False
+        self._append(stamp_ns, T)
+        return True
+
+    def add_quat(self, stamp_ns: int, unit_quat_xyzw: np.ndarray, position: np.ndarray
+                 ) -> bool:
+        """:meth:`add` of the pose ``(unit quaternion, position)`` of an Odometry message,
+        ``unit_quat_xyzw`` normalised as ``msgs.convert.pose_to_matrix`` does
+        (:func:`lidar_registration.se3.normalized_quat`): the same buffer contents as
+        ``add(stamp, pose_to_matrix(pose))``, the matrix made when a query needs it."""
+        q = np.array(unit_quat_xyzw, dtype=float).reshape(4)
+        t = np.array(position, dtype=float).reshape(3)
+        t *= self.odom_scale
+        if (not (np.isfinite(t).all() and np.isfinite(q).all())
+                or (self._stamps and stamp_ns <= self._stamps[-1])):
+            return False
+        self._append(stamp_ns, (q, t))
+        return True
+
+    def _append(self, stamp_ns: int, pose: np.ndarray | tuple[np.ndarray, np.ndarray]) -> None:
         self._stamps.append(int(stamp_ns))
-        self._poses.append(T)
+        self._poses.append(pose)
         while len(self._stamps) > 2 and self._stamps[0] < stamp_ns - self.buffer_ns:
             self._stamps.popleft()
             self._poses.popleft()
         self._stamps_arr = None
-        return True
 
     def clear(self) -> None:
         """Forget all poses."""
         self._stamps.clear()
         self._poses.clear()
         self._stamps_arr = None
+
+    def _pose_pair(self, k: int) -> tuple[np.ndarray, Rotation]:
+        """``(T (2, 4, 4), rotations)`` of samples k, k + 1: the poses (add_quat's made and
+        kept) and ``Rotation.from_matrix`` of their rotation blocks."""
+        a, b = self._poses[k], self._poses[k + 1]
+        if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+            T = np.array([a, b])
+            return T, Rotation.from_matrix(T[:, :3, :3])
+        # one batch for both; a matrix of add() goes through from_quat(from_matrix(.)) back
+        # to itself only approximately, so a mixed pair takes the validated from_matrix
+        quats = [p[0] if isinstance(p, tuple) else None for p in (a, b)]
+        R, rot = se3.rotations_of_unit_quats(np.array([q for q in quats if q is not None]))
+        T = np.empty((2, 4, 4))
+        j = 0
+        for i, p in enumerate((a, b)):
+            if isinstance(p, tuple):
+                T[i] = np.eye(4)
+                T[i, :3, :3] = R[j]
+                T[i, :3, 3] = p[1]
+                self._poses[k + i] = T[i].copy()
+                j += 1
+            else:
+                T[i] = p
+        if j < 2:
+            rot = Rotation.from_matrix(T[:, :3, :3])
+        return T, rot
 
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """``T_odom_base`` at ``stamp_ns``, or None outside the (extrapolation-extended) span."""
@@ -131,35 +183,51 @@ class PoseBuffer:
         if stamp_ns < self._stamps[0] or stamp_ns > self._stamps[-1] + self.max_extrapolation_ns:
             return None
         if len(self._stamps) == 1:
-            return self._poses[0].copy() if stamp_ns == self._stamps[0] else None
+            if stamp_ns != self._stamps[0]:
+                return None
+            pose = self._poses[0]
+            if isinstance(pose, tuple):
+                pose = self._matrix(0)
+            return pose.copy()
+        if self._stamps_arr is None:
+            self._stamps_arr = np.fromiter(self._stamps, np.int64, len(self._stamps))
         if stamp_ns <= self._stamps[-1]:
             # the bracketing pair only: the interpolation of the whole buffer at this stamp
             # uses just these two samples, and gives the same numbers (per-sample quaternions
             # and per-segment deltas are computed independently of the others)
-            if self._stamps_arr is None:
-                self._stamps_arr = np.fromiter(self._stamps, np.int64, len(self._stamps))
             k = int(np.searchsorted(self._stamps_arr, stamp_ns, side="right")) - 1
             k = min(max(k, 0), len(self._stamps_arr) - 2)
-            traj = se3.PoseTrajectory.from_matrices(
-                self._stamps_arr[k:k + 2], np.array([self._poses[k], self._poses[k + 1]]))
+            T, rot = self._pose_pair(k)
+            traj = se3.PoseTrajectory(self._stamps_arr[k:k + 2], rot, T[:, :3, 3])
             return traj.pose_T(stamp_ns)
-        T_a, T_b = self._poses[-2], self._poses[-1]
+        T, _ = self._pose_pair(len(self._stamps) - 2)
+        T_a, T_b = T[0], T[1]
         rate = se3.se3_log(se3.invert_T(T_a) @ T_b) / (self._stamps[-1] - self._stamps[-2])
         return T_b @ se3.se3_exp(rate * (stamp_ns - self._stamps[-1]))
 
+    def _matrix(self, k: int) -> np.ndarray:
+        """Sample k as a 4x4 pose (an add_quat sample made and kept)."""
+        pose = self._poses[k]
+        if isinstance(pose, tuple):
+            R, _ = se3.rotations_of_unit_quats(pose[0][None, :])
+            T = np.eye(4)
+            T[:3, :3] = R[0]
+            T[:3, 3] = pose[1]
+            self._poses[k] = pose = T
+        return pose
 
-def _transform_rows(T: np.ndarray, xyz: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
-    """``out = T[:3, :3] @ xyz + T[:3, 3]`` for (3, n) rows, element-wise on the rows: a BLAS
-    product of this shape is no faster single-threaded, and with its threads on a loaded
-    machine it costs ~10x the CPU time."""
-    for i in range(3):
-        o = out[i]
-        np.multiply(xyz[0], T[i, 0], out=o)
-        np.multiply(xyz[1], T[i, 1], out=tmp)
-        o += tmp
-        np.multiply(xyz[2], T[i, 2], out=tmp)
-        o += tmp
-        o += T[i, 3]
+
+def _copy_row_bytes(dst: np.ndarray, src: np.ndarray) -> None:
+    """The first ``src.itemsize`` bytes of every element of ``dst`` (a contiguous structured
+    array of the same length, items at least as large) = the bytes of ``src``'s element:
+    one copy of ``V<itemsize>`` items (a byte-wise (n, itemsize) uint8 copy is ~3x slower)."""
+    k = src.dtype.itemsize
+    if dst.dtype.itemsize == k:
+        dst.view(np.uint8)[...] = src.view(np.uint8)
+        return
+    head = np.dtype({"names": ["b"], "formats": [f"V{k}"], "offsets": [0],
+                     "itemsize": dst.dtype.itemsize})
+    dst.view(head)["b"] = src.view(f"V{k}")
 
 
 @dataclass
@@ -203,7 +271,8 @@ class _Entry:
             return False
         if self._max_abs is None:
             self._max_abs = float(np.abs(self.xyz_rows()).max()) if len(self.array) else 0.0
-        return math.sqrt(3.0) * self._max_abs + float(np.linalg.norm(T[:3, 3])) < 1e38
+        tx, ty, tz = T[:3, 3].tolist()            # (a bound: no BLAS call for 3 numbers)
+        return math.sqrt(3.0) * self._max_abs + math.sqrt(tx * tx + ty * ty + tz * tz) < 1e38
 
     def xyz_rows(self) -> np.ndarray:
         """x, y, z as (3, n) float64 rows (the cloud's own frame), converted once per cloud."""
@@ -215,21 +284,34 @@ class _Entry:
             self._xyz = xyz
         return self._xyz
 
+    def _bytes_match(self, out_dtype: np.dtype, names: list[str]) -> bool:
+        """The cloud's fields at the same offsets and types in ``out_dtype`` (the fused ones
+        appended): its elements are the first bytes of the fused ones."""
+        a = self.array
+        return bool(a.flags.c_contiguous and len(a) and all(
+            out_dtype.fields[n][:2] == a.dtype.fields[n][:2] for n in names))
+
     def template(self, out_dtype: np.dtype, names: list[str]) -> np.ndarray:
         """The cloud's fields in the fused dtype (the added age field zero), built once."""
         if self._template is None or self._template.dtype != out_dtype:
             a = self.array
             tmpl = np.zeros(len(a), dtype=out_dtype)
-            if (a.flags.c_contiguous and len(a)
-                    and all(out_dtype.fields[n][:2] == a.dtype.fields[n][:2] for n in names)):
-                # same fields at the same offsets, the fused ones appended: the bytes
-                tmpl.view(np.uint8).reshape(len(a), -1)[:, :a.dtype.itemsize] = \
-                    a.view(np.uint8).reshape(len(a), -1)
+            if self._bytes_match(out_dtype, names):
+                _copy_row_bytes(tmpl, a)    # same fields at the same offsets: the bytes
             else:
                 for name in names:
                     tmpl[name] = a[name]
             self._template = tmpl
         return self._template
+
+    def fill(self, chunk: np.ndarray, names: list[str]) -> None:
+        """``chunk`` (the fused dtype) = :meth:`template` except the bytes past the cloud's
+        own, which the caller sets (the age field): the newest cloud straight from its
+        array, the template made only once it is fused as an older one."""
+        if self._template is None and self._bytes_match(chunk.dtype, names):
+            _copy_row_bytes(chunk, self.array)
+        else:
+            chunk.view(np.uint8)[...] = self.template(chunk.dtype, names).view(np.uint8)
 
 
 class TemporalFusion:
@@ -239,6 +321,35 @@ class TemporalFusion:
         self.config = config or TemporalFusionConfig()
         self._window: deque[_Entry] = deque(maxlen=self.config.window_size)
         self.resets: dict[str, int] = {}
+        self._dtypes: dict[tuple[np.dtype, str | None], np.dtype] = {}   # _fused_dtype's
+
+    def _fused_dtype(self, base: np.dtype, signed_time_field: str | None) -> np.dtype:
+        """The fused point dtype: ``base``'s fields (``signed_time_field``, an unsigned
+        relative time field of clouds fused with older ones, as the signed type of the same
+        size: older clouds have negative offsets from the newest stamp) + the age field."""
+        key = (base, signed_time_field)
+        out = self._dtypes.get(key)
+        if out is not None:
+            return out
+        cfg = self.config
+        names = list(base.names)
+        tf = signed_time_field
+        formats = [base.fields[n][0] for n in names]
+        if tf in names and formats[names.index(tf)].kind == "u":
+            formats[names.index(tf)] = motion._signed_like(formats[names.index(tf)])
+        offsets = [base.fields[n][1] for n in names]
+        itemsize = base.itemsize
+        if cfg.age_field not in names:
+            names = names + [cfg.age_field]
+            formats.append(np.dtype(cfg.age_dtype))
+            offsets.append(base.itemsize)
+            itemsize += np.dtype(cfg.age_dtype).itemsize
+        out = np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                        "itemsize": itemsize})
+        if len(self._dtypes) > 16:
+            self._dtypes.clear()
+        self._dtypes[key] = out
+        return out
 
     def __len__(self) -> int:
         return len(self._window)
@@ -293,20 +404,7 @@ class TemporalFusion:
         base = newest.array.dtype
         names = list(base.names)
         tf = newest.time_field if newest.time_convention == "relative" else None
-        formats = [base.fields[n][0] for n in names]
-        if tf in names and formats[names.index(tf)].kind == "u" and len(self._window) > 1:
-            # older clouds have negative offsets from the newest stamp: signed, same size
-            formats[names.index(tf)] = motion._signed_like(formats[names.index(tf)])
-        offsets = [base.fields[n][1] for n in names]
-        itemsize = base.itemsize
-        if cfg.age_field not in names:
-            names = names + [cfg.age_field]
-            formats.append(np.dtype(cfg.age_dtype))
-            offsets.append(base.itemsize)
-            itemsize += np.dtype(cfg.age_dtype).itemsize
-        out_dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                              "itemsize": itemsize})
-        names = list(base.names)
+        out_dtype = self._fused_dtype(base, tf if len(self._window) > 1 else None)
         entries = list(reversed(self._window))              # newest first
         if cfg.max_points:
             total, keep = 0, 0
@@ -318,13 +416,14 @@ class TemporalFusion:
             entries = entries[:keep]
         sizes = [len(e.array) for e in entries]
         out = np.empty(sum(sizes), dtype=out_dtype)
-        # chunks are filled by a raw byte copy of each cloud's cached template (a structured
-        # assignment, even between equal dtypes, is ~20x slower than the bytes)
-        out_bytes = out.view(np.uint8)
+        # chunks are filled by a raw byte copy of each cloud (a structured assignment, even
+        # between equal dtypes, is ~20x slower than the bytes): the newest from its array,
+        # the older ones from their cached template
         T_new_odom = se3.invert_T(newest.T_odom_sensor)
         n_max = max(sizes[1:], default=0)
-        moved = np.empty((3, n_max))        # scratch for the moved x, y, z of one cloud
+        col = np.empty(n_max)               # scratch: one moved coordinate of one cloud
         tmp = np.empty(n_max)
+        rel = np.empty(n_max, np.int64)     # scratch: time offsets from the newest stamp
         pos = 0
         stamps = []
         dense = True
@@ -333,31 +432,42 @@ class TemporalFusion:
             arr = entry.array
             if arr.dtype != base:                          # (reset on layout change)
                 continue
-            out_bytes[pos * itemsize:(pos + n) * itemsize] = \
-                entry.template(out_dtype, names).view(np.uint8)
             chunk = out[pos:pos + n]
             if age:
+                chunk.view(np.uint8)[...] = entry.template(out_dtype, names).view(np.uint8)
                 T = T_new_odom @ entry.T_odom_sensor
-                _transform_rows(T, entry.xyz_rows(), moved[:, :n], tmp[:n])
-                chunk["x"] = moved[0, :n]
-                chunk["y"] = moved[1, :n]
-                chunk["z"] = moved[2, :n]
-                # finite as stored: the extremes of each row (NaN propagates) in the field type
-                if dense and n and not entry.moved_stays_finite(T):
-                    # not dense (a NaN propagates) or huge coordinates: the stored extremes
-                    with np.errstate(over="ignore", invalid="ignore"):
-                        dense = all(bool(np.isfinite(np.array(
-                            [moved[i, :n].max(), moved[i, :n].min()]).astype(xyz_types[i])).all())
-                            for i in range(3))
+                # finite as stored: the extremes of each row (NaN propagates) in the field
+                # type, unless a dense cloud certainly stays finite
+                check = bool(dense and n and not entry.moved_stays_finite(T))
+                xyz = entry.xyz_rows()
+                o, t = col[:n], tmp[:n]
+                for i, c in enumerate("xyz"):
+                    # T[i, :3] @ xyz + T[i, 3] element-wise, in the order ((x + y) + z) + t:
+                    # a BLAS product of this shape is no faster single-threaded, and with
+                    # its threads on a loaded machine it costs ~10x the CPU time
+                    np.multiply(xyz[0], T[i, 0], out=o)
+                    np.multiply(xyz[1], T[i, 1], out=t)
+                    o += t
+                    np.multiply(xyz[2], T[i, 2], out=t)
+                    o += t
+                    o += T[i, 3]
+                    chunk[c] = o
+                    if check and dense:
+                        with np.errstate(over="ignore", invalid="ignore"):
+                            dense = bool(np.isfinite(np.array(
+                                [o.max(), o.min()]).astype(xyz_types[i])).all())
                 if tf and entry.time_field == tf and entry.point_stamps_ns is not None:
-                    rel_ns = entry.point_stamps_ns - newest.stamp_ns
+                    r = rel[:n]
+                    np.subtract(entry.point_stamps_ns, newest.stamp_ns, out=r)
                     ftype = out_dtype.fields[tf][0]
                     if ftype.kind == "f":
-                        chunk[tf] = rel_ns * 1e-9
+                        np.multiply(r, 1e-9, out=o)
+                        chunk[tf] = o
                     else:
                         info = np.iinfo(ftype)
-                        chunk[tf] = np.clip(rel_ns, info.min, info.max)
+                        chunk[tf] = np.clip(r, info.min, info.max)
             else:
+                entry.fill(chunk, names)
                 dense = dense and entry.dense()
             chunk[cfg.age_field] = age
             stamps.append(entry.stamp_ns)

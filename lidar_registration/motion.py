@@ -213,10 +213,19 @@ def _left_right_factors(trajectory: se3.PoseTrajectory, target_ns: int,
                         T_base_lidar: np.ndarray | None, T_out_lidar: np.ndarray | None,
                         ) -> tuple[np.ndarray, np.ndarray]:
     """``(L, T_bl)``: ``T_out_L(t) = L T_ob(t) T_bl``, ``L = T_out_L T_bl^-1 T_ob(tgt)^-1``."""
+    global _OUT_BL_INV
     T_bl = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
     T_out = np.eye(4) if T_out_lidar is None else np.asarray(T_out_lidar, float)
+    key = (T_bl.tobytes(), T_out.tobytes())
+    if _OUT_BL_INV is None or _OUT_BL_INV[0] != key:    # the extrinsics: once, not per sweep
+        _OUT_BL_INV = (key, T_out @ se3.invert_T(T_bl))
     T_ob_target = trajectory.pose_T(int(target_ns))
-    return T_out @ se3.invert_T(T_bl) @ se3.invert_T(T_ob_target), T_bl
+    return _OUT_BL_INV[1] @ se3.invert_T(T_ob_target), T_bl
+
+
+#: ``(key, T_out @ T_bl^-1)`` of the last extrinsics _left_right_factors saw (keyed by their
+#: bytes: a changed /tf_static or output frame makes a new one)
+_OUT_BL_INV: tuple[tuple[bytes, bytes], np.ndarray] | None = None
 
 
 def relative_sweep_poses(trajectory: se3.PoseTrajectory, stamps_ns: np.ndarray, target_ns: int,
@@ -234,25 +243,25 @@ def relative_sweep_poses(trajectory: se3.PoseTrajectory, stamps_ns: np.ndarray, 
     return trajectory.chain_T(np.asarray(stamps_ns, np.int64), L, T_bl)
 
 
-def _apply_rows(A_rows: np.ndarray, idx: np.ndarray | None, x: np.ndarray, y: np.ndarray,
-                z: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``out[i] = A[idx[i]] @ [x_i, y_i, z_i, 1]`` for ``A_rows`` (K, 12) row-major 3x4
-    transforms in the dtype of ``out`` (N, 3) (idx None: one transform per point).
+def _apply_cols(A_cols: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray,
+                out: np.ndarray) -> np.ndarray:
+    """``out[i] = A_i @ [x_i, y_i, z_i, 1]`` for per-point 3x4 transforms given
+    component-major, ``A_cols`` (12, N) (row ``4 r + c`` = element (r, c)), in the dtype of
+    ``out`` (N, 3).
 
-    One row gather, then per output coordinate three multiply-adds on columns, in the
-    order ``((a0 x + a1 y) + a2 z) + a3``, into a single scratch column.
+    Per output coordinate three multiply-adds on contiguous columns, in the order
+    ``((a0 x + a1 y) + a2 z) + a3``, into a single scratch column.
     """
-    G = A_rows if idx is None else np.take(A_rows, idx, axis=0)
     tmp = np.empty(len(x), dtype=out.dtype)
     for i in range(3):
         r = 4 * i
         o = out[:, i]
-        np.multiply(G[:, r], x, out=o)
-        np.multiply(G[:, r + 1], y, out=tmp)
+        np.multiply(A_cols[r], x, out=o)
+        np.multiply(A_cols[r + 1], y, out=tmp)
         o += tmp
-        np.multiply(G[:, r + 2], z, out=tmp)
+        np.multiply(A_cols[r + 2], z, out=tmp)
         o += tmp
-        o += G[:, r + 3]
+        o += A_cols[r + 3]
     return out
 
 
@@ -270,6 +279,10 @@ def deskew_points(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: in
     keeps a 130k-point sweep within a few milliseconds. NaN points stay NaN.
     Returns (N, 3) in the dtype of the input (float32 stays float32).
 
+    Only the grid times some point takes are evaluated (a sensor firing all its lasers
+    at once, e.g. 64 per firing, uses a fifth of a 10 us grid); each pose is computed on
+    its own, so the poses, and the points, are those of the whole grid.
+
     Precision: the poses are float64; a float32 cloud is moved in float32 (as it is
     stored), ``|error| <= 4 * 2^-24 * (|p| + |t|)``, i.e. <= 25 um at 100 m, the order
     of the float32 spacing of the coordinates themselves (7.6 um at 100 m).
@@ -284,18 +297,28 @@ def deskew_points(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: in
     out = np.empty((3, n), dtype=dtype).T      # (N, 3), each coordinate one contiguous column
     L, T_bl = _left_right_factors(trajectory, target_ns, T_base_lidar, T_out_lidar)
     if time_quantum_ns <= 0:
-        rows = trajectory.chain_cols(stamps, L, T_bl).T.astype(dtype, order="C")
-        return _apply_rows(rows, None, p[:, 0], p[:, 1], p[:, 2], out)
+        cols = trajectory.chain_cols(stamps, L, T_bl).astype(dtype)
+        return _apply_cols(cols, p[:, 0], p[:, 1], p[:, 2], out)
     t_lo = int(stamps.min())
     span = int(stamps.max()) - t_lo
     quantum = max(int(time_quantum_ns), span // 200_000 + 1)  # bounded knot count
     n_knots = span // quantum + 2
-    knots = t_lo + np.arange(n_knots, dtype=np.int64) * quantum
-    rows = trajectory.chain_cols(knots, L, T_bl).T.astype(dtype, order="C")
     idx = stamps - t_lo
     idx += quantum // 2
-    idx //= quantum
-    return _apply_rows(rows, idx, p[:, 0], p[:, 1], p[:, 2], out)
+    idx //= quantum                             # the nearest grid time of every point
+    counts = np.bincount(idx, minlength=n_knots)
+    used = np.flatnonzero(counts)
+    if len(used) == n_knots:                    # every grid time used: evaluate them all
+        knots = t_lo + np.arange(n_knots, dtype=np.int64) * quantum
+        cols = trajectory.chain_cols(knots, L, T_bl).astype(dtype)
+        G = np.take(cols, idx, axis=1)
+    else:
+        cols = trajectory.chain_cols(t_lo + used * quantum, L, T_bl).astype(dtype)
+        if n >= 8 * len(used) and bool(np.all(idx[1:] >= idx[:-1])):
+            G = np.repeat(cols, counts[used], axis=1)   # times in order, long runs
+        else:
+            G = np.take(cols, (np.cumsum(counts > 0) - 1)[idx], axis=1)
+    return _apply_cols(G, p[:, 0], p[:, 1], p[:, 2], out)
 
 
 def deskew_twist(points_lidar: np.ndarray, stamps_ns: np.ndarray, target_ns: int,
@@ -372,6 +395,11 @@ class EgoMotion:
         self.config = config
         self.imu = _Series(3)          # angular rate (rad/s) in base_link
         self.odom = _Series(13)        # x y z qx qy qz qw vx vy vz wx wy wz (twist in child)
+        # rows of add_odometry_quat whose quaternion is still the message's (unit) one: it
+        # becomes the quaternion of its rotation matrix, for all of them in one batch, when
+        # the rows are next read (_odom_rows)
+        self._odom_unconverted: list[np.ndarray] = []
+        self._buffer_ns = int(self.config.buffer_s * 1e9)
 
     def add_imu(self, stamp_ns: int, angular_velocity: np.ndarray) -> bool:
         """Add one gyro sample (rad/s, base frame). False for a non-increasing stamp."""
@@ -401,10 +429,54 @@ class EgoMotion:
         self.odom.trim_before(stamp_ns - int(self.config.buffer_s * 1e9))
         return ok
 
+    def add_odometry_quat(self, stamp_ns: int, unit_quat_xyzw: np.ndarray,
+                          position: np.ndarray, linear_velocity: np.ndarray,
+                          angular_velocity: np.ndarray) -> bool:
+        """:meth:`add_odometry` of the pose ``(unit quaternion, position)`` as an Odometry
+        message carries it, with the same stored numbers as
+        ``add_odometry(stamp, msgs.convert.pose_to_matrix(pose), v, w)``.
+
+        ``unit_quat_xyzw``: the message's orientation normalised as ``pose_to_matrix``
+        does (:func:`lidar_registration.se3.normalized_quat`). The stored quaternion is that
+        of the pose's rotation matrix (as :meth:`add_odometry` stores it); it is computed
+        when the samples are next used, for all new samples in one batch
+        (:func:`lidar_registration.se3.rotations_of_unit_quats`), not one ``Rotation`` per message.
+        False for a non-increasing stamp or a non-finite value.
+        """
+        k = self.config.odom_scale          # distances scaled at ingestion
+        row = np.empty(13)
+        row[0:3] = position
+        row[0:3] *= k
+        row[3:7] = unit_quat_xyzw
+        row[7:10] = linear_velocity
+        row[7:10] *= k
+        row[10:13] = angular_velocity
+        if not np.isfinite(row).all():
+            return False
+        if not self.odom.add(stamp_ns, row):
+            return False
+        pending = self._odom_unconverted
+        pending.append(self.odom.rows[-1])
+        self.odom.trim_before(stamp_ns - self._buffer_ns)
+        if len(pending) > len(self.odom.rows):      # the oldest ones left the buffer
+            del pending[:len(pending) - len(self.odom.rows)]
+        return True
+
+    def _odom_window(self, start_ns: int, end_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """``self.odom.window`` with the quaternions of add_odometry_quat's rows made."""
+        pending = self._odom_unconverted
+        if pending:
+            _, rot = se3.rotations_of_unit_quats(np.array([r[3:7] for r in pending]))
+            for r, q in zip(pending, rot.as_quat()):
+                r[3:7] = q
+            pending.clear()
+        return self.odom.window(start_ns, end_ns)
+
     def clear(self) -> None:
         """Forget all samples (time jump)."""
         self.imu.clear()
         self.odom.clear()
+        self._odom_unconverted.clear()
 
     @property
     def has_imu(self) -> bool:
@@ -458,7 +530,7 @@ class EgoMotion:
         return st, Rotation.from_quat(np.array(quats))
 
     def _odom_trajectory(self, start_ns: int, end_ns: int) -> se3.PoseTrajectory | None:
-        st, rows = self.odom.window(start_ns, end_ns)
+        st, rows = self._odom_window(start_ns, end_ns)
         if not self._covers(st, start_ns, end_ns):
             return None
         if len(st) == 1:
@@ -496,19 +568,18 @@ class EgoMotion:
         if odom_traj is None or cfg.translation_source == "none":
             src = "imu_only" if odom_traj is None else "imu"
             return se3.PoseTrajectory(st, rel, np.zeros((len(st), 3))), src
-        anchor_q, _, _ = odom_traj.interpolate_quat(st[:1])
-        R = Rotation.from_quat(anchor_q[0]) * rel
+        # the odometry at the IMU times (each query on its own: the first is the anchor)
+        quats, trans, _ = odom_traj.interpolate_quat(st)
+        R = Rotation.from_quat(quats[0]) * rel
         if cfg.translation_source == "pose":
-            _, trans, _ = odom_traj.interpolate_quat(st)
             return se3.PoseTrajectory(st, R, trans), "imu+odom_pose"
         # twist: integrate the body-frame velocity with the IMU attitude (midpoint)
-        ost, rows = self.odom.window(start_ns, end_ns)
+        ost, rows = self._odom_window(start_ns, end_ns)
         v = np.column_stack([np.interp(st, ost, rows[:, 7 + k]) for k in range(3)])
         v_ref = R.apply(v)
         dt = np.diff(st) * 1e-9
         steps = 0.5 * (v_ref[:-1] + v_ref[1:]) * dt[:, None]
-        _, p0, _ = odom_traj.interpolate_quat(st[:1])
-        trans = p0[0] + np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
+        trans = trans[0] + np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
         return se3.PoseTrajectory(st, R, trans), "imu+odom_twist"
 
 

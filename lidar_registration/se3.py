@@ -22,10 +22,12 @@ __all__ = [
     "apply_T",
     "invert_T",
     "make_T",
+    "normalized_quat",
     "quat_apply",
     "quat_multiply",
     "quat_to_matrix",
     "rotation_angle_deg",
+    "rotations_of_unit_quats",
     "se3_exp",
     "se3_fraction",
     "se3_fraction_apply",
@@ -296,6 +298,37 @@ def se3_fraction_apply(M: np.ndarray, fractions: np.ndarray, points: np.ndarray)
     return rotated + trans
 
 
+def normalized_quat(quat_xyzw) -> np.ndarray:
+    """Scalar-last quaternion (4,) float64 divided by its norm, or ValueError (zero / not finite).
+
+    The same arithmetic as ``msgs.convert.quat_to_rotation`` before its ``Rotation``: a
+    message's orientation checked and normalised without building a ``Rotation`` object
+    (the rotation itself is made later, for many samples in one batch).
+    """
+    arr = np.array(quat_xyzw, dtype=float)
+    norm = np.linalg.norm(arr)
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError("quaternion is zero or not finite")
+    return arr / norm
+
+
+def rotations_of_unit_quats(unit_quats: np.ndarray) -> tuple[np.ndarray, Rotation]:
+    """``(R (K, 3, 3), rotation)`` for unit quaternions (K, 4): the matrices
+    ``Rotation.from_quat(q_k).as_matrix()`` and ``Rotation.from_matrix(R_k)`` of those
+    matrices (whose ``as_quat`` differs from ``q_k`` in the last bits), all K in one batch.
+
+    This is what ``msgs.convert.pose_to_matrix`` followed by ``Rotation.from_matrix`` of
+    the 4x4 gives, with the same numbers per sample (scipy treats every row of a batch on
+    its own). ``from_matrix`` skips its orthogonality test (``assume_valid=True``): a
+    matrix scipy made from a unit quaternion is orthogonal to ~1e-15, far inside the
+    test's 1e-12, so the test would pass and the result is the same; the test is most of
+    that call's cost (~0.1 ms).
+    """
+    q = np.asarray(unit_quats, dtype=float).reshape(-1, 4)
+    R = Rotation.from_quat(q).as_matrix()
+    return R, Rotation.from_matrix(R, assume_valid=True)
+
+
 def rotation_angle_deg(R: np.ndarray | Rotation) -> float:
     """Rotation angle of a rotation matrix / Rotation, in degrees."""
     rot = R if isinstance(R, Rotation) else Rotation.from_matrix(np.asarray(R)[:3, :3])
@@ -329,15 +362,15 @@ class PoseTrajectory:
             self.rotations = Rotation.from_quat(self.rotations.as_quat()[None, :])
         if n == 0 or len(self.rotations) != n or len(self.translations) != n:
             raise ValueError("PoseTrajectory needs equal, non-zero numbers of stamps/poses")
-        if n > 1 and np.any(np.diff(self.stamps_ns) <= 0):
+        dt_ns = np.diff(self.stamps_ns)
+        if n > 1 and np.any(dt_ns <= 0):
             raise ValueError("PoseTrajectory stamps must be strictly increasing")
         self._t0 = int(self.stamps_ns[0])
-        self._times_s = (self.stamps_ns - self._t0) * 1e-9
         self._quats = self.rotations.as_quat()
         if n > 1:
             delta = self.rotations[:-1].inv() * self.rotations[1:]
             self._seg_rotvec = delta.as_rotvec()
-            self._seg_dt_ns = np.diff(self.stamps_ns).astype(float)
+            self._seg_dt_ns = dt_ns.astype(float)
         else:
             self._seg_rotvec = np.zeros((0, 3))
             self._seg_dt_ns = np.zeros(0)
@@ -382,9 +415,9 @@ class PoseTrajectory:
             m = len(q)
             return (np.tile(self._quats[0], (m, 1)), np.tile(self.translations[0], (m, 1)),
                     valid)
-        qc = np.clip(q, self.stamps_ns[0], self.stamps_ns[-1])
+        qc = np.minimum(np.maximum(q, self.stamps_ns[0]), self.stamps_ns[-1])  # (np.clip)
         idx = np.searchsorted(self.stamps_ns, qc, side="right") - 1
-        np.clip(idx, 0, n - 2, out=idx)
+        np.minimum(np.maximum(idx, 0, out=idx), n - 2, out=idx)
         w = (qc - self.stamps_ns[idx]).astype(float)
         w /= self._seg_dt_ns[idx]
         # q = q_k * exp(w * phi_k): exact slerp, on columns (no (N, 4) temporaries)
@@ -451,9 +484,9 @@ class PoseTrajectory:
                 np.column_stack((A, B, t0, dt, 0.5 * self._seg_angle)).T)
             self._chain_u = Rr[:3, :3].T @ Rr[:3, 3]
             self._chain_key = key
-        qc = np.clip(q, self.stamps_ns[0], self.stamps_ns[-1])
+        qc = np.minimum(np.maximum(q, self.stamps_ns[0]), self.stamps_ns[-1])  # (np.clip)
         idx = np.searchsorted(self.stamps_ns, qc, side="right") - 1
-        np.clip(idx, 0, n - 2, out=idx)
+        np.minimum(np.maximum(idx, 0, out=idx), n - 2, out=idx)
         if m > 1 and np.all(idx[1:] >= idx[:-1]):     # sorted queries: runs per segment
             seg = np.repeat(self._chain_seg, np.bincount(idx, minlength=n - 1), axis=1)
         else:
@@ -499,9 +532,12 @@ class PoseTrajectory:
         return make_T(rot, trans), valid
 
     def pose_T(self, stamp_ns: int) -> np.ndarray:
-        """Single 4x4 pose (clamped to the span)."""
-        T, _ = self.interpolate_T(np.array([stamp_ns]))
-        return T[0]
+        """Single 4x4 pose (clamped to the span): ``interpolate_T`` at one stamp."""
+        quat, trans, _ = self.interpolate_quat(np.array([stamp_ns]))
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(quat[0]).as_matrix()
+        T[:3, 3] = trans[0]
+        return T
 
     def transform_points(self, query_ns: np.ndarray, points_body: np.ndarray,
                          T_body_sensor: np.ndarray | None = None,

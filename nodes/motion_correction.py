@@ -13,13 +13,14 @@ diagnostics say so.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from typing import Any
 
 import numpy as np
 
-from lidar_registration import msgs
+from lidar_registration import msgs, se3
 from lidar_registration.motion import (
     MotionCorrectionConfig,
     MotionCorrector,
@@ -27,7 +28,6 @@ from lidar_registration.motion import (
     append_time_field,
     rewrite_time_field,
 )
-from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
 
@@ -93,10 +93,12 @@ class MotionCorrectionNode(Node):
     # -- inputs -------------------------------------------------------------
     def on_imu(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        w = np.array([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z])
-        if not np.all(np.isfinite(w)):
+        av = msg.angular_velocity
+        x, y, z = float(av.x), float(av.y), float(av.z)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             self.inputs.rejected("imu/data", "non_finite", "angular_velocity not finite")
             return
+        w = np.array([x, y, z])
         last = self.corrector.ego.imu.last_ns
         if last is not None and stamp < last - 1_000_000_000:
             self._time_jump(f"IMU stamp {stamp} jumped back from {last}")
@@ -108,22 +110,23 @@ class MotionCorrectionNode(Node):
 
     def on_odom(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        try:
-            T = convert.pose_to_matrix(msg.pose.pose)
+        pose = msg.pose.pose
+        o = pose.orientation
+        try:  # checked and normalised as convert.pose_to_matrix does; the rotation itself is
+            # made later, with the other new samples in one batch (add_odometry_quat)
+            q = se3.normalized_quat((o.x, o.y, o.z, o.w))
         except ValueError as exc:
             self.inputs.rejected("odom", "bad_quaternion", str(exc))
             return
-        v = np.array([msg.twist.twist.linear.x, msg.twist.twist.linear.y,
-                      msg.twist.twist.linear.z])
-        w = np.array([msg.twist.twist.angular.x, msg.twist.twist.angular.y,
-                      msg.twist.twist.angular.z])
-        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(v))):
+        p, lin, ang = pose.position, msg.twist.twist.linear, msg.twist.twist.angular
+        vals = np.array([p.x, p.y, p.z, lin.x, lin.y, lin.z, ang.x, ang.y, ang.z])
+        if not np.isfinite(vals[:6]).all():     # (the pose's rotation is finite: unit q)
             self.inputs.rejected("odom", "non_finite", "pose or twist not finite")
             return
         last = self.corrector.ego.odom.last_ns
         if last is not None and stamp < last - 1_000_000_000:
             self._time_jump(f"odometry stamp {stamp} jumped back from {last}")
-        if not self.corrector.ego.add_odometry(stamp, T, v, w):
+        if not self.corrector.ego.add_odometry_quat(stamp, q, vals[0:3], vals[3:6], vals[6:9]):
             self.inputs.rejected("odom", "stamp_not_increasing", f"stamp {stamp}")
             return
         self.inputs.used("odom")

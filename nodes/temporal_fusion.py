@@ -16,9 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from lidar_registration import msgs
+from lidar_registration import msgs, se3
 from lidar_registration.fusion import PoseBuffer, TemporalFusion, TemporalFusionConfig
-from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
 
@@ -54,12 +53,16 @@ class TemporalFusionNode(Node):
 
     def on_odom(self, msg: Any) -> None:
         stamp = msgs.stamp_to_ns(msg.header.stamp)
-        try:
-            T = convert.pose_to_matrix(msg.pose.pose)
+        pose = msg.pose.pose
+        o, p = pose.orientation, pose.position
+        try:  # checked and normalised as convert.pose_to_matrix does; the matrix is made when
+            # a cloud needs the pose (PoseBuffer.add_quat)
+            q = se3.normalized_quat((o.x, o.y, o.z, o.w))
         except ValueError as exc:
             self.inputs.rejected("odom", "bad_quaternion", str(exc))
             return
-        if not np.all(np.isfinite(T)):
+        position = np.array([p.x, p.y, p.z])
+        if not np.isfinite(position).all():     # (the rotation of a unit quaternion is)
             self.inputs.rejected("odom", "non_finite", "pose not finite")
             return
         last = self.poses.last_ns
@@ -68,7 +71,7 @@ class TemporalFusionNode(Node):
             self.poses.clear()
             self.fusion.reset("time_jump")
             self._count("time_jump")
-        if not self.poses.add(stamp, T):
+        if not self.poses.add_quat(stamp, q, position):
             self.inputs.rejected("odom", "stamp_not_increasing", f"stamp {stamp}")
             return
         self.inputs.used("odom")

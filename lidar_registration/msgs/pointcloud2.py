@@ -417,13 +417,21 @@ def _time_from_field(values: np.ndarray, name: str, header_ns: int
     valid = np.isfinite(f)
     all_valid = bool(valid.all())
     fz = f if all_valid else np.where(valid, f, 0.0)
-    if _median_abs_above(f if all_valid else f[valid], 1e15):  # absolute ns in a float (Livox)
-        return fz.astype(np.int64), valid, "absolute"
-    if _median_abs_above(f if all_valid else f[valid], 1e8):  # absolute s (Hesai timestamp)
-        sec = np.floor(fz)
+    fv = f if all_valid else f[valid]
+    # the median above 1e15 needs it above 1e8 (fewer values are above 1e15): relative times
+    # (most clouds) are decided by one count
+    if _median_abs_above(fv, 1e8):
+        if _median_abs_above(fv, 1e15):  # absolute ns in a float (Livox)
+            return fz.astype(np.int64), valid, "absolute"
+        sec = np.floor(fz)  # absolute s (Hesai timestamp)
         return (sec.astype(np.int64) * 1_000_000_000 +
                 np.round((fz - sec) * 1e9).astype(np.int64)), valid, "absolute"
-    return header_ns + np.round(fz * 1e9).astype(np.int64), valid, "relative"  # rel. s
+    # relative s: header_ns + round(fz * 1e9) as int64, in place (fz is a temporary here)
+    fz *= 1e9
+    np.round(fz, out=fz)
+    ns = fz.astype(np.int64)
+    ns += header_ns
+    return ns, valid, "relative"
 
 
 def point_stamps_ns(cloud: Any, array: np.ndarray | None = None) -> PointTimes:

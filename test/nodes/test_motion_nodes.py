@@ -251,3 +251,48 @@ def reader_first_fields(reader, topic):
     for bm in reader.messages(topics=[topic]):
         return bm.message().fields
     return []
+
+
+def test_odometry_callbacks_store_what_pose_to_matrix_gives(drive):
+    """The nodes keep an Odometry message's quaternion and make its rotation later, in a
+    batch: the stored samples are bit for bit those of the 4x4 route (pose_to_matrix, then
+    add_odometry / PoseBuffer.add), and bad messages are rejected with the same reasons."""
+    from lidar_registration.fusion import PoseBuffer
+    from lidar_registration.motion import EgoMotion, MotionCorrectionConfig
+
+    run = _Run()
+    ref_ego = EgoMotion(MotionCorrectionConfig())
+    ref_poses = PoseBuffer(5.0, 0.05, 1.0)
+    events = []
+    st, T, v = drive.odometry(T0, T0 + 600_000_000)
+    for k, (s, Tk, vk) in enumerate(zip(st, T, v, strict=True)):
+        msg = convert.make_odometry(Tk, int(s), "odom", "base_link", twist_linear=vk,
+                                    twist_angular=np.radians([0.1, -0.3, 30.0]))
+        if k % 4 == 1:                        # a non-unit quaternion of the same rotation
+            o = msg.pose.pose.orientation
+            o.x, o.y, o.z, o.w = -2.5 * o.x, -2.5 * o.y, -2.5 * o.z, -2.5 * o.w
+        events.append((int(s), "/odom", "nav_msgs/msg/Odometry", msg))
+        T_msg = convert.pose_to_matrix(msg.pose.pose)
+        tw = msg.twist.twist
+        ref_ego.add_odometry(int(s), T_msg, np.array([tw.linear.x, tw.linear.y, tw.linear.z]),
+                             np.array([tw.angular.x, tw.angular.y, tw.angular.z]))
+        ref_poses.add(int(s), T_msg)
+    bad_q = convert.make_odometry(T[0], int(st[-1]) + 10**7, "odom", "base_link")
+    o = bad_q.pose.pose.orientation
+    o.x = o.y = o.z = o.w = 0.0
+    bad_p = convert.make_odometry(T[0], int(st[-1]) + 2 * 10**7, "odom", "base_link")
+    bad_p.pose.pose.position.x = float("nan")
+    events += [(int(st[-1]) + 10**7, "/odom", "nav_msgs/msg/Odometry", bad_q),
+               (int(st[-1]) + 2 * 10**7, "/odom", "nav_msgs/msg/Odometry", bad_p)]
+    run.inject(events)
+    s_a, rows_a = ref_ego._odom_window(0, 2**62)
+    s_b, rows_b = run.motion.corrector.ego._odom_window(0, 2**62)
+    assert np.array_equal(s_a, s_b) and np.array_equal(rows_a, rows_b)
+    for q in np.linspace(st[0], st[-1] + 40_000_000, 57).astype(np.int64):
+        ref = ref_poses.pose_at(int(q))
+        got = run.fusion.poses.pose_at(int(q))
+        assert (ref is None and got is None) or np.array_equal(got, ref)
+    for node in (run.motion, run.fusion):
+        acc = node.inputs.as_dict()["odom"]
+        assert acc["used"] == len(st) and acc["rejected"] == 2
+        assert acc["rejected_by_reason"] == {"bad_quaternion": 1, "non_finite": 1}

@@ -289,3 +289,72 @@ def test_is_dense_when_moving_overflows_float32():
         fused = tf.fuse()
     assert not np.isfinite(fused.points["x"]).all()
     assert fused.is_dense is False
+
+
+def _pose_msg_matrix(q, p):
+    """msgs.convert.pose_to_matrix of a Pose with this orientation and position."""
+    from lidar_registration import msgs
+    from lidar_registration.msgs import convert
+
+    pose = msgs.Pose(position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                     orientation=msgs.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                                 w=float(q[3])))
+    return convert.pose_to_matrix(pose)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.93])
+def test_pose_buffer_add_quat_gives_the_poses_of_add(scale):
+    """Odometry kept as (quaternion, position) until a query needs the matrix: pose_at is
+    bit for bit that of add(pose_to_matrix(pose)), interpolated, extrapolated, from a
+    single sample and from pairs mixing both kinds of sample."""
+    rng = np.random.default_rng(9)
+    n = 40
+    stamps = T0 + np.cumsum(rng.integers(15_000_000, 25_000_000, n))
+    quats = rng.normal(size=(n, 4)) * rng.uniform(0.1, 10.0, (n, 1))   # not unit
+    pos = rng.normal(size=(n, 3)) * 50
+    a = fusion.PoseBuffer(buffer_s=0.5, odom_scale=scale)
+    b = fusion.PoseBuffer(buffer_s=0.5, odom_scale=scale)
+    mixed = fusion.PoseBuffer(buffer_s=0.5, odom_scale=scale)
+    for k in range(n):
+        s = int(stamps[k])
+        T = _pose_msg_matrix(quats[k], pos[k])
+        assert a.add(s, T)
+        assert b.add_quat(s, se3.normalized_quat(quats[k]), pos[k])
+        assert (mixed.add(s, T) if k % 3 == 0 else
+                mixed.add_quat(s, se3.normalized_quat(quats[k]), pos[k]))
+        if k == 0:
+            assert np.array_equal(b.pose_at(s), a.pose_at(s))          # a single sample
+            assert b.pose_at(s + 1) is None
+        lo = int(stamps[max(k - 8, 0)])
+        for q in [*rng.integers(lo, s + 1, 3), s, s + 20_000_000]:     # + extrapolation
+            ref = a.pose_at(int(q))
+            for buf in (b, mixed):
+                got = buf.pose_at(int(q))
+                assert (got is None and ref is None) or np.array_equal(got, ref)
+    assert not b.add_quat(int(stamps[-1]), se3.normalized_quat(quats[0]), pos[0])
+    assert not b.add_quat(int(stamps[-1]) + 1, se3.normalized_quat(quats[0]), pos[0] * np.inf)
+    assert len(b) == len(a)
+
+
+def test_fused_dtype_follows_the_window():
+    """The cached fused dtype: an unsigned relative time field is signed only while older
+    clouds are fused, again unsigned after a reset, and a new layout gets its own dtype."""
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t", "<u4")])
+    dt2 = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t", "<u4"), ("i", "<f4")])
+    tf = fusion.TemporalFusion()
+    kinds = []
+    for k, (stamp, d) in enumerate([(0, dt), (1, dt), (2, dt), (9, dt), (10, dt2), (11, dt2)]):
+        a = np.zeros(50, d)
+        a["t"] = np.arange(50)
+        st = T0 + stamp * 100_000_000 + a["t"].astype(np.int64)
+        tf.add(T0 + stamp * 100_000_000, "lidar", a, np.eye(4), "t", "relative", st)
+        fused = tf.fuse()
+        kinds.append((fused.points.dtype["t"].kind, fused.points.dtype.names[-2:],
+                      fused.n_frames))
+        if k in (1, 2, 5):
+            assert fused.points["t"][-1] < 0     # an older cloud's offset, signed
+    assert kinds == [("u", ("t", "age"), 1),
+                     ("i", ("t", "age"), 2), ("i", ("t", "age"), 3),
+                     ("u", ("t", "age"), 1),       # gap: reset
+                     ("u", ("i", "age"), 1),       # layout changed: reset
+                     ("i", ("i", "age"), 2)]

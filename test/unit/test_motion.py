@@ -359,3 +359,106 @@ def test_rewrite_time_field_in_place_equals_the_copy():
     out = motion.rewrite_time_field(arr, "time", "relative", stamps, valid, 60_000_000,
                                     copy=False)
     assert out is arr and np.array_equal(out, ref)
+
+
+def _odom_samples(drive, start, n=40):
+    """Odometry as messages carry it: (stamp, unit quaternion, position, v, w)."""
+    from scipy.spatial.transform import Rotation
+
+    st, T, v = drive.odometry(start - 200_000_000, start + 300_000_000)
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    q[::3] *= -1.7                                   # not unit, other sign: normalised
+    w = np.tile(np.radians([0.5, -0.2, 30.0]), (len(st), 1))
+    return [(int(s), q[i], T[i, :3, 3], v[i], w[i]) for i, s in enumerate(st[:n])]
+
+
+def _pose_matrix(q, p):
+    """msgs.convert.pose_to_matrix of a Pose with this orientation and position."""
+    from lidar_registration import msgs
+    from lidar_registration.msgs import convert
+
+    pose = msgs.Pose(position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                     orientation=msgs.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                                 w=float(q[3])))
+    return convert.pose_to_matrix(pose)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.07])
+def test_add_odometry_quat_stores_the_numbers_of_add_odometry(scale):
+    """The batched path (quaternion kept, rotation made when the rows are read) stores
+    bit for bit what add_odometry of pose_to_matrix stores, across reads, trims and clears."""
+    from lidar_registration import se3
+
+    drive = _drive((12, 0.4, 0.1), (1, -2, 25))
+    start = T0 + 1_000_000_000
+    cfg = motion.MotionCorrectionConfig(odom_scale=scale, buffer_s=0.3)
+    a, b = motion.EgoMotion(cfg), motion.EgoMotion(cfg)
+    for k, (s, q, p, v, w) in enumerate(_odom_samples(drive, start)):
+        assert a.add_odometry(s, _pose_matrix(q, p), v, w)
+        assert b.add_odometry_quat(s, se3.normalized_quat(q), p, v, w)
+        if k % 7 == 3:                               # read part-way: a batch per read
+            for ego in (a, b):
+                ego._odom_window(s - 100_000_000, s)
+        assert len(b._odom_unconverted) <= len(b.odom.rows)   # bounded without reads
+    st_a, rows_a = a._odom_window(0, 2**62)
+    st_b, rows_b = b._odom_window(0, 2**62)
+    assert np.array_equal(st_a, st_b) and np.array_equal(rows_a, rows_b)
+    # rejections as add_odometry's: a repeated stamp, a non-finite value
+    s, q, p, v, w = _odom_samples(drive, start)[-1]
+    assert not b.add_odometry_quat(s, se3.normalized_quat(q), p, v, w)
+    assert not b.add_odometry_quat(s + 10**9, se3.normalized_quat(q), p, v, w * np.nan)
+    b.clear()
+    assert not b._odom_unconverted and not b.has_odom
+
+
+def test_sparse_firing_times_give_the_points_of_the_whole_grid(scene):
+    """Poses only at the grid times some point takes (a sensor firing all its lasers at
+    once): the points are those of the per-point pose at each point's grid time, bit for
+    bit, for times in order or not."""
+    drive = _drive((15, 0.5, 0.2), (3, -2, 30))
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(2))
+    pts = pts.astype(np.float32)
+    st = start + (st - start) // 55_296 * 55_296      # 1,808 firings of 55 us per sweep
+    order = np.argsort(st, kind="stable")
+    pts, st = pts[order], st[order]
+    mc = _corrector(drive, start)
+    traj, _ = mc.ego.trajectory(int(st.min()), int(st.max()))
+    T_bl = drive.T_base_lidar
+    target = int(st.max())
+    q = 10000
+    t_lo = int(st.min())
+    knot_of_point = t_lo + (st - t_lo + q // 2) // q * q
+    L, _ = motion._left_right_factors(traj, target, T_bl, None)
+    G = traj.chain_cols(knot_of_point, L, T_bl).astype(np.float32)   # one pose per point
+    ref = np.empty((3, len(pts)), np.float32).T
+    motion._apply_cols(G, pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy(), ref)
+    out = motion.deskew_points(pts, st, target, traj, T_bl)
+    assert np.array_equal(out, ref)
+    perm = np.random.default_rng(5).permutation(len(pts))             # times not in order
+    out_u = motion.deskew_points(pts[perm], st[perm], target, traj, T_bl)
+    assert np.array_equal(out_u, ref[perm])
+
+
+def test_extrinsics_cache_follows_a_changed_transform(scene):
+    """T_out T_bl^-1 is kept between sweeps: a new base_link -> lidar (or output frame)
+    gives the points of a fresh computation."""
+    drive = _drive((10, 0, 0), (0, 0, 20))
+    start = T0 + 1_000_000_000
+    pts, st = drive.sweep(scene, start, np.random.default_rng(3))
+    mc = _corrector(drive, start)
+    traj, _ = mc.ego.trajectory(int(st.min()), int(st.max()))
+    T_a = drive.T_base_lidar
+    T_b = T_a.copy()
+    T_b[:3, 3] += [0.3, -0.1, 0.2]
+    target = int(st.max())
+    outs = {}
+    for T_bl, T_out in ((T_a, None), (T_b, None), (T_b, T_b), (T_a, None)):
+        out = motion.deskew_points(pts, st, target, traj, T_bl, T_out)
+        motion._OUT_BL_INV = None                     # forget: the fresh computation
+        fresh = motion.deskew_points(pts, st, target, traj, T_bl, T_out)
+        assert np.array_equal(out, fresh)
+        outs.setdefault(T_bl.tobytes() + (b"" if T_out is None else T_out.tobytes()), out)
+    assert len(outs) == 3
+    a, b = list(outs.values())[:2]
+    assert np.abs(a - b).max() > 1e-3               # the lever arm changed the points

@@ -146,3 +146,35 @@ def test_quat_to_matrix_and_quat_of_matrix_match_scipy():
         ref = Rotation.from_matrix(m).as_quat()
         assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-15
 
+
+
+def test_normalized_quat_and_batched_rotations_are_the_single_message_numbers():
+    """se3.normalized_quat is convert.quat_to_rotation's normalisation; the batch
+    rotations_of_unit_quats gives, per sample, pose_to_matrix's matrix and
+    Rotation.from_matrix of it (bit for bit)."""
+    from lidar_registration import msgs
+    from lidar_registration.msgs import convert
+
+    rng = np.random.default_rng(4)
+    raw = rng.normal(size=(300, 4)) * rng.uniform(1e-3, 1e3, (300, 1))
+    raw[::5, 3] = 0.0
+    unit = np.array([se3.normalized_quat(q) for q in raw])
+    R, rot = se3.rotations_of_unit_quats(unit)
+    for k, q in enumerate(raw):
+        m = msgs.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+        R_one = convert.quat_to_rotation(m).as_matrix()
+        assert np.array_equal(R[k], R_one)
+        T = np.eye(4)
+        T[:3, :3] = R_one
+        assert np.array_equal(rot[k].as_quat(), Rotation.from_matrix(T[:3, :3]).as_quat())
+    for bad in ([0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 1]):
+        with pytest.raises(ValueError):
+            se3.normalized_quat(bad)
+
+
+def test_pose_T_is_interpolate_T_at_one_stamp():
+    rng = np.random.default_rng(8)
+    traj = _random_traj(rng)
+    for s in np.concatenate([rng.integers(traj.start_ns - 10**8, traj.end_ns + 10**8, 50),
+                             traj.stamps_ns[:3]]):
+        assert np.array_equal(traj.pose_T(int(s)), traj.interpolate_T(np.array([s]))[0][0])
