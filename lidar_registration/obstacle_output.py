@@ -16,6 +16,8 @@ from lidar_registration.msgs.pointcloud2 import create_cloud_from_array
 from lidar_registration.obstacles import Detection, ObstacleDetectionConfig
 
 __all__ = [
+    "cloud_column",
+    "cloud_xyz32",
     "cluster_cloud",
     "grid_message",
     "make_marker",
@@ -58,18 +60,47 @@ def _empty_parts() -> dict[str, Any]:
     return _EMPTY
 
 
+def _shared(kind: str, values: tuple) -> Any:
+    """A ``Vector3`` (``kind`` "scale"), ``ColorRGBA`` ("color") or ``Pose`` ("pose", of
+    ``(x, y, z, yaw)``) of these values, built once and shared by every marker that has
+    them (the constant scales, colours and the origin pose: like :func:`_empty_parts`, a
+    message is only read)."""
+    key = (kind, values)
+    part = _SHARED.get(key)
+    if part is None:
+        if len(_SHARED) > 4096:
+            _SHARED.clear()
+        _marker_t, vector_t, color_t = _empty_parts()["types"]
+        if kind == "scale":
+            part = vector_t(x=values[0], y=values[1], z=values[2])
+        elif kind == "color":
+            part = color_t(r=values[0], g=values[1], b=values[2], a=values[3])
+        else:
+            part = _pose(*values)
+        _SHARED[key] = part
+    return part
+
+
+_SHARED: dict[tuple, Any] = {}
+
+
 def make_marker(header: Any, ns: str, marker_id: int, marker_type: int, action: int,
                 pose: Any = None, scale: tuple[float, float, float] = (1.0, 1.0, 1.0),
                 rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0), text: str = "",
-                points: list | None = None) -> Any:
-    """A ``visualization_msgs/Marker`` with every field set (rosbags needs them all)."""
+                points: list | None = None, shared_scale: bool = False) -> Any:
+    """A ``visualization_msgs/Marker`` with every field set (rosbags needs them all).
+
+    The colour (a few values) is a shared sub-message, and so is the scale with
+    ``shared_scale`` (a constant one: not a box's size, which would only fill the cache)."""
     e = _empty_parts()
-    marker_t, vector_t, color_t = e["types"]
+    marker_t, vector_t, _color_t = e["types"]
+    sc = (float(scale[0]), float(scale[1]), float(scale[2]))
     return marker_t(
         header=header, ns=ns, id=int(marker_id), type=int(marker_type), action=int(action),
-        pose=pose if pose is not None else _pose(0.0, 0.0, 0.0),
-        scale=vector_t(x=float(scale[0]), y=float(scale[1]), z=float(scale[2])),
-        color=color_t(r=float(rgba[0]), g=float(rgba[1]), b=float(rgba[2]), a=float(rgba[3])),
+        pose=pose if pose is not None else _shared("pose", (0.0, 0.0, 0.0, 0.0)),
+        scale=_shared("scale", sc) if shared_scale else vector_t(x=sc[0], y=sc[1], z=sc[2]),
+        color=_shared("color", (float(rgba[0]), float(rgba[1]), float(rgba[2]),
+                                float(rgba[3]))),
         lifetime=e["lifetime"], frame_locked=False, points=points or [], colors=[],
         texture_resource="", texture=e["texture"], uv_coordinates=[], text=text,
         mesh_resource="", mesh_file=e["mesh_file"], mesh_use_embedded_materials=False)
@@ -97,16 +128,17 @@ def markers_message(header: Any, det: Detection, det_track: np.ndarray,
                                (*rgb, alpha)))
         out.append(make_marker(header, "ids", tid, M.TEXT_VIEW_FACING, M.ADD,
                                _pose(c[0], c[1], c[2] + 0.5 * s[2] + 0.4), (0.0, 0.0, 0.6),
-                               (1.0, 1.0, 1.0, 1.0), text=str(tid)))
+                               (1.0, 1.0, 1.0, 1.0), text=str(tid), shared_scale=True))
         if confirmed[k]:
             v = velocities[k]
             start = P(x=float(c[0]), y=float(c[1]), z=float(c[2]))
             end = P(x=float(c[0] + v[0]), y=float(c[1] + v[1]), z=float(c[2]))
             out.append(make_marker(header, "velocity", tid, M.ARROW, M.ADD, None,
-                                   (0.15, 0.3, 0.3), (1.0, 1.0, 0.0, 1.0), points=[start, end]))
+                                   (0.15, 0.3, 0.3), (1.0, 1.0, 0.0, 1.0), points=[start, end],
+                                   shared_scale=True))
     for tid in stale_ids:
         for ns in ("boxes", "ids", "velocity"):
-            out.append(make_marker(header, ns, int(tid), M.CUBE, M.DELETE))
+            out.append(make_marker(header, ns, int(tid), M.CUBE, M.DELETE, shared_scale=True))
     return msgs.get_type("visualization_msgs/msg/MarkerArray")(markers=out)
 
 
@@ -132,13 +164,47 @@ def grid_message(header: Any, det: Detection, config: ObstacleDetectionConfig,
         header=header, info=info, data=np.ascontiguousarray(up, dtype=np.int8).reshape(-1))
 
 
+def cloud_xyz32(points: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 x, y, z of ``read_points``' array, column-major (the transpose of a
+    C-ordered (3, N) array: each coordinate is one contiguous column).
+
+    Each field is converted into its own contiguous row (numpy writes a contiguous
+    destination several times faster than a column of an (N, 3) array; the conversion is
+    the same: bit for bit what ``xyz[:, k] = points[name]`` gives, NaN payloads and
+    big-endian fields included). The detector works on columns (its per-coordinate
+    comparisons and gathers are faster on contiguous ones)."""
+    arr = points.reshape(-1)
+    cols = np.empty((3, arr.size), dtype=np.float32)
+    for k, name in enumerate("xyz"):
+        cols[k] = arr[name]
+    return cols.T
+
+
+def cloud_column(points: np.ndarray, name: str) -> np.ndarray:
+    """A field of ``read_points``' array as a contiguous copy (the same values and dtype;
+    later gathers of a contiguous column are about twice as fast as of a strided one)."""
+    return np.ascontiguousarray(points[name])
+
+
 def subset_cloud(header: Any, array: np.ndarray, mask: np.ndarray,
                  is_dense: bool | None = None) -> Any:
     """PointCloud2 of the points of structured ``array`` selected by ``mask`` (all fields
     of the input kept). ``is_dense``: the caller knows the selected points are all finite
-    (True) or not; None: tested."""
-    return create_cloud_from_array(header, np.ascontiguousarray(array[mask]),
-                                   is_dense=is_dense)
+    (True) or not; None: tested.
+
+    A flat array with contiguous points (``read_points``' view of a cloud without row
+    padding) has its selected points taken as raw rows of bytes (several times faster
+    than numpy's structured copy, which also leaves the bytes of padding between fields
+    uninitialised; here they are the input's)."""
+    a = np.asarray(array)
+    isz = a.dtype.itemsize
+    m = np.asarray(mask)
+    if (a.dtype.names is not None and a.ndim == 1 and a.size and isz > 0
+            and a.flags.c_contiguous and m.dtype == bool and m.shape == a.shape):
+        rows = np.take(a.view(np.uint8).reshape(a.size, isz), np.flatnonzero(m), axis=0)
+        return create_cloud_from_array(header, rows.view(a.dtype).reshape(-1),
+                                       is_dense=is_dense)
+    return create_cloud_from_array(header, np.ascontiguousarray(a[mask]), is_dense=is_dense)
 
 
 def cluster_cloud(header: Any, points: np.ndarray, cluster: np.ndarray, track_id: np.ndarray,

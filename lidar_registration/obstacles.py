@@ -46,6 +46,7 @@ from lidar_registration.ground import (
     GroundConfig,
     GroundResult,
     _as_points,
+    _column_major,
     _columns,
     classify_subset,
 )
@@ -275,7 +276,7 @@ def detect_obstacles(
     line of each point (the ground's occluder test). Non-finite points are ignored.
     The work is done in the points' precision (single precision clouds: faster).
     """
-    pts = _as_points(points)
+    pts = _column_major(_as_points(points))
     n = pts.shape[0]
     valid = finite_rows(pts)
     keep = valid

@@ -21,6 +21,8 @@ from lidar_registration import msgs
 from lidar_registration.msgs.convert import pose_to_matrix
 from lidar_registration.msgs.pointcloud2 import CloudError, read_points, validate_cloud
 from lidar_registration.obstacle_output import (
+    cloud_column,
+    cloud_xyz32,
     cluster_cloud,
     grid_message,
     markers_message,
@@ -132,25 +134,29 @@ class ObstacleDetectionNode(Node):
         if not all(n in dtype.names for n in "xyz"):
             self.inputs.rejected("points/fused", "no_xyz", "cloud has no x/y/z fields")
             return
-        arr = read_points(msg).reshape(-1)
+        arr = read_points(msg, dtype=dtype).reshape(-1)
         stamp_ns = msgs.stamp_to_ns(msg.header.stamp)
         frame = msg.header.frame_id.lstrip("/")
         cfg = self.config
-        # single precision (the detector's own): one strided copy per coordinate
-        xyz = np.empty((arr.size, 3), dtype=np.float32)
-        for k, name in enumerate("xyz"):
-            xyz[:, k] = arr[name]
+        # single precision (the detector's own), column-major (the detector's layout)
+        xyz = cloud_xyz32(arr)
         n_frames = 1
         age = None
         if cfg.age_field in dtype.names and arr.size:
-            age = np.asarray(arr[cfg.age_field])
-            ok = np.isfinite(age) if age.dtype.kind == "f" else np.ones(age.size, bool)
-            if ok.any():
-                n_frames = int(np.clip(np.nanmax(age[ok]), 0, 1000)) + 1
+            # (contiguous copies of the fields: the detector gathers them several times)
+            age = cloud_column(arr, cfg.age_field)
+            if age.ndim != 1:       # (a sub-array field: no per-point age)
+                age = None
+            elif age.dtype.kind == "f":
+                ok = np.isfinite(age)
+                if ok.any():
+                    n_frames = int(np.clip(np.nanmax(age[ok]), 0, 1000)) + 1
+            else:                   # (integers are finite: the plain maximum)
+                n_frames = min(max(int(age.max()), 0), 1000) + 1
         ring = None
         for name in cfg.ring_fields:
             if name in dtype.names and arr.size:
-                ring = np.asarray(arr[name])
+                ring = cloud_column(arr, name)
                 break
         refl = None
         if cfg.ground.use_reflectance and cfg.reflectance_field in dtype.names:
@@ -202,11 +208,12 @@ class ObstacleDetectionNode(Node):
                                                  stale))
         # (ground points are finite: no is_dense pass over them)
         self.pub_ground.publish(subset_cloud(header, arr, det.ground.is_ground, is_dense=True))
-        in_obj = det.point_cluster >= 0
-        track_of_pt = np.where(in_obj, det_track[np.maximum(det.point_cluster, 0)]
-                               if det.n_objects else -1, -1)
-        self.pub_obstacles.publish(cluster_cloud(header, xyz[in_obj], det.point_cluster[in_obj],
-                                                 track_of_pt[in_obj], is_dense=True))
+        # the object points once by index (a few thousand of the cloud's points)
+        obj = np.flatnonzero(det.point_cluster >= 0)
+        cluster_of_pt = np.take(det.point_cluster, obj)
+        self.pub_obstacles.publish(cluster_cloud(header, xyz[obj],
+                                                 cluster_of_pt, np.take(det_track, cluster_of_pt),
+                                                 is_dense=True))
         self.pub_grid.publish(grid_message(header, det, cfg, -det.ground.sensor_height_m))
         self.last_ms = (time.perf_counter() - t0) * 1e3
         self.n_frames_seen += 1

@@ -217,3 +217,58 @@ def test_tracking_in_odom_from_the_odom_topic():
     assert np.hypot(*ped["velocity"]) < 1.0
     assert car["velocity"][0] == pytest.approx(10.0, abs=1.5)
     assert node.inputs.balanced()
+
+
+@pytest.mark.parametrize("big", [False, True])
+def test_fused_layout_read_from_the_buffer(big):
+    """A fused cloud's 23-byte layout (x, y, z, intensity float32, ring uint16, time float32,
+    age uint8), little- or big-endian: the node reads its columns from the buffer and gives
+    the same records and ground/obstacle points as the detector on the generic copy."""
+    from lidar_registration.obstacle_output import subset_cloud
+    from lidar_registration.obstacles import detect_obstacles
+
+    scans = [Scene(boxes=[Box(10.0 + 0.3 * i, 0.0, 4.5, 1.8, 1.5, label=1000)]).scan(
+        "vlp16", noise_m=0.01, seed=i) for i in range(3)]
+    o = ">" if big else "<"
+    dt = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "age"],
+                   "formats": [o + "f4", o + "f4", o + "f4", o + "f4", o + "u2", o + "f4", "u1"],
+                   "offsets": [0, 4, 8, 12, 16, 18, 22], "itemsize": 23})
+    n = sum(len(s.points) for s in scans)
+    arr = np.zeros(n, dtype=dt)
+    pts = np.vstack([s.points for s in scans])
+    arr["x"], arr["y"], arr["z"] = pts.T
+    arr["ring"] = np.concatenate([s.ring for s in scans])
+    arr["age"] = np.repeat([2, 1, 0], [len(s.points) for s in scans])
+    arr["x"][::50] = np.nan
+    ctx, node, got = _graph()
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+               create_cloud_from_array(msgs.make_header(T0, "lidar"), arr), T0)
+    rec = node.records[-1]
+    assert rec["n_fused_frames"] == 3 and rec["detections"]
+    xyz = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float32)
+    det = detect_obstacles(xyz, node.config, n_frames=3, sensor_height_m=1.8,
+                           point_age=np.array(arr["age"]), point_ring=np.array(arr["ring"]))
+    assert rec["n_ground"] == det.ground.n_ground
+    assert len(rec["detections"]) == det.n_objects
+    ground = got["points/ground"][-1]
+    want = subset_cloud(ground.header, arr, det.ground.is_ground, is_dense=True)
+    assert msgs.serialize(ground) == msgs.serialize(want)
+    obst = read_points(got["points/obstacles"][-1])
+    in_obj = det.point_cluster >= 0
+    assert np.array_equal(obst["x"], xyz[in_obj, 0])
+    assert np.array_equal(obst["cluster"], det.point_cluster[in_obj])
+
+
+def test_sub_array_age_field_is_no_per_point_age():
+    """An ``age`` field with count 2 is not a per-point age: the cloud is processed as one
+    frame (it used to raise in the boolean mask of the frame count)."""
+    pts = _scan(0)
+    arr = np.zeros(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("age", "u1", (2,))])
+    arr["x"], arr["y"], arr["z"] = pts.T
+    arr["age"] = 3
+    ctx, node, got = _graph()
+    ctx.inject("/points/fused", "sensor_msgs/msg/PointCloud2",
+               create_cloud_from_array(msgs.make_header(T0, "lidar"), arr), T0)
+    assert node.records[-1]["n_fused_frames"] == 1
+    assert got["points/ground"]

@@ -500,3 +500,21 @@ def test_column_points_match_a_per_cell_reference():
                 ref[i] = bool(low.max() > h[i] + rise)
     assert ref.sum() > 50 and (ref & (h < 0)).sum() > 5
     assert np.array_equal(got, ref)
+
+
+def test_columns_are_copies_and_column_major_input_classifies_the_same():
+    from lidar_registration.ground import _column_major, _columns
+
+    scene = Scene(boxes=[Box(12.0, 2.0, 4.5, 1.8, 1.5, label=1000)], curb_y_m=5.5)
+    scan = scene.scan("vlp16", noise_m=0.02, seed=0)
+    pts = scan.points.astype(np.float32)
+    col = _column_major(pts)
+    assert col.flags.f_contiguous and np.array_equal(col, pts)
+    assert _column_major(col) is col               # already column-major: no copy
+    for c in _columns(col, None):                  # whole-cloud columns: copies, not views
+        assert c.flags.c_contiguous and not np.shares_memory(c, col)
+    cfg = GroundConfig(sensor_height_m=PATTERNS["vlp16"].height_m)
+    a = classify_ground(pts, cfg, ring=scan.ring)
+    b = classify_ground(col, cfg, ring=scan.ring)
+    assert a.is_ground.tobytes() == b.is_ground.tobytes()
+    assert a.height_m.tobytes() == b.height_m.tobytes()

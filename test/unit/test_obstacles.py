@@ -441,3 +441,33 @@ def test_shadow_of_obstacle_cells_from_their_corners(mode):
     ref = np.hypot(xc[:, None], yc[None, :]) > nearest[bc]
     assert ref.sum() > 100
     assert np.array_equal(got, ref)
+
+
+@pytest.mark.parametrize("margin", [2.0, -1.0])
+def test_column_major_and_row_major_input_give_identical_results(margin):
+    """The detector works on contiguous coordinate columns: row-major input is converted,
+    column-major input (the node's) is used as it is; every output is the same, bit for
+    bit, and the caller's array is left unchanged (also when every point is classified and
+    the columns are the whole cloud's)."""
+    scene = Scene(boxes=[Box(14.0, 0.5, 4.5, 1.8, 1.5, yaw=0.2, label=1000),
+                         Box(25.0, -4.0, 0.6, 0.6, 1.7, label=1200)], curb_y_m=5.5)
+    scans = [scene.scan("vlp16", noise_m=0.02, seed=i) for i in range(3)]
+    pts = np.vstack([s.points for s in scans]).astype(np.float32)
+    pts[::97] = np.nan
+    ring = np.concatenate([s.ring for s in scans]).astype(np.uint16)
+    age = np.repeat(np.arange(3), [len(s.points) for s in scans]).astype(np.uint8)
+    cfg = _cfg("vlp16", ground_roi_margin_m=margin)
+    row = np.ascontiguousarray(pts)
+    col = np.ascontiguousarray(pts.T).T
+    assert col.flags.f_contiguous and not col.flags.c_contiguous
+    kept_row, kept_col = row.copy(), col.copy()
+    a = detect_obstacles(row, cfg, n_frames=3, point_age=age, point_ring=ring)
+    b = detect_obstacles(col, cfg, n_frames=3, point_age=age, point_ring=ring)
+    assert a.n_objects >= 1
+    for u, v in [(a.point_cluster, b.point_cluster), (a.centers, b.centers),
+                 (a.sizes, b.sizes), (a.yaws, b.yaws), (a.grid, b.grid),
+                 (a.ground.is_ground, b.ground.is_ground),
+                 (a.ground.height_m, b.ground.height_m)]:
+        assert u.dtype == v.dtype and u.tobytes() == v.tobytes()
+    assert row.tobytes() == kept_row.tobytes()
+    assert np.array_equal(col, kept_col, equal_nan=True)
