@@ -230,10 +230,13 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     if not downsampled:
         src = downsample(src, cfg.source_voxel_m)
     T_init = np.asarray(T_init, float)
-    empty = IcpResult(T_init.copy(), 0.0, float("inf"), 0, np.zeros((6, 6)),
-                      degeneracy(np.zeros((6, 6)), 0), False)
+
+    def empty() -> IcpResult:  # (built only when returned)
+        return IcpResult(T_init.copy(), 0.0, float("inf"), 0, np.zeros((6, 6)),
+                         degeneracy(np.zeros((6, 6)), 0), False)
+
     if len(src) < cfg.min_inliers or len(target) < cfg.normals_knn:
-        return empty
+        return empty()
     if len(src) > cfg.max_source_points:  # deterministic uniform subsample
         src = src[np.linspace(0, len(src) - 1, cfg.max_source_points).astype(np.int64)]
     reg = o3d.pipelines.registration
@@ -255,7 +258,7 @@ def icp(source_points: np.ndarray, target: RegistrationTarget, T_init: np.ndarra
     corr = np.asarray(res.correspondence_set)
     fitness, p2p_rmse = float(res.fitness), float(res.inlier_rmse)
     if len(corr) < cfg.min_inliers:
-        out = empty
+        out = empty()
         out.fitness = fitness
         out.n_inliers = len(corr)
         return out

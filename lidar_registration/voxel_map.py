@@ -12,7 +12,7 @@ Layout (all numpy, no per-point Python loops):
   The origin is the first inserted point's voxel corner, so UTM-sized coordinates keep
   full float64 precision.
 - ``_keys`` (sorted int64) with ``_slot_of`` (parallel): a sorted-array hash; lookups by
-  ``np.searchsorted``, insertion of new voxels by ``np.insert`` (O(M + k) memcopy).
+  ``np.searchsorted``, insertion of new voxels by one masked copy (O(M + k)).
 - slot storage ``_points (capacity, K, 3)`` float64, ``_count (capacity,)``,
   ``_tag (capacity, K)`` int32 (a caller-supplied id per point, e.g. the keyframe index,
   used to remove points later), ``_dynamic (capacity, K)`` bool.
@@ -70,6 +70,26 @@ def _unpack(keys: np.ndarray) -> np.ndarray:
     """Inverse of :func:`_pack`."""
     return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK],
                     axis=1) - _HALF
+
+
+def _insert_sorted(keys: np.ndarray, slots: np.ndarray, pos: np.ndarray,
+                   new_keys: np.ndarray, new_slots: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``np.insert(keys, pos, new_keys)`` and ``np.insert(slots, pos, new_slots)`` for
+    ascending ``pos`` (the new keys' ``searchsorted`` positions, in key order): the new
+    entries go to ``pos + arange(k)``, the old ones to the rest (one mask for both
+    arrays; ~2x faster than two ``np.insert``, whose cost grows with the map)."""
+    k = len(pos)
+    at = pos + np.arange(k)
+    old = np.ones(len(keys) + k, bool)
+    old[at] = False
+    out_k = np.empty(len(keys) + k, keys.dtype)
+    out_k[at] = new_keys
+    out_k[old] = keys
+    out_s = np.empty(len(keys) + k, slots.dtype)
+    out_s[at] = new_slots
+    out_s[old] = slots
+    return out_k, out_s
 
 
 class VoxelHashMap:
@@ -133,14 +153,17 @@ class VoxelHashMap:
         """int64 voxel keys of (N, 3) points (the origin must be set)."""
         return _pack(self._voxel_index(points))
 
-    def _group_by_voxel(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(order, start, ukeys)``: the point order that groups the points by voxel
-        (voxels ascending by key), where each voxel's run starts, and its map key.
+    def _group_by_voxel(self, points: np.ndarray
+                        ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]:
+        """``(v, imask, start, ukeys, uijk)``: the points grouped by voxel (voxels ascending
+        by key), where each voxel's run starts, its map key and its voxel index (V, 3).
 
+        ``v & imask`` is the order that groups the points (within a voxel ascending).
         A scan spanning fewer than 2**13 voxels per axis sorts one int64 per point, its
         voxel index relative to the scan's minimum packed above the point's index (a value
-        sort, several times faster than an argsort); the local packing orders voxels as
-        the map keys do. Larger extents fall back to an argsort of the map keys.
+        sort, several times faster than an argsort): ``v`` is that sorted value, ``imask``
+        selects its index bits; the local packing orders voxels as the map keys do. Larger
+        extents fall back to an argsort of the map keys (``v`` the order, ``imask`` -1).
         """
         ijk = self._voxel_index(points)
         n = len(ijk)
@@ -152,17 +175,17 @@ class VoxelHashMap:
             v |= ijk[:, 1] << (_LBITS + _IBITS)
             v |= ijk[:, 2] << _IBITS
             v |= np.arange(n, dtype=np.int64)
-            v.sort()
-            order = v & ((1 << _IBITS) - 1)
-            v >>= _IBITS
+            v.sort()  # unique values: any sort kind gives the same order
+            vox = v >> _IBITS
             first = np.empty(n, bool)
             first[0] = True
-            np.not_equal(v[1:], v[:-1], out=first[1:])
+            np.not_equal(vox[1:], vox[:-1], out=first[1:])
             start = np.flatnonzero(first)
-            u = v[start]
+            u = vox[start]
             lmask = (1 << _LBITS) - 1
-            rows = np.stack([u >> (2 * _LBITS), (u >> _LBITS) & lmask, u & lmask], axis=1)
-            return order, start, _pack(rows + lo)
+            uijk = np.stack([u >> (2 * _LBITS), (u >> _LBITS) & lmask, u & lmask], axis=1)
+            uijk += lo
+            return v, (1 << _IBITS) - 1, start, _pack(uijk), uijk
         keys = _pack(ijk + lo)
         order = np.argsort(keys)
         keys = keys[order]
@@ -170,7 +193,8 @@ class VoxelHashMap:
         first[0] = True
         np.not_equal(keys[1:], keys[:-1], out=first[1:])
         start = np.flatnonzero(first)
-        return order, start, keys[start]
+        ukeys = keys[start]
+        return order, -1, start, ukeys, _unpack(ukeys)
 
     # ------------------------------------------------------------------ insert
     def insert(self, points: np.ndarray, tag: int = 0,
@@ -182,6 +206,11 @@ class VoxelHashMap:
         they are dropped when ``config.drop_dynamic`` is set, else stored and flagged
         (removable later with :meth:`remove_dynamic`). ``finite``: the caller guarantees
         there are no NaN rows (saves a pass over the points).
+
+        Per voxel of the scan, its first ``K - count`` points (in scan order) are stored:
+        the room left is computed per voxel (a full voxel takes nothing), and only the
+        stored points are expanded and gathered, so apart from the grouping sort the cost
+        follows the voxels and the stored points, not the scan's size.
         """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         if dynamic is None:
@@ -198,47 +227,47 @@ class VoxelHashMap:
             return 0
         if self.origin is None:
             self.origin = np.floor(points[0] / self._vs) * self._vs
-        # the order within a voxel is immaterial (any K of one scan's candidates)
-        order, start, ukeys = self._group_by_voxel(points)
-        group = np.zeros(len(order), np.int64)
-        group[start[1:]] = 1
-        np.cumsum(group, out=group)
-        rank = np.arange(len(order)) - start[group]
-        # at most K candidates per voxel go further
-        cand = rank < self._K
-        order, group, rank = order[cand], group[cand], rank[cand]
+        n = len(points)
+        v, imask, start, ukeys, uijk = self._group_by_voxel(points)
         pos = np.searchsorted(self._keys, ukeys)
         found = np.zeros(len(ukeys), bool)
         inb = pos < len(self._keys)
         found[inb] = self._keys[pos[inb]] == ukeys[inb]
         slot = np.empty(len(ukeys), np.int64)
         slot[found] = self._slot_of[pos[found]]
-        n_new = int(np.count_nonzero(~found))
+        new = ~found
+        n_new = int(np.count_nonzero(new))
         if n_new:
             if self._n_slots + n_new > len(self._count):
                 self._alloc(max(2 * len(self._count), self._n_slots + n_new))
             new_slots = np.arange(self._n_slots, self._n_slots + n_new)
-            slot[~found] = new_slots
-            self._centre[new_slots] = (_unpack(ukeys[~found]) + 0.5) * self._vs + self.origin
+            slot[new] = new_slots
+            self._centre[new_slots] = (uijk[new] + 0.5) * self._vs + self.origin
             self._count[new_slots] = 0
             self._n_slots += n_new
-            self._keys = np.insert(self._keys, pos[~found], ukeys[~found])
-            self._slot_of = np.insert(self._slot_of, pos[~found], new_slots)
-
-        pslot = slot[group]
-        dest = self._count[pslot] + rank
-        keep = dest < self._K
-        pslot, dest, order = pslot[keep], dest[keep], order[keep]
-        # only the points that are stored are gathered (most fall into full voxels)
-        self._points[pslot, dest] = np.take(points, order, axis=0)
-        self._tag[pslot, dest] = tag
-        self._dynamic[pslot, dest] = False if dyn is None else dyn[order]
-        # the points of one voxel are contiguous (sorted by key): count per voxel from
-        # the run lengths (no second sort)
-        if len(pslot):
-            run = np.flatnonzero(np.r_[True, pslot[1:] != pslot[:-1]])
-            self._count[pslot[run]] += np.diff(np.r_[run, len(pslot)]).astype(np.int32)
-        stored = len(pslot)
+            self._keys, self._slot_of = _insert_sorted(self._keys, self._slot_of, pos[new],
+                                                       ukeys[new], new_slots)
+        # per voxel: its points in the scan, the room left, what is stored
+        cnt = np.diff(np.append(start, n))
+        have = self._count[slot]
+        take = np.minimum(cnt, self._K - have)
+        sel = np.flatnonzero(take > 0)
+        take = take[sel]
+        stored = int(take.sum())
+        if stored:
+            vslot = slot[sel]
+            # the stored points: ranks 0 .. take - 1 of each selected voxel's run
+            first = np.cumsum(take) - take
+            rank = np.arange(stored) - np.repeat(first, take)
+            at = np.repeat(start[sel], take) + rank
+            idx = v[at] & imask  # the points' indices
+            flat = np.repeat(vslot * self._K + have[sel], take) + rank
+            P = self._points.reshape(-1, 3)
+            for c in range(3):  # 1-D gathers / scatters (3x faster than row indexing)
+                P[flat, c] = points[:, c][idx]
+            self._tag.reshape(-1)[flat] = tag
+            self._dynamic.reshape(-1)[flat] = False if dyn is None else dyn[idx]
+            self._count[vslot] += take.astype(np.int32)
         self._n_points += stored
         return stored
 
@@ -281,12 +310,23 @@ class VoxelHashMap:
             cand = np.sort(self._slot_of[a:b])
         else:
             cand = np.arange(self._n_slots)
-        dc = self._centre[cand] - centre
+        dc = np.take(self._centre, cand, axis=0)
+        dc -= centre
         d2 = np.einsum("ij,ij->i", dc, dc)
         slots = cand[(d2 <= radius_m * radius_m) & (self._count[cand] > 0)]
-        k = self._K if max_per_voxel is None else max(1, min(self._K, int(max_per_voxel)))
-        valid = self._valid(slots)[:, :k]
-        return self._points[slots, :k][valid]
+        K = self._K
+        k = K if max_per_voxel is None else max(1, min(K, int(max_per_voxel)))
+        # the first min(count, k) points of each slot, slot by slot: flat rows of the
+        # (slots x K) storage, gathered one coordinate at a time (2x faster than the
+        # boolean mask of (slots, k, 3); the same points in the same order)
+        take = np.minimum(self._count[slots], k)
+        total = int(take.sum())
+        flat = np.repeat(slots * K - (np.cumsum(take) - take), take) + np.arange(total)
+        P = self._points.reshape(-1, 3)
+        out = np.empty((total, 3))
+        for c in range(3):
+            out[:, c] = P[:, c][flat]
+        return out
 
     def voxel_centres(self) -> np.ndarray:
         """Centres of the occupied voxels."""

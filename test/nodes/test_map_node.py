@@ -217,3 +217,57 @@ def test_planes_worker_failure_is_on_diagnostics_in_every_mode():
     assert d["values"]["planes_worker"] == "planar-map worker lost: killed"
     assert d["level"] == "WARN" and "GNSS lost" in d["message"]
     node.destroy_node()
+
+
+@pytest.mark.parametrize("fields", [
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t_abs", "<f8")],
+    [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("intensity", "<f4"), ("ring", "<u2")],  # 30 B
+    [("i", "u1"), ("x", ">f4"), ("y", ">f4"), ("z", ">f4")],  # big-endian, unaligned
+])
+def test_cloud_is_read_as_read_xyz_does(fields):
+    """The node reads the georeferenced cloud into coordinate rows: the same float64
+    values as ``pc2.read_xyz`` (NaN rows dropped), whatever the layout."""
+    from lidar_registration.nodes.map_building import _read_xyz_cols
+
+    rng = np.random.default_rng(6)
+    arr = np.zeros(1001, np.dtype(fields))
+    for c in "xyz":
+        arr[c] = rng.normal(0, 30, len(arr))
+    arr["y"][::13] = np.nan
+    arr["z"][5] = np.inf
+    cloud = pc2.create_cloud_from_array(msgs.make_header(T0, "map"), arr)
+    got = _read_xyz_cols(cloud)
+    want, _ = pc2.read_xyz(cloud)
+    assert got.shape == want.shape and got.dtype == np.float64
+    assert np.array_equal(got, want)
+    dense = pc2.create_cloud_from_array(msgs.make_header(T0, "map"), arr[:3])
+    assert np.array_equal(_read_xyz_cols(dense), pc2.read_xyz(dense)[0])
+
+
+def test_odometry_is_checked_on_arrival_and_converted_on_use():
+    """A bad quaternion or a non-finite position is rejected when the odometry arrives
+    (as before, the pose is no longer converted there); the poses _prior uses are
+    converted once, to the matrix ``convert.pose_to_matrix`` gives."""
+    ctx = ReplayContext()
+    node = MapBuildingNode(context=ctx)
+    Ta = make_T(Rotation.from_euler("xyz", [1.0, -2.0, 10.0], degrees=True), [1.0, 2.0, 3.0])
+    bad_q = convert.make_odometry(Ta, T0, "map", "base_link", COV)
+    bad_q.pose.pose.orientation.w = bad_q.pose.pose.orientation.x = 0.0
+    bad_q.pose.pose.orientation.y = bad_q.pose.pose.orientation.z = 0.0
+    bad_p = convert.make_odometry(Ta, T0 + 1, "map", "base_link", COV)
+    bad_p.pose.pose.position.y = float("nan")
+    node.on_odom(bad_q)
+    node.on_odom(bad_p)
+    rejected = json.dumps(node.inputs.as_dict())
+    assert "bad_quaternion" in rejected and "non_finite" in rejected
+    assert len(node.odom) == 0
+    good = [convert.make_odometry(Ta, T0 + k * SCAN_NS, "map", "base_link", COV)
+            for k in range(4)]
+    for m in good:
+        node.on_odom(m)
+    assert all(not isinstance(e[1], np.ndarray) for e in node.odom)  # nothing converted yet
+    T, _ = node._prior(T0 + SCAN_NS + SCAN_NS // 3)
+    converted = [isinstance(e[1], np.ndarray) for e in node.odom]
+    assert converted == [False, True, True, False]
+    assert np.array_equal(node.odom[1][1], convert.pose_to_matrix(good[1].pose.pose))
+    assert np.allclose(T, Ta, atol=1e-12)

@@ -290,3 +290,47 @@ def test_rigid_apply_and_rotation_vector_match_the_direct_forms():
         v = _vec(T)
         assert np.allclose(v[:3], Rotation.from_matrix(T[:3, :3]).as_rotvec(), atol=1e-12)
         assert np.allclose(v[3:], [1.0, 2.0, 3.0])
+
+
+def test_centred_range_filter_equals_the_row_wise_form():
+    """``_centred_in_range`` (the scan centred on the sensor and range-filtered on
+    coordinate rows) keeps the points of ``(p - p0)`` whose range is within the limits,
+    the limits included, C-ordered, for C- and F-ordered input (the node passes the
+    transpose of a (3, N) array); the same array as the (N, 3) einsum form it replaces."""
+    from lidar_registration.mapping import _centred_in_range
+
+    rng = np.random.default_rng(5)
+    p0 = np.array([431_000.25, 5_400_000.5, 212.0])
+    d = rng.normal(0, 40, (5000, 3))
+    d[:4] = [[2.0, 0, 0], [0, -80.0, 0], [0, 0, 1.999], [80.001, 0, 0]]  # at / past limits
+    pts = d + p0
+    ref_src = pts - p0
+    rng2 = np.einsum("ij,ij->i", ref_src, ref_src)
+    ref = ref_src[(rng2 >= 4.0) & (rng2 <= 6400.0)]
+    for arr in (pts, np.asfortranarray(pts), np.ascontiguousarray(pts.T).T):
+        out = _centred_in_range(arr, p0, 2.0, 80.0)
+        assert out.flags["C_CONTIGUOUS"] and out.shape == ref.shape
+        assert np.array_equal(out, ref)
+        assert np.array_equal(out[:2], ref_src[:2])  # both limits are kept
+    allin = _centred_in_range(p0 + [[3.0, 0, 0], [0, 4.0, 0]], p0, 2.0, 80.0)
+    assert np.array_equal(allin, [[3.0, 0, 0], [0, 4.0, 0]])  # nothing dropped: a copy
+    assert _centred_in_range(np.zeros((0, 3)), p0, 2.0, 80.0).shape == (0, 3)
+
+
+def test_rotation_of_a_matrix_is_scipys():
+    """``_rotation_of`` skips scipy's validity checks only for matrices that pass them:
+    bit for bit the quaternion of ``Rotation.from_matrix``, also for products of many
+    rotations, a matrix that scipy orthogonalises first, and a reflection (refused)."""
+    from lidar_registration.mapping import _rotation_of
+
+    rng = np.random.default_rng(9)
+    for _ in range(300):
+        R = np.eye(3)
+        for _ in range(rng.integers(1, 30)):
+            R = R @ Rotation.from_rotvec(rng.normal(size=3) * rng.choice([1e-6, 1e-2, 1.0])
+                                         ).as_matrix()
+        assert np.array_equal(_rotation_of(R).as_quat(), Rotation.from_matrix(R).as_quat())
+    R = Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix() * (1 + 1e-9)  # scipy's SVD path
+    assert np.array_equal(_rotation_of(R).as_quat(), Rotation.from_matrix(R).as_quat())
+    with pytest.raises(ValueError):
+        _rotation_of(np.diag([1.0, 1.0, -1.0]))

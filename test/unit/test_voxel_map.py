@@ -147,3 +147,77 @@ def test_local_map_slab_query_equals_brute_force():
         want = vm._points[slots][vm._valid(slots)]
         assert np.array_equal(got, want), (c, r, len(got), len(want))
     assert len(vm.local_map([0.0, 0.0, 0.0], np.inf)) == vm.n_points
+
+
+def _reference_insert(store: dict, points: np.ndarray, tag: int, dyn, vs: float, origin,
+                      K: int, drop_dynamic: bool) -> int:
+    """The insert rule point by point: a finite (kept) point goes into its voxel while the
+    voxel holds fewer than K points, in scan order."""
+    stored = 0
+    for i, p in enumerate(points):
+        if not np.isfinite(p).all() or (dyn is not None and drop_dynamic and dyn[i]):
+            continue
+        key = tuple(np.clip(np.floor((p - origin) / vs), -(1 << 20), (1 << 20) - 1)
+                    .astype(np.int64))
+        cell = store.setdefault(key, [])
+        if len(cell) < K:
+            cell.append((tuple(p), tag, bool(dyn[i]) if dyn is not None else False))
+            stored += 1
+    return stored
+
+
+@pytest.mark.parametrize("span_m", [40.0, 3000.0])  # local packing / argsort fallback
+def test_insert_equals_the_point_by_point_rule(span_m):
+    """insert() expands only the points each voxel still has room for (a full voxel takes
+    nothing): per voxel, the stored points, their order, tags and dynamic flags are those
+    of the point-by-point rule, over several scans into partly filled voxels."""
+    rng = np.random.default_rng(7)
+    K, vs = 4, 0.5
+    vmap = VoxelHashMap(VoxelMapConfig(voxel_size_m=vs, max_points_per_voxel=K,
+                                       drop_dynamic=False))
+    ref: dict = {}
+    for k in range(6):
+        n = 3000
+        pts = rng.uniform(-4, 4, (n, 3))  # dense: voxels fill up over the scans
+        far = rng.random(n) < 0.1
+        pts[far] = rng.uniform(-span_m / 2, span_m / 2, (int(far.sum()), 3))
+        dyn = None
+        if k % 2:
+            pts[::11] = np.nan
+            dyn = rng.random(n) < 0.2
+        got = vmap.insert(pts, tag=k, dynamic=dyn, finite=dyn is None)
+        assert got == _reference_insert(ref, pts, k, dyn, vs, vmap.origin, K, False)
+    n = vmap._n_slots
+    ijk = np.floor((vmap._centre[:n] - vmap.origin) / vs).astype(np.int64)
+    assert vmap.n_points == sum(len(c) for c in ref.values())
+    assert vmap.n_voxels == len(ref)
+    for s in range(n):
+        cell = ref[tuple(ijk[s])]
+        c = vmap._count[s]
+        assert c == len(cell)
+        assert np.array_equal(vmap._points[s, :c], np.array([p for p, _, _ in cell]))
+        assert list(vmap._tag[s, :c]) == [t for _, t, _ in cell]
+        assert list(vmap._dynamic[s, :c]) == [d for _, _, d in cell]
+    # the sorted key index still finds every voxel
+    assert np.array_equal(np.sort(vmap._keys), vmap._keys)
+    assert np.array_equal(vmap._slot_of[np.searchsorted(vmap._keys, vmap.voxel_keys(
+        vmap._centre[:n]))], np.arange(n))
+
+
+def test_sorted_insert_equals_np_insert():
+    """The key index takes new voxels by one masked copy: what ``np.insert`` gives, also
+    with several new keys between the same two old ones and at both ends."""
+    from lidar_registration.voxel_map import _insert_sorted
+
+    rng = np.random.default_rng(8)
+    keys = np.sort(rng.choice(10**6, 5000, replace=False)).astype(np.int64)
+    slots = rng.permutation(5000).astype(np.int64)
+    new = np.sort(np.setdiff1d(rng.integers(-10, 10**6 + 10, 700), keys))
+    new = np.r_[-5, new, 10**7]  # both ends
+    new = np.unique(new)
+    pos = np.searchsorted(keys, new)
+    new_slots = np.arange(5000, 5000 + len(new))
+    got_k, got_s = _insert_sorted(keys, slots, pos, new, new_slots)
+    assert np.array_equal(got_k, np.insert(keys, pos, new))
+    assert np.array_equal(got_s, np.insert(slots, pos, new_slots))
+    assert np.array_equal(got_k, np.sort(np.r_[keys, new]))
