@@ -373,6 +373,7 @@ class Mapper:
         self._C_at_loss: np.ndarray | None = None
         self._reacquired = False
         self._last_key_pos: np.ndarray | None = None
+        self._gate_run: list | None = None  # clamped scans in a row (see _log_gate)
         self.planar_map = None
         if getattr(self.config.planes, "enabled", False) and OnlinePlanarMap is not None:
             if self.config.planes_worker:
@@ -393,8 +394,30 @@ class Mapper:
 
     def close(self) -> None:
         """Release the planar map's worker process, if any (the map stays readable)."""
+        self._log_gate(None, None, self.config.max_correction_sigma)
         if self.planar_map is not None and hasattr(self.planar_map, "close"):
             self.planar_map.close()
+
+    def _log_gate(self, stamp_ns: int | None, sigma: float | None, gate: float) -> None:
+        """Say when the map/GNSS correction is clamped to its gate: the first scan of a
+        run of clamped scans at once, the run as one line when it ends (a scan not
+        clamped, or :meth:`close`), not one warning per scan (the record of every scan
+        has ``gated``; the summary counts them)."""
+        run = self._gate_run
+        if sigma is not None:
+            if run is None:
+                _log.warning("map/GNSS disagreement %.1f sigma: correction clamped to the "
+                             "%.0f-sigma gate", sigma, gate)
+                self._gate_run = [stamp_ns, stamp_ns, 1, sigma]
+            else:
+                run[1], run[2], run[3] = stamp_ns, run[2] + 1, max(run[3], sigma)
+            return
+        if run is not None:
+            self._gate_run = None
+            if run[2] > 1:
+                _log.warning("map/GNSS disagreement: %d scans in a row clamped to the "
+                             "%.0f-sigma gate over %.1f s (up to %.1f sigma)", run[2], gate,
+                             (run[1] - run[0]) * 1e-9, run[3])
 
     # ------------------------------------------------------------------ helpers
     def _predict_cv(self, stamp_ns: int) -> np.ndarray | None:
@@ -614,8 +637,7 @@ class Mapper:
             if m2 > gate ** 2:
                 x_new *= gate / np.sqrt(m2)
                 rec.gated = True
-                _log.warning("map/GNSS disagreement %.1f sigma: correction clamped to the "
-                             "%.0f-sigma gate", np.sqrt(m2), gate)
+            self._log_gate(stamp_ns, float(np.sqrt(m2)) if rec.gated else None, gate)
             C_new = _mat(x_new)
             rec.anchor_step_m = float(np.linalg.norm(step[3:]))
         self.C = C_new
@@ -746,6 +768,7 @@ class Mapper:
             "accepted": len(acc),
             "modes": modes,
             "degenerate_scans": sum(r.degenerate for r in recs),
+            "gated_scans": sum(r.gated for r in recs),
             "mean_fitness": _mean([r.fitness for r in acc]),
             "mean_inlier_rmse_m": _mean([r.inlier_rmse_m for r in acc]),
             "max_correction_m": max((r.correction_m for r in recs), default=0.0),

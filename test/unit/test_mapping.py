@@ -125,10 +125,11 @@ def test_outage_reanchors_without_tearing_and_reports_drift(street):
     assert final < 0.1
 
 
-def test_correction_is_bounded_by_the_gnss_covariance(street):
+def test_correction_is_bounded_by_the_gnss_covariance(street, caplog):
     rng = np.random.default_rng(3)
     mapper = Mapper(MapBuildingConfig(max_correction_sigma=3.0, reanchor_step_m=0.2))
     rtk = np.diag([0.02**2] * 3 + [1e-5] * 3)
+    caplog.set_level("WARNING", logger="lidar_registration.mapping")
     for i in range(40):
         T = _truth(i)
         Tn = T.copy()
@@ -137,6 +138,14 @@ def test_correction_is_bounded_by_the_gnss_covariance(street):
         rec = mapper.process(i * 100_000_000,
                              cast_scan(street, T, rng=rng) @ Tn[:3, :3].T + Tn[:3, 3],
                              Tn, rtk)
+    # a run of clamped scans is said twice (its first scan, then the run), not per scan
+    mapper.close()
+    said = [r.getMessage() for r in caplog.records if "disagreement" in r.getMessage()]
+    runs = [k for k in range(1, 40) if mapper.records[k].gated
+            and not mapper.records[k - 1].gated]
+    n_gated = sum(r.gated for r in mapper.records)
+    assert mapper.summary()["gated_scans"] == n_gated > 0
+    assert len(runs) + mapper.records[0].gated <= len(said) <= 2 * len(runs) + 2
     # the map follows the (confident) GNSS: the correction stays within the 3-sigma gate
     # of the GNSS covariance plus the mapper's drift covariance (a few cm), not the 1 m
     # the old map would ask for
@@ -145,6 +154,24 @@ def test_correction_is_bounded_by_the_gnss_covariance(street):
     assert any(r.gated for r in mapper.records)
     assert rec.correction_m <= 3.0 * sigma * np.sqrt(3) + 1e-6
     assert abs(rec.T_map_base[1, 3] - Tn[1, 3]) < 3.0 * sigma * np.sqrt(3) + 1e-6
+
+
+def test_clamped_scans_in_a_row_are_said_once_then_as_one_run(caplog):
+    mapper = Mapper(MapBuildingConfig())
+    caplog.set_level("WARNING", logger="lidar_registration.mapping")
+    for k, sigma in enumerate([None, 5.0, 6.5, 7.25, None, None, 8.0, None, 4.5, 4.75]):
+        mapper._log_gate(k * 100_000_000, sigma, 4.0)
+    mapper.close()  # a run still open at the end is said too
+    said = [r.getMessage() for r in caplog.records]
+    assert said == [
+        "map/GNSS disagreement 5.0 sigma: correction clamped to the 4-sigma gate",
+        "map/GNSS disagreement: 3 scans in a row clamped to the 4-sigma gate over 0.2 s "
+        "(up to 7.2 sigma)",
+        "map/GNSS disagreement 8.0 sigma: correction clamped to the 4-sigma gate",
+        "map/GNSS disagreement 4.5 sigma: correction clamped to the 4-sigma gate",
+        "map/GNSS disagreement: 2 scans in a row clamped to the 4-sigma gate over 0.1 s "
+        "(up to 4.8 sigma)",
+    ]
 
 
 def test_corridor_degeneracy_keeps_the_prior_along_the_axis():
