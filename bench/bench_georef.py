@@ -57,6 +57,45 @@ def _drive(duration_s: float, rng):
     return t, accel, gyro, p, v, speed
 
 
+def _smoothed_inputs(repeat: int) -> dict:
+    """What each smoothed Odometry / TF message needs (quaternion, floored pose covariance,
+    body velocity R^T v) for a 1500-epoch trajectory: the old per-message computation
+    (one floor and one product per message, the quaternions already batched) against
+    :meth:`GeoreferenceNode._smoothed_batch` (the same values, checked)."""
+    from lidar_registration.gnss_ins import NavTrajectory
+    from lidar_registration.nodes.georeference import GeoreferenceNode
+    from lidar_registration.runtime.replay import ReplayContext
+
+    rng = np.random.default_rng(1)
+    n = 1500
+    A = rng.normal(size=(n, 6, 6)) * 0.01
+    nav = NavTrajectory(T0 + np.arange(n, dtype=np.int64) * 20_000_000,
+                        rng.normal(size=(n, 3)) * 100, rng.normal(size=(n, 3)) * 10,
+                        Rotation.random(n, random_state=2).as_matrix(), np.ones((n, 6)),
+                        A @ np.swapaxes(A, 1, 2))
+    node = GeoreferenceNode(context=ReplayContext())
+    node.fusion.last_fix_cov = np.diag([4e-4, 4e-4, 1e-3])
+
+    def per_message():
+        q = Rotation.from_matrix(nav.R_map_base).as_quat()
+        return q, [(node._floor_covariance(nav.cov_pose[i]), nav.R_map_base[i].T @
+                    nav.velocities[i]) for i in range(n)]
+
+    def batched():
+        node._smoothed_batch(nav)
+        return node._smoothed_quat, node._smoothed_cov, node._smoothed_lin
+
+    (q0, rows), (q1, cov, lin) = per_message(), batched()
+    same = bool(np.array_equal(q0, q1) and all(
+        np.array_equal(c, cov[i]) and np.array_equal(v, lin[i]) for i, (c, v) in
+        enumerate(rows)))
+    _, c_per = _best(per_message, max(3, repeat // 3))
+    _, c_batch = _best(batched, max(3, repeat // 3))
+    node.destroy_node()
+    return {"per_message_cpu_ms": c_per, "batched_cpu_ms": c_batch, "messages": n,
+            "identical": same}
+
+
 def main(argv=None) -> int:
     """Time georeferencing and the filter; print a table, write JSON."""
     from lidar_registration import msgs
@@ -150,6 +189,9 @@ def main(argv=None) -> int:
             stats["rts_smoothing"] = {"wall_s": time.perf_counter() - w0, "epochs": len(sm)}
     results.update(stats)
 
+    # --- the smoothed odometry's per-message inputs (finalize): per message vs batched
+    results["smoothed_message_inputs_1500"] = _smoothed_inputs(args.repeat)
+
     out = pathlib.Path(__file__).resolve().parent / "results" / "bench_georef.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2))
@@ -165,6 +207,9 @@ def main(argv=None) -> int:
         print(f"{key + f' ({dur:.0f} s @ 200 Hz)':42s} {s['x_realtime_wall']:8.1f}x  "
               f"{s['x_realtime_cpu']:8.1f}x   >= 20x real time")
     print(f"{'rts_smoothing':42s} {stats['rts_smoothing']['wall_s']:8.2f}s")
+    sm = results["smoothed_message_inputs_1500"]
+    print(f"{'smoothed msg inputs 1500 (per msg / batch)':42s} {sm['per_message_cpu_ms']:8.2f}ms "
+          f"{sm['batched_cpu_ms']:8.2f}ms")
     print(f"wrote {out}")
     return 0
 

@@ -179,6 +179,18 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return _I3 + (math.sin(th) / th) * K + ((1.0 - math.cos(th)) / th2) * (K @ K)
 
 
+_IX_CACHE: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _ix(rows: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """``np.ix_(rows, rows)``, made once per set of rows (the updates use three sets)."""
+    key = tuple(rows)
+    ix = _IX_CACHE.get(key)
+    if ix is None:
+        ix = _IX_CACHE[key] = np.ix_(rows, rows)
+    return ix
+
+
 def _yaw_of(R: np.ndarray) -> float:
     """Heading of the body x axis in the map (ENU: 0 = east, counter-clockwise)."""
     return math.atan2(R[1, 0], R[0, 0])
@@ -231,21 +243,28 @@ class NavTrajectory:
 
 
 class _History:
-    """Growable arrays of the filtered nominal state (online trajectory buffer)."""
+    """Growable arrays of the filtered nominal state (online trajectory buffer).
 
-    def __init__(self, capacity: int = 4096) -> None:
+    ``lazy_cov``: keep each epoch's error covariance ``P`` itself (a reference: the filter
+    replaces P, never changes a recorded one in place, see :meth:`GnssInsFusion._record`)
+    and take the pose blocks only when :meth:`view` needs them (the smoother's store keeps
+    every P anyway, so this costs no memory and saves an indexing per epoch)."""
+
+    def __init__(self, capacity: int = 4096, lazy_cov: bool = False) -> None:
+        self.lazy_cov = lazy_cov
+        self.Ps: list[np.ndarray] = []
         self.n = 0
         self.start = 0
         self.t = np.zeros(capacity, np.int64)
         self.p = np.zeros((capacity, 3))
         self.v = np.zeros((capacity, 3))
         self.R = np.zeros((capacity, 3, 3))
-        self.cov = np.zeros((capacity, 6, 6))
+        self.cov = np.zeros((0 if lazy_cov else capacity, 6, 6))
 
     def _grow(self) -> None:
         live = self.n - self.start
         cap = max(2 * live, 4096)
-        for name in ("t", "p", "v", "R", "cov"):
+        for name in ("t", "p", "v", "R") + (() if self.lazy_cov else ("cov",)):
             arr = getattr(self, name)
             new = np.zeros((cap,) + arr.shape[1:], arr.dtype)
             new[:live] = arr[self.start:self.n]
@@ -265,16 +284,29 @@ class _History:
         self.p[i] = p
         self.v[i] = v
         self.R[i] = R
-        self.cov[i] = P[_POSE_IX]
+        if self.lazy_cov:
+            Ps = self.Ps
+            if i == len(Ps):
+                Ps.append(P)
+            else:
+                Ps[i] = P
+        else:
+            self.cov[i] = P[_POSE_IX]
 
     def trim_before(self, t_ns: int) -> None:
+        if self.lazy_cov:
+            return  # the smoother's run: never trimmed
         k = int(np.searchsorted(self.t[self.start:self.n], t_ns)) - 1
         if k > 0:
             self.start += k
 
     def view(self) -> NavTrajectory:
         s = slice(self.start, self.n)
-        cov = self.cov[s].copy()
+        if self.lazy_cov:
+            Ps = self.Ps[self.start:self.n]
+            cov = np.asarray(Ps)[(slice(None),) + _POSE_IX] if Ps else np.zeros((0, 6, 6))
+        else:
+            cov = self.cov[s].copy()
         sig = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
         return NavTrajectory(self.t[s].copy(), self.p[s].copy(), self.v[s].copy(),
                              self.R[s].copy(), sig, cov)
@@ -341,7 +373,7 @@ class GnssInsFusion:
         self._pending: list[_Meas] = []
         self._pre_imu: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._pre_meas: list[_Meas] = []
-        self._hist = _History()
+        self._hist = _History(lazy_cov=self.cfg.store_for_smoothing)
         self._store: dict[str, list] | None = None
         self.last_fix_ns: int | None = None
         self.first_fix_ns: int | None = None
@@ -536,8 +568,10 @@ class GnssInsFusion:
         if not fixes:
             return
         f0 = fixes[0]
-        imu_t = np.array([s[0] for s in self._pre_imu], np.int64)
-        if imu_t[-1] < f0.stamp_ns:
+        # the newest IMU stamp decides the early returns below (the stamps' array, O(n) per
+        # sample while waiting, only once they pass)
+        last_imu_ns = self._pre_imu[-1][0]
+        if last_imu_ns < f0.stamp_ns:
             return
         cfg = self.cfg
         yaw_src = None
@@ -570,10 +604,11 @@ class GnssInsFusion:
                     yaw_src = "gnss_track"
                     yaw_sigma = math.hypot(yaw_sigma, sig_h / dist)
                     break
-        if yaw_src is None or imu_t[-1] < yaw_at_ns:
+        if yaw_src is None or last_imu_ns < yaw_at_ns:
             return
-        if imu_t[-1] < f0.stamp_ns + int(cfg.alignment_s * 0.5e9):
+        if last_imu_ns < f0.stamp_ns + int(cfg.alignment_s * 0.5e9):
             return  # the alignment window is not complete yet
+        imu_t = np.array([s[0] for s in self._pre_imu], np.int64)
         # start at the first IMU sample at/after the first fix
         k0 = int(np.searchsorted(imu_t, f0.stamp_ns))
         t0 = int(imu_t[k0])
@@ -715,14 +750,16 @@ class GnssInsFusion:
         self.R = self.R @ dR
         # error-state transition
         S = _skew(Ra)
-        # one F for every step: the blocks below are rewritten, the rest stays identity
+        # one F for every step: the blocks below are rewritten in place, the rest stays
+        # identity (the same products as -0.5 dt^2 S, -S dt, -R_mid dt, ...: negating a
+        # factor is exact, so these are the same bits)
         F = self._F
-        F[_P, _V] = _I3 * dt
-        F[_P, _TH] = -0.5 * dt * dt * S
-        F[_V, _TH] = -S * dt
-        F[_V, _BA] = -R_mid * dt
-        F[_P, _BA] = -0.5 * dt * dt * R_mid
-        F[_TH, _BG] = -R_mid * dt
+        F[0, 3] = F[1, 4] = F[2, 5] = dt  # _I3 * dt: its zeros stay zeros
+        c2 = -0.5 * dt * dt
+        F[_P, _TH] = S * c2
+        F[_V, _TH] = S * -dt
+        F[_V, _BA] = F[_TH, _BG] = R_mid * -dt
+        F[_P, _BA] = R_mid * c2
         if self.gm:
             phi = math.exp(-dt / self.cfg.gnss_error_tau_s)
             F[_GB, _GB] = _I3 * phi
@@ -781,6 +818,8 @@ class GnssInsFusion:
 
     def _record(self, first: bool = False, Fb=None) -> None:
         P = self.kf.P
+        if first:
+            P = P.copy()
         self._hist.append(self.t_ns, self.p, self.v, self.R, P)
         if self._store is not None:
             # the nominal state's arrays and P are replaced, never changed in place (each
@@ -794,7 +833,7 @@ class GnssInsFusion:
             s["R"].append(self.R)
             s["ba"].append(self.ba)
             s["bg"].append(self.bg)
-            s["P"].append(P.copy() if first else P)
+            s["P"].append(P)
             if Fb is None:
                 s["Fb"].append((np.zeros((3, 3)), np.eye(3), 0.0))
             else:
@@ -837,7 +876,7 @@ class GnssInsFusion:
             y = (m.z - h)
             if len(rows) == 2:
                 self.stats["fix_2d"] += 1
-            H, y, C = H[rows], y[rows], cov[np.ix_(rows, rows)]
+            H, y, C = H[rows], y[rows], cov[_ix(rows)]
         elif m.kind == "vel":
             w = (self._last_imu[2] - self.bg) if self._last_imu is not None else np.zeros(3)
             r = R @ np.cross(w, m.lever)
@@ -878,7 +917,7 @@ class GnssInsFusion:
             if not rows:
                 self.stats["odom"] += 1
                 return None
-            H, y, C = H[rows], y[rows], m.cov[np.ix_(rows, rows)]
+            H, y, C = H[rows], y[rows], m.cov[_ix(rows)]
         kf = self.kf
         S = H @ kf.P @ H.T + C
         try:

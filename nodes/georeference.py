@@ -197,11 +197,13 @@ class GeoreferenceNode(Node):
             self.inputs.rejected("imu/data", rej.reason, rej.detail)
             return
         self.inputs.used("imu/data")
-        self._settle_measurements()
+        if self.fusion.resolved:
+            self._settle_measurements()
         if self.fusion.initialised:
             if not self.cfg.offline_smoothing:  # offline: the smoothed odometry, in finalize
                 self._publish_odometry()
-            self._drain_waiting()
+            if self.waiting:  # (offline: never; the timer drains the rest)
+                self._drain_waiting()
 
     _TOPIC_OF = {"fix": "gnss/fix", "vel": "gnss/vel", "odom": "odom", "zupt": "odom"}
 
@@ -269,7 +271,9 @@ class GeoreferenceNode(Node):
         except pc2.CloudError as exc:
             self.inputs.rejected("points", exc.reason, exc.detail)
             return
-        arr = pc2.copy_points(pc2.read_points(msg)).reshape(-1)
+        arr = pc2.read_points(msg).reshape(-1)
+        if not _immutable_buffer(arr):  # a view of bytes nobody can change is kept as is
+            arr = pc2.copy_points(arr)
         times = pc2.point_stamps_ns(msg, arr)
         header_ns = msgs.stamp_to_ns(msg.header.stamp)
         if times.stamps_ns is None:
@@ -278,6 +282,8 @@ class GeoreferenceNode(Node):
             self.get_logger().warning("cloud without a per-point time field: header stamp "
                                       "used for every point", throttle_duration_sec=30.0)
             stamps = np.full(len(arr), header_ns, np.int64)
+        elif times.stamps_ns.dtype == np.int64 and times.valid.all():
+            stamps = times.stamps_ns  # a new array of its own: no where / copy needed
         else:
             stamps = np.where(times.valid, times.stamps_ns, header_ns).astype(np.int64)
         off = int(round(self.calib.lidar_clock_offset_s * 1e9))
@@ -404,6 +410,18 @@ class GeoreferenceNode(Node):
             cov[:3, :3] += np.diag(np.maximum(np.diag(last) - d, 0.0))
         return cov
 
+    def _floor_covariances(self, cov6s: np.ndarray) -> np.ndarray:
+        """:meth:`_floor_covariance` of every ``(n, 6, 6)`` covariance at once (the same
+        element-wise additions, the same bits)."""
+        cov = np.array(cov6s, dtype=float)
+        last = self.fusion.last_fix_cov
+        if self.cfg.fix_covariance_floor and last is not None and len(cov):
+            i3 = np.arange(3)
+            add = np.zeros((len(cov), 3, 3))
+            add[:, i3, i3] = np.maximum(np.diag(last) - cov[:, i3, i3], 0.0)
+            cov[:, :3, :3] += add
+        return cov
+
     def _emit_odometry(self, t: int, T: np.ndarray, cov: np.ndarray, lin: np.ndarray,
                        ang: np.ndarray, tw_cov: np.ndarray,
                        quat_xyzw: np.ndarray | None = None) -> None:
@@ -418,29 +436,46 @@ class GeoreferenceNode(Node):
 
     def _publish_smoothed_until(self, nav: Any, until_ns: int) -> None:
         """Offline mode: publish the smoothed odometry (and TF) up to ``until_ns``, at
-        ``odometry_rate_hz``, so downstream nodes see it before each cloud it covers."""
+        ``odometry_rate_hz``, so downstream nodes see it before each cloud it covers.
+
+        What the messages carry is computed once for the whole trajectory (the first call,
+        :meth:`_smoothed_batch`): quaternions, floored covariances, body velocities."""
         period = int(1e9 / self.cfg.odometry_rate_hz) if self.cfg.odometry_rate_hz > 0 else 0
         i = self._smoothed_idx
         n = len(nav)
-        if self._smoothed_quat is None:  # the whole trajectory's quaternions in one call
-            self._smoothed_quat = Rotation.from_matrix(nav.R_map_base).as_quat()
-        while i < n and nav.stamps_ns[i] <= until_ns:
-            t = int(nav.stamps_ns[i])
-            if self._smoothed_last_ns is None or t - self._smoothed_last_ns >= period - 1000:
-                self._smoothed_last_ns = t
-                R = nav.R_map_base[i]
+        if self._smoothed_quat is None:
+            self._smoothed_batch(nav)
+        quat, cov, lin = self._smoothed_quat, self._smoothed_cov, self._smoothed_lin
+        stamps = nav.stamps_ns
+        zeros3, zeros66 = np.zeros(3), np.zeros((6, 6))
+        enu = self._enu_out
+        backdated = self.context.backdated
+        last = self._smoothed_last_ns
+        while i < n and stamps[i] <= until_ns:
+            t = int(stamps[i])
+            if last is None or t - last >= period - 1000:
+                last = self._smoothed_last_ns = t
                 T = np.eye(4)
-                T[:3, :3] = R
-                T[:3, 3] = self._to_output(nav.positions[i])
-                if nav.cov_pose is not None:
-                    cov = self._floor_covariance(nav.cov_pose[i])
-                else:
-                    cov = self._floor_covariance(np.diag(np.asarray(nav.sigmas[i], float) ** 2))
-                with self.context.backdated(t):  # recorded at its own time
-                    self._emit_odometry(t, T, cov, R.T @ nav.velocities[i], np.zeros(3),
-                                        np.zeros((6, 6)), self._smoothed_quat[i])
+                T[:3, :3] = nav.R_map_base[i]
+                T[:3, 3] = nav.positions[i] if enu else self._to_output(nav.positions[i])
+                with backdated(t):  # recorded at its own time
+                    self._emit_odometry(t, T, cov[i], lin[i], zeros3, zeros66, quat[i])
             i += 1
         self._smoothed_idx = i
+
+    def _smoothed_batch(self, nav: Any) -> None:
+        """The smoothed trajectory's quaternions, floored pose covariances and body-frame
+        velocities ``R^T v``, each in one batched call (the same values as per message)."""
+        self._smoothed_quat = Rotation.from_matrix(nav.R_map_base).as_quat()
+        if nav.cov_pose is not None:
+            cov = nav.cov_pose
+        else:
+            i6 = np.arange(6)
+            cov = np.zeros((len(nav), 6, 6))
+            cov[:, i6, i6] = np.asarray(nav.sigmas, float) ** 2
+        self._smoothed_cov = self._floor_covariances(cov)
+        self._smoothed_lin = np.matmul(np.swapaxes(nav.R_map_base, 1, 2),
+                                       nav.velocities[:, :, None])[:, :, 0]
 
     # ------------------------------------------------------------------ timer / diagnostics
     def on_timer(self) -> None:
@@ -564,6 +599,8 @@ class GeoreferenceNode(Node):
         self._smoothed_idx = 0
         self._smoothed_last_ns: int | None = None
         self._smoothed_quat: np.ndarray | None = None
+        self._smoothed_cov: np.ndarray | None = None
+        self._smoothed_lin: np.ndarray | None = None
         worker = None
         try:
             if smoothed is not None and self.cfg.finalize_worker and len(spool) >= 4:
@@ -667,6 +704,20 @@ class GeoreferenceNode(Node):
             shutil.rmtree(self._spool_dir, ignore_errors=True)
             self._spool_dir = None
         super().destroy_node()
+
+
+def _immutable_buffer(a: np.ndarray) -> bool:
+    """Is ``a`` a read-only view of a ``bytes`` object (a message's own immutable buffer,
+    as the replay and the recorder's reader give)? Then keeping the view (the spool, the
+    waiting queue) needs no copy: no one can change those bytes."""
+    if a.flags.writeable:
+        return False
+    b = a
+    while isinstance(b, np.ndarray):
+        b = b.base
+    if isinstance(b, memoryview):
+        return b.readonly and isinstance(b.obj, bytes)
+    return isinstance(b, bytes)
 
 
 def _cloud_points(nav_all: Any, arr: np.ndarray, stamps: np.ndarray, t_min: int, t_max: int,

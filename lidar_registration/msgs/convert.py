@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -26,8 +27,8 @@ __all__ = [
 def quat_to_rotation(q: Any) -> Rotation:
     """geometry_msgs/Quaternion -> scipy Rotation (raises ValueError on a zero quaternion)."""
     arr = np.array([q.x, q.y, q.z, q.w], dtype=float)
-    norm = np.linalg.norm(arr)
-    if not np.isfinite(norm) or norm < 1e-9:
+    norm = math.sqrt(arr.dot(arr))  # what np.linalg.norm computes, without its dispatch
+    if not math.isfinite(norm) or norm < 1e-9:
         raise ValueError("quaternion is zero or not finite")
     return Rotation.from_quat(arr / norm)
 
@@ -40,6 +41,9 @@ def rotation_to_quat(rotation: Rotation | np.ndarray, quat_xyzw: np.ndarray | No
     if quat_xyzw is None:
         rot = rotation if isinstance(rotation, Rotation) else Rotation.from_matrix(rotation)
         quat_xyzw = rot.as_quat()
+    if isinstance(quat_xyzw, np.ndarray) and quat_xyzw.dtype == np.float64:
+        x, y, z, w = quat_xyzw.tolist()  # Python floats: the same values, fewer calls
+        return msgs.Quaternion(x=x, y=y, z=z, w=w)
     x, y, z, w = quat_xyzw
     return msgs.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
 
@@ -76,9 +80,9 @@ def pose_to_matrix(pose: Any) -> np.ndarray:
 def matrix_to_pose(T: np.ndarray, quat_xyzw: np.ndarray | None = None) -> Any:
     """4x4 -> geometry_msgs/Pose (``quat_xyzw``: see :func:`rotation_to_quat`)."""
     T = np.asarray(T, dtype=float)
-    p = T[:3, 3]
+    x, y, z = T[:3, 3].tolist()
     return msgs.Pose(
-        position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+        position=msgs.Point(x=x, y=y, z=z),
         orientation=rotation_to_quat(T[:3, :3], quat_xyzw),
     )
 

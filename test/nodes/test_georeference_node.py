@@ -337,3 +337,74 @@ def test_offline_spool_on_disk_equals_in_memory(tmp_path):
     assert outs[0].keys() == outs[1].keys()
     for k, arr in outs[0].items():
         np.testing.assert_array_equal(arr, outs[1][k])
+
+
+@pytest.mark.parametrize("floor", [True, False])
+def test_smoothed_messages_batched_equal_per_message(tmp_path, floor):
+    """The smoothed odometry is built from whole-trajectory batches (floored covariances,
+    R^T v, quaternions): every published message carries what the per-message code gives
+    (docs/GEOREFERENCE.md, Speed), bit for bit."""
+    node, ctx, out, odo, _ = _run(params={"offline_smoothing": True,
+                                          "fix_covariance_floor": floor},
+                                  tf=False, drive=_Drive(duration=7.0))
+    node.finalize(tmp_path)
+    nav = node.fusion.smooth()  # deterministic: the trajectory finalize published
+    assert node.fusion.last_fix_cov is not None and len(odo) > 20
+    index = {int(t): i for i, t in enumerate(nav.stamps_ns)}
+    floored = node._floor_covariances(nav.cov_pose)
+    for msg in odo:
+        i = index[msgs.stamp_to_ns(msg.header.stamp)]
+        R = nav.R_map_base[i]
+        cov = node._floor_covariance(nav.cov_pose[i])
+        assert np.array_equal(floored[i], cov)
+        assert np.array_equal(np.asarray(msg.pose.covariance).reshape(6, 6), cov)
+        lin = R.T @ nav.velocities[i]
+        t = msg.twist.twist.linear
+        assert [t.x, t.y, t.z] == [float(v) for v in lin]
+        q = Rotation.from_matrix(R).as_quat()
+        o = msg.pose.pose.orientation
+        assert [o.x, o.y, o.z, o.w] == [float(v) for v in q]
+        p = msg.pose.pose.position
+        assert [p.x, p.y, p.z] == [float(v) for v in nav.positions[i]]
+    # the sigma-only form (no full covariance) is floored the same way
+    sig = nav.sigmas[:50]
+    per = np.array([node._floor_covariance(np.diag(s ** 2)) for s in sig])
+    i6 = np.arange(6)
+    diag = np.zeros((len(sig), 6, 6))
+    diag[:, i6, i6] = sig ** 2
+    assert np.array_equal(node._floor_covariances(diag), per)
+
+
+def test_immutable_cloud_buffers_are_kept_without_a_copy(tmp_path):
+    """A cloud whose data is a read-only view of ``bytes`` (what the replay gives) is kept
+    as that view (no copy, docs/GEOREFERENCE.md, Speed); anything writable is copied. The
+    published clouds are the same bytes either way."""
+    from lidar_registration.nodes.georeference import _immutable_buffer
+
+    raw = bytes(range(256)) * 4
+    assert _immutable_buffer(np.frombuffer(raw, np.uint8)[8:])
+    assert _immutable_buffer(np.frombuffer(memoryview(raw), np.uint8))
+    assert not _immutable_buffer(np.frombuffer(bytearray(raw), np.uint8))
+    own = np.zeros(10)
+    ro = own[2:]
+    ro.setflags(write=False)
+    assert not _immutable_buffer(own) and not _immutable_buffer(ro)
+
+    class _BytesDrive(_Drive):
+        def cloud(self, header_ns, n=1500):
+            cloud, p_map = super().cloud(header_ns, n)
+            again = msgs.deserialize(msgs.serialize(cloud), "sensor_msgs/msg/PointCloud2")
+            assert _immutable_buffer(pc2.read_points(again))
+            return again, p_map
+
+    outs = []
+    for drive in (_Drive(duration=6.0, seed=4), _BytesDrive(duration=6.0, seed=4)):
+        node, ctx, out, _, _ = _run(params={"offline_smoothing": True}, tf=False,
+                                    drive=drive)
+        if isinstance(drive, _BytesDrive):
+            assert all(_immutable_buffer(item[1]) for item in node._spool)
+        else:
+            assert not any(_immutable_buffer(item[1]) for item in node._spool)
+        node.finalize(tmp_path / str(len(outs)))
+        outs.append([msgs.serialize(c) for c in out])
+    assert len(outs[0]) > 3 and outs[0] == outs[1]

@@ -76,3 +76,49 @@ def test_store_without_copies_gives_the_same_numbers(tau):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
     for k in _KEYS:
         assert all(np.array_equal(x, y) for x, y in zip(f0._store[k], f1._store[k])), k
+
+
+def test_lazy_history_and_in_place_F_give_the_old_numbers():
+    """With the smoother's store the history keeps P itself and takes the pose blocks only
+    when asked (the old code took them every epoch), and F's blocks are filled in place:
+    the trajectory and every step's F are the old expressions' bits."""
+    from lidar_registration.gnss_ins import _History
+
+    sy = gs.make(gs.turning(speed=8.0, radius=40.0, straight_s=3.0), duration_s=10.0,
+                 gnss_lever=LEVER, seed=7, accel_noise=0.002, gyro_noise=5e-5,
+                 odom_hz=20.0)
+    cfg = FusionConfig(accel_noise=0.005, gyro_noise=1e-4, odometry_mode="always",
+                       store_for_smoothing=True)
+    lazy = GnssInsFusion(cfg, gnss_lever_arm_m=LEVER)
+    eager = GnssInsFusion(cfg, gnss_lever_arm_m=LEVER)
+    eager._hist = _History(lazy_cov=False)
+    assert lazy._hist.lazy_cov and not eager._hist.lazy_cov
+
+    checked = []
+
+    class _CheckF(GnssInsFusion):
+        def _propagate(self, t, a_m, w_m):
+            n = len(self._store["Fb"]) if self._store is not None else 0
+            super()._propagate(t, a_m, w_m)
+            if self._store is None or len(self._store["Fb"]) == n:
+                return
+            S, R_mid, dt = self._store["Fb"][-1]
+            F = self.kf.F
+            old = np.eye(self.nx)
+            old[0:3, 3:6] = np.eye(3) * dt
+            old[0:3, 6:9] = -0.5 * dt * dt * S
+            old[3:6, 6:9] = -S * dt
+            old[3:6, 9:12] = -R_mid * dt
+            old[0:3, 9:12] = -0.5 * dt * dt * R_mid
+            old[6:9, 12:15] = -R_mid * dt
+            assert np.array_equal(F, old) and np.array_equal(np.signbit(F), np.signbit(old))
+            checked.append(t)
+
+    check = _CheckF(cfg, gnss_lever_arm_m=LEVER)
+    for f in (lazy, eager, check):
+        _feed(f, sy)
+    assert len(checked) > 1000 and lazy.stats["fix"] > 20
+    a, b = lazy.trajectory(), eager.trajectory()
+    for name in ("stamps_ns", "positions", "velocities", "R_map_base", "sigmas", "cov_pose"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert np.array_equal(lazy.smooth().positions, eager.smooth().positions)
