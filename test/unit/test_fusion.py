@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from pose_msgs import pose_msg_matrix
 
 from lidar_registration import fusion, se3
 from lidar_registration import motion_synthetic as ms
@@ -291,17 +292,6 @@ def test_is_dense_when_moving_overflows_float32():
     assert fused.is_dense is False
 
 
-def _pose_msg_matrix(q, p):
-    """msgs.convert.pose_to_matrix of a Pose with this orientation and position."""
-    from lidar_registration import msgs
-    from lidar_registration.msgs import convert
-
-    pose = msgs.Pose(position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                     orientation=msgs.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                 w=float(q[3])))
-    return convert.pose_to_matrix(pose)
-
-
 @pytest.mark.parametrize("scale", [1.0, 0.93])
 def test_pose_buffer_add_quat_gives_the_poses_of_add(scale):
     """Odometry kept as (quaternion, position) until a query needs the matrix: pose_at is
@@ -317,7 +307,7 @@ def test_pose_buffer_add_quat_gives_the_poses_of_add(scale):
     mixed = fusion.PoseBuffer(buffer_s=0.5, odom_scale=scale)
     for k in range(n):
         s = int(stamps[k])
-        T = _pose_msg_matrix(quats[k], pos[k])
+        T = pose_msg_matrix(quats[k], pos[k])
         assert a.add(s, T)
         assert b.add_quat(s, se3.normalized_quat(quats[k]), pos[k])
         assert (mixed.add(s, T) if k % 3 == 0 else

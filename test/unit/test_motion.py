@@ -5,6 +5,7 @@ import pathlib
 
 import numpy as np
 import pytest
+from pose_msgs import pose_msg_matrix
 
 from lidar_registration import motion
 from lidar_registration import motion_synthetic as ms
@@ -372,17 +373,6 @@ def _odom_samples(drive, start, n=40):
     return [(int(s), q[i], T[i, :3, 3], v[i], w[i]) for i, s in enumerate(st[:n])]
 
 
-def _pose_matrix(q, p):
-    """msgs.convert.pose_to_matrix of a Pose with this orientation and position."""
-    from lidar_registration import msgs
-    from lidar_registration.msgs import convert
-
-    pose = msgs.Pose(position=msgs.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                     orientation=msgs.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                 w=float(q[3])))
-    return convert.pose_to_matrix(pose)
-
-
 @pytest.mark.parametrize("scale", [1.0, 1.07])
 def test_add_odometry_quat_stores_the_numbers_of_add_odometry(scale):
     """The batched path (quaternion kept, rotation made when the rows are read) stores
@@ -394,7 +384,7 @@ def test_add_odometry_quat_stores_the_numbers_of_add_odometry(scale):
     cfg = motion.MotionCorrectionConfig(odom_scale=scale, buffer_s=0.3)
     a, b = motion.EgoMotion(cfg), motion.EgoMotion(cfg)
     for k, (s, q, p, v, w) in enumerate(_odom_samples(drive, start)):
-        assert a.add_odometry(s, _pose_matrix(q, p), v, w)
+        assert a.add_odometry(s, pose_msg_matrix(q, p), v, w)
         assert b.add_odometry_quat(s, se3.normalized_quat(q), p, v, w)
         if k % 7 == 3:                               # read part-way: a batch per read
             for ego in (a, b):
