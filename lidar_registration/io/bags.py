@@ -334,7 +334,9 @@ class McapWriter:
     tap_topics: frozenset[str] = frozenset()
     _channels: dict[tuple[str, str], int] = field(default_factory=dict, init=False)
     _schemas: dict[str, int] = field(default_factory=dict, init=False)
-    _channel_info: dict[int, tuple] = field(default_factory=dict, init=False)
+    #: the records registered with the Writer, by id (written again by ``_announced``)
+    _schema_records: dict[int, Any] = field(default_factory=dict, init=False)
+    _channel_records: dict[int, Any] = field(default_factory=dict, init=False)
     counts: dict[str, int] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -411,18 +413,24 @@ class McapWriter:
         key = (topic, typename)
         cid = self._channels.get(key)
         if cid is None:
+            from mcap.records import Channel, Schema
+
             sid = self._schemas.get(typename)
             if sid is None:
-                sid = self._writer.register_schema(
-                    name=typename, encoding="ros2msg", data=msgs.msgdef(typename).encode())
+                data = msgs.msgdef(typename).encode()
+                sid = self._writer.register_schema(name=typename, encoding="ros2msg",
+                                                   data=data)
                 self._schemas[typename] = sid
+                self._schema_records[sid] = Schema(id=sid, name=typename, encoding="ros2msg",
+                                                   data=data)
             meta = {}
             if topic in self.latched_topics or topic.lstrip("/") in self.latched_topics:
                 meta["offered_qos_profiles"] = _QOS_TRANSIENT_LOCAL
             cid = self._writer.register_channel(topic=topic, message_encoding="cdr",
                                                 schema_id=sid, metadata=meta)
             self._channels[key] = cid
-            self._channel_info[cid] = (topic, typename, sid, meta)
+            self._channel_records[cid] = Channel(id=cid, topic=topic, message_encoding="cdr",
+                                                 metadata=meta, schema_id=sid)
         return cid
 
     def write(self, topic: str, msg: Any, log_time_ns: int, typename: str | None = None,
@@ -443,14 +451,24 @@ class McapWriter:
             self._count(topic, seq, t, typename, data)
             return
         with self._cond:
-            self._raise_thread_error()
-            while self._pending_bytes > self.background_max_bytes:
-                self._cond.wait()
+            self._wait_for_room()
             seq = self.counts.get(topic, 0)  # after the wait: another thread may have written
-            self._pending.append((topic, typename, data, t, t_pub, seq))
-            self._pending_bytes += len(data)
-            self._cond.notify_all()
+            self._hand_over((topic, typename, data, t, t_pub, seq))
             self._count(topic, seq, t, typename, data)
+
+    def _wait_for_room(self) -> None:
+        """(Holding ``_cond``.) Raise the background thread's error, if any; wait until
+        fewer than ``background_max_bytes`` are handed over and not yet written."""
+        self._raise_thread_error()
+        while self._pending_bytes > self.background_max_bytes:
+            self._cond.wait()
+
+    def _hand_over(self, item: tuple) -> None:
+        """(Holding ``_cond``.) Queue ``item`` for the background thread; its bytes are
+        ``item[2]`` (a message's, or a spliced chunk's)."""
+        self._pending.append(item)
+        self._pending_bytes += len(item[2])
+        self._cond.notify_all()
 
     def _raise_thread_error(self) -> None:
         if self._error is not None:
@@ -482,9 +500,7 @@ class McapWriter:
 
         if not self.can_splice():
             raise ValueError("this mcap version's Writer cannot splice chunks")
-        with open(path, "rb") as head:
-            if head.read(8) != b"\x89MCAP0\r\n":
-                raise ValueError(f"{path} is not an MCAP file (bad magic)")
+        _check_magic(path)
         state: tuple[dict, dict] = ({}, {})  # the source's schemas and channels
         n = 0
         with open(path, "rb") as stream:
@@ -503,12 +519,8 @@ class McapWriter:
             self._splice_chunk(item[1], item[3])
             return
         with self._cond:
-            self._raise_thread_error()
-            while self._pending_bytes > self.background_max_bytes:
-                self._cond.wait()
-            self._pending.append(item)
-            self._pending_bytes += len(item[2])
-            self._cond.notify_all()
+            self._wait_for_room()
+            self._hand_over(item)
 
     def _splice_chunk(self, chunk: Any, state: tuple[dict, dict]) -> None:
         """One source chunk (in the writing thread): its schemas and channels learnt
@@ -580,17 +592,14 @@ class McapWriter:
         the Writer's own copies come with its next chunk: identical records, as MCAP
         allows); afterwards nothing."""
         from mcap.data_stream import RecordBuilder
-        from mcap.records import Channel, Schema
 
         if cid in self._in_file:
             return b""
         self._in_file.add(cid)
-        topic, typename, sid, meta = self._channel_info[cid]
+        channel = self._channel_records[cid]
         head = RecordBuilder()
-        Schema(id=sid, name=typename, encoding="ros2msg",
-               data=msgs.msgdef(typename).encode()).write(head)
-        Channel(id=cid, topic=topic, message_encoding="cdr", metadata=meta,
-                schema_id=sid).write(head)
+        self._schema_records[channel.schema_id].write(head)
+        channel.write(head)
         return head.end()
 
     def _write_chunk(self, parts: list[Any], index: dict[int, list[tuple[int, int]]],
@@ -701,6 +710,13 @@ class McapWriter:
         self.close()
 
 
+def _check_magic(path: str | Path) -> None:
+    """ValueError unless the file at ``path`` starts with the MCAP magic."""
+    with open(path, "rb") as head:
+        if head.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError(f"{path} is not an MCAP file (bad magic)")
+
+
 def _chunk_records(chunk: Any) -> bytes:
     """A chunk record's records (decompressed by mcap's reader if compressed)."""
     if not chunk.compression:
@@ -720,9 +736,7 @@ def read_mcap_stream(path: str | Path) -> Iterator[BagMessage]:
 
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    with open(path, "rb") as head:
-        if head.read(8) != b"\x89MCAP0\r\n":
-            raise ValueError(f"{path} is not an MCAP file (bad magic)")
+    _check_magic(path)
     with open(path, "rb") as stream:
         reader = StreamReader(stream, skip_magic=False)
         try:
