@@ -403,16 +403,10 @@ class GeoreferenceNode(Node):
         """The published pose covariance, its position block not below the last fix's
         covariance: correlated GNSS errors do not average out, so consumers (map_building's
         gate) must not be told the position is better known than one fix."""
-        cov = np.array(cov6, dtype=float)
-        last = self.fusion.last_fix_cov
-        if self.cfg.fix_covariance_floor and last is not None:
-            d = np.diag(cov)[:3]
-            cov[:3, :3] += np.diag(np.maximum(np.diag(last) - d, 0.0))
-        return cov
+        return self._floor_covariances(np.asarray(cov6, dtype=float)[None])[0]
 
     def _floor_covariances(self, cov6s: np.ndarray) -> np.ndarray:
-        """:meth:`_floor_covariance` of every ``(n, 6, 6)`` covariance at once (the same
-        element-wise additions, the same bits)."""
+        """:meth:`_floor_covariance` of every ``(n, 6, 6)`` covariance at once."""
         cov = np.array(cov6s, dtype=float)
         last = self.fusion.last_fix_cov
         if self.cfg.fix_covariance_floor and last is not None and len(cov):
