@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from lidar_registration import msgs
-from lidar_registration.msgs.pointcloud2 import create_cloud_from_array
+from lidar_registration.msgs.pointcloud2 import create_cloud_from_array, xyz_columns
 from lidar_registration.obstacles import Detection, ObstacleDetectionConfig
 
 __all__ = [
@@ -165,19 +165,10 @@ def grid_message(header: Any, det: Detection, config: ObstacleDetectionConfig,
 
 
 def cloud_xyz32(points: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 x, y, z of ``read_points``' array, column-major (the transpose of a
-    C-ordered (3, N) array: each coordinate is one contiguous column).
-
-    Each field is converted into its own contiguous row (numpy writes a contiguous
-    destination several times faster than a column of an (N, 3) array; the conversion is
-    the same: bit for bit what ``xyz[:, k] = points[name]`` gives, NaN payloads and
-    big-endian fields included). The detector works on columns (its per-coordinate
-    comparisons and gathers are faster on contiguous ones)."""
-    arr = points.reshape(-1)
-    cols = np.empty((3, arr.size), dtype=np.float32)
-    for k, name in enumerate("xyz"):
-        cols[k] = arr[name]
-    return cols.T
+    """(N, 3) float32 x, y, z of ``read_points``' array, column-major
+    (:func:`~lidar_registration.msgs.pointcloud2.xyz_columns`): the detector works on
+    columns."""
+    return xyz_columns(points, np.float32)
 
 
 def cloud_column(points: np.ndarray, name: str) -> np.ndarray:

@@ -378,13 +378,11 @@ def _read_xyz_cols(msg: Any) -> np.ndarray:
     the mapper's column-wise passes (centring, range, ...) run on contiguous rows.
     About 0.4 ms for a 120k-point HDL-64 cloud against 1.2 ms for ``read_xyz``; the
     cloud was validated on arrival (``on_points``)."""
-    arr = pc2.read_points(msg, validate=False).reshape(-1)
-    cols = np.empty((3, len(arr)))
-    cols[0], cols[1], cols[2] = arr["x"], arr["y"], arr["z"]
-    ok = finite_rows(cols.T)
+    xyz = pc2.xyz_columns(pc2.read_points(msg, validate=False))
+    ok = finite_rows(xyz)
     if not ok.all():
-        cols = np.compress(ok, cols, axis=1)
-    return cols.T
+        xyz = np.compress(ok, xyz.T, axis=1).T
+    return xyz
 
 
 def _json_default(o: Any) -> Any:

@@ -34,6 +34,7 @@ __all__ = [
     "read_points",
     "read_points_numpy",
     "read_xyz",
+    "xyz_columns",
     "copy_points",
     "create_cloud",
     "create_cloud_from_array",
@@ -317,6 +318,22 @@ def read_xyz(cloud: Any, skip_nans: bool = True, **caps: int) -> tuple[np.ndarra
     if skip_nans and not mask.all():
         return xyz[mask], mask
     return xyz, mask
+
+
+def xyz_columns(points: np.ndarray, dtype: Any = np.float64) -> np.ndarray:
+    """(N, 3) x, y, z of ``read_points``' array in ``dtype``, column-major (the transpose
+    of a C-ordered (3, N) array: each coordinate is one contiguous column).
+
+    Each field is converted into its own contiguous row: numpy writes a contiguous
+    destination several times faster than a column of an (N, 3) array, and the values are
+    bit for bit what ``xyz[:, k] = points[name]`` gives (NaN payloads and big-endian fields
+    included); per-coordinate passes and gathers are faster on contiguous columns too.
+    Non-finite rows are kept (``finite_rows`` of the result says which)."""
+    arr = points.reshape(-1)
+    cols = np.empty((3, arr.size), dtype=dtype)
+    for k, name in enumerate("xyz"):
+        cols[k] = arr[name]
+    return cols.T
 
 
 def create_cloud_from_array(header: Any, points: np.ndarray, is_dense: bool | None = None,
