@@ -152,29 +152,13 @@ class PoseBuffer:
 
     def _pose_pair(self, k: int) -> tuple[np.ndarray, Rotation]:
         """``(T (2, 4, 4), rotations)`` of samples k, k + 1: the poses (add_quat's made and
-        kept) and ``Rotation.from_matrix`` of their rotation blocks."""
-        a, b = self._poses[k], self._poses[k + 1]
-        if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
-            T = np.array([a, b])
-            return T, Rotation.from_matrix(T[:, :3, :3])
-        # one batch for both; a matrix of add() goes through from_quat(from_matrix(.)) back
-        # to itself only approximately, so a mixed pair takes the validated from_matrix
-        quats = [p[0] if isinstance(p, tuple) else None for p in (a, b)]
-        R, rot = se3.rotations_of_unit_quats(np.array([q for q in quats if q is not None]))
-        T = np.empty((2, 4, 4))
-        j = 0
-        for i, p in enumerate((a, b)):
-            if isinstance(p, tuple):
-                T[i] = np.eye(4)
-                T[i, :3, :3] = R[j]
-                T[i, :3, 3] = p[1]
-                self._poses[k + i] = T[i].copy()
-                j += 1
-            else:
-                T[i] = p
-        if j < 2:
-            rot = Rotation.from_matrix(T[:, :3, :3])
-        return T, rot
+        kept, :meth:`_matrix`) and ``Rotation.from_matrix`` of their rotation blocks,
+        without its orthogonality test when both were just made from unit quaternions (a
+        matrix of add() goes through from_quat(from_matrix(.)) back to itself only
+        approximately, so a pair with one takes the validated from_matrix)."""
+        fresh = isinstance(self._poses[k], tuple) and isinstance(self._poses[k + 1], tuple)
+        T = np.array([self._matrix(k), self._matrix(k + 1)])
+        return T, Rotation.from_matrix(T[:, :3, :3], assume_valid=fresh)
 
     def pose_at(self, stamp_ns: int) -> np.ndarray | None:
         """``T_odom_base`` at ``stamp_ns``, or None outside the (extrapolation-extended) span."""
