@@ -54,8 +54,12 @@ PROCESS_DEFAULTS: dict[str, dict[str, Any]] = {
 
 #: recorded 1 in n by default (``record_all`` keeps all): the fused cloud is K times the
 #: input, and its ground points (a large part of it) follow it, so that the recorded ground
-#: clouds are those of the recorded fused clouds; the obstacle points (small) stay complete
-RECORD_EVERY_DEFAULT = {"/points/fused": 10, "/points/ground": 10}
+#: clouds are those of the recorded fused clouds; the obstacle points (small) stay complete.
+#: The deskewed clouds (sensor frame, an intermediate: every point of every scan is in the
+#: recorded input and, motion-compensated point by point, in points/georeferenced) as the
+#: same frames: as large as the input, they cost a forked part's recording and its merge
+#: into output.mcap ~1 GB each on a 30 s HDL-64 drive (2.5 s of the run, measured)
+RECORD_EVERY_DEFAULT = {"/points/deskewed": 10, "/points/fused": 10, "/points/ground": 10}
 #: a forked part's recording is a temporary the parent merges into output.mcap (which it
 #: compresses if asked to): written uncompressed, the data are compressed once at most
 PART_COMPRESSION = "none"

@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="NODE.NAME=VALUE", help="override one parameter")
     parser.add_argument("--record-all", action="store_true",
                         help="record every message of every topic (default: the bulky "
-                             "points/fused and points/ground are recorded 1 in 10)")
+                             "points/deskewed, points/fused and points/ground are recorded 1 "
+                             "in 10)")
     parser.add_argument("--compression", choices=("none", "lz4", "zstd"), default="none",
                         help="chunk compression of output.mcap (none, as ros2 bag record's "
                              "default: point clouds compress poorly, lz4 gives ~75 %% of "

@@ -51,7 +51,8 @@ def test_play_nodes_record_matches_replay(tmp_path):
     assert sim.returncode == 0, sim.stderr[-2000:]
     drive = bag / "drive.mcap"
     replay = subprocess.run(CLI + ["process", str(drive), "--nodes", ",".join(nodes), "--out",
-                                   str(tmp_path / "replay"), "--no-report", "--no-progress"],
+                                   str(tmp_path / "replay"), "--no-report", "--no-progress",
+                                   "--record-all"],  # every deskewed cloud, to compare
                             capture_output=True, text=True, timeout=300, cwd=str(REPO_DIR))
     assert replay.returncode == 0, replay.stderr[-2000:]
 

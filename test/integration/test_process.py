@@ -78,13 +78,19 @@ def test_output_mcap_holds_inputs_and_outputs(processed_run: Path, short_drive: 
 
         assert len(pc2.read_points_numpy(last_map.message())) > 1000
     if "obstacle_detection" in _available_nodes():
-        # the decimated ground clouds are those of the recorded fused clouds
+        # the decimated deskewed and ground clouds are those of the recorded fused clouds
+        decimated = ("/points/deskewed", "/points/fused", "/points/ground")
         times = {t: [m.log_time_ns for m in BagReader(processed_run / "output.mcap")
-                     .messages(topics=[t])] for t in ("/points/fused", "/points/ground")}
+                     .messages(topics=[t])] for t in decimated}
         assert times["/points/ground"] and times["/points/ground"] == times["/points/fused"]
+        assert times["/points/deskewed"] == times["/points/fused"]
         summary = json.loads((processed_run / "summary.json").read_text())
         skipped = summary["replay"]["not_recorded"]
         assert skipped["/points/ground"] == skipped["/points/fused"] > 0
+        assert skipped["/points/deskewed"] == skipped["/points/fused"]
+        if "georeference" in _available_nodes():  # the product: every cloud it used
+            used = summary["nodes"]["georeference"]["inputs"]["points"]["used"]
+            assert out_topics["/points/georeferenced"].count == used > 0
 
 
 def _numbers(obj, out: list) -> None:
