@@ -13,4 +13,4 @@ temporal_fusion:
     buffer_s: 5.0
     base_frame: base_link
     odom_scale: 1.0                # true distance = odom_scale x odometry distance (calibration)
-    max_points: 180000             # point budget of the fused cloud (a VLP-16 fuses 6, an HDL-64 1); 0: none
+    max_points: 100000             # point budget of the fused cloud (4layer fuses 6, VLP-16 3-4, HDL-64 1); 0: none

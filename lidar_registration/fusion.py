@@ -57,8 +57,9 @@ class TemporalFusionConfig:
     odom_scale: float = 1.0
     #: point budget of the fused cloud: the newest clouds are fused while their total
     #: stays within it (the newest always), so a dense sensor fuses fewer frames than a
-    #: sparse one (the `age` field tells how many); 0: no budget
-    max_points: int = 180_000
+    #: sparse one (the `age` field tells how many); 0: no budget. 100,000: a 4layer fuses
+    #: K = 6, a VLP-16 3-4 (48-64 layers, an HDL-64's density), an HDL-64 1 (docs/MOTION.md)
+    max_points: int = 100_000
 
     def __post_init__(self) -> None:
         if self.max_points < 0:

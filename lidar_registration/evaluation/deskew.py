@@ -186,7 +186,9 @@ def _fusion_metrics(truth: Any, fused_msgs: list, off: int) -> dict[str, Any]:
     mesh, _labels = truth.scene_mesh()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    # evaluate a spread of fused clouds that hold a full window (or the fullest ones)
+    # evaluate a spread of the fuller half of the fused clouds (those with at least the
+    # median frame count: a full window, or under the point budget the 3-4 frames of a
+    # VLP-16, whose scans vary in size; output.mcap holds one fused cloud in 10)
     frames = []
     for bm in fused_msgs:
         msg = bm.message()
@@ -195,8 +197,8 @@ def _fusion_metrics(truth: Any, fused_msgs: list, off: int) -> dict[str, Any]:
                        else 0, bm))
     if not frames:
         return {}
-    full = max(f for f, _ in frames)
-    chosen = [bm for f, bm in frames if f == full]
+    fuller = np.median([f for f, _ in frames])
+    chosen = [bm for f, bm in frames if f >= fuller]
     step = max(1, len(chosen) // MAX_FUSED_EVALUATED)
     chosen = chosen[::step][:MAX_FUSED_EVALUATED]
     d_static, d_ground = [], []
