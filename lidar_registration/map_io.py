@@ -161,11 +161,18 @@ def read_las(path: Path) -> tuple[np.ndarray, pyproj.CRS | None, dict | None]:
 def save_map(output_dir: Path, points: np.ndarray, crs: MapCRS,
              intensity: np.ndarray | None = None, stem: str = "map") -> dict[str, str]:
     """Write ``map.las``, ``map.ply``, ``map.pcd`` into ``output_dir``; returns the names."""
+    from concurrent.futures import ThreadPoolExecutor
+
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    save_las(output_dir / f"{stem}.las", points, crs, intensity)
-    save_ply(output_dir / f"{stem}.ply", points, intensity)
-    save_pcd(output_dir / f"{stem}.pcd", points, intensity)
+    # the three files at once: laspy's and open3d's writers spend most of their time
+    # without the GIL (1.2 M points: 0.52-0.62 s one after the other, 0.33-0.42 s so)
+    with ThreadPoolExecutor(3, thread_name_prefix="map-file") as pool:
+        writes = [pool.submit(save_las, output_dir / f"{stem}.las", points, crs, intensity),
+                  pool.submit(save_ply, output_dir / f"{stem}.ply", points, intensity),
+                  pool.submit(save_pcd, output_dir / f"{stem}.pcd", points, intensity)]
+        for w in writes:
+            w.result()  # (a writer's exception, raised here)
     names = {"map_las": f"{stem}.las", "map_ply": f"{stem}.ply", "map_pcd": f"{stem}.pcd"}
     missing = [n for n in names.values() if not (output_dir / n).exists()]
     if missing:  # open3d writes nothing for an empty cloud: never list a file not written

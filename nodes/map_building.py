@@ -339,7 +339,20 @@ class MapBuildingNode(Node):
             self.get_logger().warning("map datum unknown (datum_* parameters NaN and nothing "
                                       "on map/datum): LAS written as local ENU at (0, 0, 0)")
             crs = MapCRS()
-        out = save_map(output_dir, self.mapper.points(), crs)
+        # the map files are written by a thread while the rest is done here (the planes
+        # wait for their worker to catch up; the final map and planes are published)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1, thread_name_prefix="map-files") as pool:
+            saved = pool.submit(save_map, output_dir, self.mapper.points(), crs)
+            out = self._finalize_rest(output_dir)
+            out = {**saved.result(), **out}
+        return out
+
+    def _finalize_rest(self, output_dir: Path) -> dict[str, str]:
+        """:meth:`finalize` besides the map files: planes, per-scan records, the mapped
+        trajectory; the final map, path and planes published."""
+        out: dict[str, str] = {}
         if self.mapper.planar_map is not None:
             (output_dir / "planes.json").write_text(json.dumps(self.mapper.planar_map.to_json()))
             out["planes"] = "planes.json"
