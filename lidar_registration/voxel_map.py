@@ -11,8 +11,15 @@ Layout (all numpy, no per-point Python loops):
   one int64 (21 bits per axis, so +-2**20 voxels around the origin: +-104 km at 0.1 m).
   The origin is the first inserted point's voxel corner, so UTM-sized coordinates keep
   full float64 precision.
-- ``_keys`` (sorted int64) with ``_slot_of`` (parallel): a sorted-array hash; lookups by
-  ``np.searchsorted``, insertion of new voxels by one masked copy (O(M + k)).
+- key index: an open-addressing hash table (``_hkeys`` int64, ``_hslots`` int64, a power
+  of two long, at most half full, linear probing, Fibonacci hashing), probed and filled
+  for all of a scan's voxels at once (one numpy pass per probe step, a few steps). A
+  scan's lookups and new voxels cost O(its voxels), whatever the map's size; the table
+  doubles (rehash of its keys) when it would pass half full.
+- tile index (for :meth:`local_map`): the slots of each 2D tile of ``2**_tile_bits``
+  voxels (about 16 m) in x and y, ascending, in ``_tiles`` (dict: packed tile -> list of
+  slot chunks, merged when read or every few appends); the slots created since the last
+  query are entered by the next one, so inserts do no tile work.
 - slot storage ``_points (capacity, K, 3)`` float64, ``_count (capacity,)``,
   ``_tag (capacity, K)`` int32 (a caller-supplied id per point, e.g. the keyframe index,
   used to remove points later), ``_dynamic (capacity, K)`` bool.
@@ -39,6 +46,14 @@ _MASK = (1 << _BITS) - 1
 # times faster than an argsort) groups the points by voxel and carries their order
 _LBITS = 13
 _IBITS = 63 - 3 * _LBITS
+# key index: an empty hash-table entry, the largest load, the hash's constant
+_EMPTY = -1
+_MAX_LOAD = 0.5
+_FIB = np.uint64(0x9E3779B97F4A7C15)  # 2**64 / golden ratio
+_W = 8  # probe window after the home entry; _hkeys repeats its first _W entries at its end
+_TILE_M = 16.0  # local_map's tile edge (rounded to a power of two of voxels)
+_TILE_CHUNKS = 16  # a tile's slot chunks are merged into one when there are this many
+_TILE_VSORT = 1 << _BITS  # up to this many new slots, tiles are grouped by a value sort
 
 
 @dataclass(frozen=True)
@@ -72,24 +87,15 @@ def _unpack(keys: np.ndarray) -> np.ndarray:
                     axis=1) - _HALF
 
 
-def _insert_sorted(keys: np.ndarray, slots: np.ndarray, pos: np.ndarray,
-                   new_keys: np.ndarray, new_slots: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """``np.insert(keys, pos, new_keys)`` and ``np.insert(slots, pos, new_slots)`` for
-    ascending ``pos`` (the new keys' ``searchsorted`` positions, in key order): the new
-    entries go to ``pos + arange(k)``, the old ones to the rest (one mask for both
-    arrays; ~2x faster than two ``np.insert``, whose cost grows with the map)."""
-    k = len(pos)
-    at = pos + np.arange(k)
-    old = np.ones(len(keys) + k, bool)
-    old[at] = False
-    out_k = np.empty(len(keys) + k, keys.dtype)
-    out_k[at] = new_keys
-    out_k[old] = keys
-    out_s = np.empty(len(keys) + k, slots.dtype)
-    out_s[at] = new_slots
-    out_s[old] = slots
-    return out_k, out_s
+def _hash(keys: np.ndarray, bits: int) -> np.ndarray:
+    """Hash-table positions (int64 in ``[0, 2**bits)``) of int64 keys: Fibonacci hashing,
+    the top ``bits`` of ``key * 2**64 / golden ratio`` (mod 2**64). Every key bit reaches
+    the top bits, and keys in arithmetic progression (a wall's voxels, a ground row) land
+    evenly spread, so home entries collide like random ones (measured on recorded maps)."""
+    h = keys.astype(np.uint64)
+    h *= _FIB
+    h >>= np.uint64(64 - bits)
+    return h.view(np.int64)
 
 
 class VoxelHashMap:
@@ -100,8 +106,11 @@ class VoxelHashMap:
         self._vs = float(self.config.voxel_size_m)
         self._K = int(self.config.max_points_per_voxel)
         self.origin: np.ndarray | None = None
-        self._keys = np.empty(0, np.int64)
-        self._slot_of = np.empty(0, np.int64)
+        self._new_table(11)
+        # tile edge in voxels 2**_tile_bits, the power of two nearest _TILE_M
+        self._tile_bits = int(min(max(round(np.log2(_TILE_M / self._vs)), 0), _BITS - 1))
+        self._tiles: dict[int, list[np.ndarray]] = {}
+        self._n_tiled = 0  # slots [0, _n_tiled) are in _tiles
         self._n_slots = 0
         self._n_points = 0  # running total (n_points is asked for every scan)
         self._alloc(1024)
@@ -124,6 +133,165 @@ class VoxelHashMap:
         self._points, self._count, self._tag, self._dynamic, self._centre = (
             pts, cnt, tag, dyn, cen)
 
+    # ------------------------------------------------------------------ key index
+    def _new_table(self, bits: int) -> None:
+        """An empty hash table of ``2**bits`` entries: ``_hkeys`` (key or ``_EMPTY``;
+        entries ``[size, size + _W)`` repeat ``[0, _W)`` so that every probe window is one
+        contiguous run) and ``_hslots`` (the key's slot)."""
+        self._hbits = bits
+        self._hkeys = np.full((1 << bits) + _W, _EMPTY, np.int64)
+        self._hslots = np.zeros(1 << bits, np.int64)
+
+    def _probe(self, keys: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Linear probing for all ``keys`` at once from the table positions ``pos``
+        (overwritten): per key the first entry holding it or empty, and whether it holds it.
+
+        The first step reads one entry per key (most stop there: the table is at most half
+        full); the keys left read the next ``_W`` entries at a time (one row of a strided
+        view: window ``s`` is entries ``s .. s + _W - 1``)."""
+        tk = self._hkeys
+        mask = (1 << self._hbits) - 1
+        t = np.take(tk, pos)
+        hit = t == keys
+        go = np.flatnonzero(~hit & (t != _EMPTY))
+        if len(go):
+            win = np.lib.stride_tricks.as_strided(
+                tk, (len(tk) - _W + 1, _W), (tk.strides[0], tk.strides[0]), writeable=False)
+        while len(go):
+            start = pos[go] + 1
+            start &= mask
+            rows = win[start]  # (m, _W): the entries start .. start + _W - 1
+            kh = rows == keys[go][:, None]
+            stop = rows == _EMPTY
+            stop |= kh
+            first = stop.argmax(axis=1)
+            # a row has a stop / the key when any of its _W bools is set: one uint64 each
+            done = stop.view(np.uint64).reshape(-1) != 0
+            first[~done] = _W - 1  # none in the window: go on after it
+            start += first
+            start &= mask
+            pos[go] = start
+            hit[go] = kh.view(np.uint64).reshape(-1) != 0
+            go = go[~done]
+        return pos, hit
+
+    def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(slot, pos)`` of int64 keys: the slot, -1 where the key is not in the map,
+        and its table entry (where absent: the empty entry it would take)."""
+        pos, hit = self._probe(keys, _hash(keys, self._hbits))
+        return np.where(hit, np.take(self._hslots, pos), -1), pos
+
+    def _put(self, keys: np.ndarray, slots: np.ndarray, pos: np.ndarray) -> None:
+        """Enter unique keys, none in the table, with their slots at ``pos`` (each key's
+        first empty entry, from :meth:`_probe`). Of keys sharing an entry one wins (read
+        back); the others probe on from the next entry, and so on."""
+        tk, ts = self._hkeys, self._hslots
+        size = 1 << self._hbits
+        while True:
+            tk[pos] = keys
+            won = tk[pos] == keys
+            ts[pos[won]] = slots[won]
+            low = pos[won] < _W
+            if low.any():  # the repeated head of the table
+                tk[size + pos[won][low]] = keys[won][low]
+            if won.all():
+                return
+            lost = ~won
+            keys, slots = keys[lost], slots[lost]
+            pos, _ = self._probe(keys, (pos[lost] + 1) & (size - 1))
+
+    def _reserve(self, n_more: int) -> None:
+        """Make room in the hash table for ``n_more`` new keys: double it (refilled with
+        its keys) until the map's voxels and those fit at most half full."""
+        bits = self._hbits
+        if self._n_slots + n_more <= _MAX_LOAD * (1 << bits):
+            return
+        while self._n_slots + n_more > _MAX_LOAD * (1 << bits):
+            bits += 1
+        occ = np.flatnonzero(self._hkeys[: 1 << self._hbits] != _EMPTY)
+        keys, slots = self._hkeys[occ], self._hslots[occ]
+        self._new_table(bits)
+        self._put(keys, slots, self._probe(keys, _hash(keys, bits))[0])
+
+    # ------------------------------------------------------------------ tile index
+    def _index_tiles(self) -> None:
+        """Enter the slots created since the last call into their tiles (``local_map``
+        calls this: inserts do no tile work). A slot's x, y voxel index comes from its
+        centre (exact to far below a voxel; the query pads by a voxel anyway)."""
+        s0, n = self._n_tiled, self._n_slots
+        if s0 == n:
+            return
+        self._n_tiled = n
+        b, inv = self._tile_bits, 1.0 / self._vs
+        t = [np.floor((self._centre[s0:n, c] - self.origin[c]) * inv).astype(np.int64) >> b
+             for c in range(2)]  # (per column: 1-D passes)
+        tile = (t[0] + _HALF) << _BITS
+        tile |= t[1] + _HALF
+        m = n - s0
+        if m < _TILE_VSORT:  # one value sort of tile | index (unique values)
+            v = tile << _BITS
+            v |= np.arange(m)
+            v.sort()
+            tile = v >> _BITS
+            sl = (v & _MASK) + s0  # ascending slots within a tile
+        else:
+            order = np.argsort(tile, kind="stable")
+            tile = tile[order]
+            sl = order + s0
+        cut = np.flatnonzero(tile[1:] != tile[:-1]) + 1
+        starts = [0, *cut.tolist()]
+        ends = [*cut.tolist(), len(tile)]
+        tiles = self._tiles
+        for a, e, t in zip(starts, ends, tile[starts].tolist()):
+            chunks = tiles.get(t)
+            if chunks is None:
+                tiles[t] = [sl[a:e]]
+            else:
+                chunks.append(sl[a:e])
+                if len(chunks) >= _TILE_CHUNKS:
+                    tiles[t] = [np.concatenate(chunks)]
+
+    def _tile_slots(self, t: int) -> np.ndarray | None:
+        """The slots of tile ``t`` (ascending; its chunks merged), None if it has none."""
+        chunks = self._tiles.get(t)
+        if chunks is None:
+            return None
+        if len(chunks) > 1:
+            chunks[:] = [np.concatenate(chunks)]
+        return chunks[0]
+
+    def _slots_near(self, centre: np.ndarray, radius_m: float) -> np.ndarray:
+        """The slots (ascending) of every voxel whose index is within ``|radius_m|``
+        (+ 1 voxel) of ``centre`` in x and y: those of the tiles overlapping that square
+        (a superset: the caller tests the distance)."""
+        if not np.isfinite(centre[:2]).all():
+            return np.empty(0, np.int64)
+        self._index_tiles()
+        r = abs(float(radius_m))
+        b = self._tile_bits
+        rng = []
+        for c in range(2):
+            lo, hi = np.floor((centre[c] + np.array([-r, r]) - self.origin[c]) / self._vs)
+            lo, hi = np.clip([lo - 1, hi + 1], -_HALF, _HALF - 1).astype(np.int64).tolist()
+            rng.append((lo >> b, hi >> b))
+        (x0, x1), (y0, y1) = rng
+        found = []
+        if (x1 - x0 + 1) * (y1 - y0 + 1) <= len(self._tiles):
+            for tx in range(x0, x1 + 1):
+                base = (tx + _HALF) << _BITS
+                for ty in range(y0, y1 + 1):
+                    s = self._tile_slots(base | (ty + _HALF))
+                    if s is not None:
+                        found.append(s)
+        else:  # a square larger than the mapped tiles: test each tile
+            for t in list(self._tiles):
+                tx, ty = (t >> _BITS) - _HALF, (t & _MASK) - _HALF
+                if x0 <= tx <= x1 and y0 <= ty <= y1:
+                    found.append(self._tile_slots(t))
+        if not found:
+            return np.empty(0, np.int64)
+        return np.sort(np.concatenate(found), kind="stable") if len(found) > 1 else found[0]
+
     @property
     def n_voxels(self) -> int:
         """Number of occupied voxels."""
@@ -136,10 +304,12 @@ class VoxelHashMap:
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the used part of the storage (what grows with mapped area)."""
+        """Bytes held by the used part of the storage (what grows with mapped area): per
+        voxel its storage row and its key and slot (16 bytes; not counted: the hash
+        table's free entries, up to 3x that, and the tile index's 8 bytes)."""
         n = self._n_slots
         per_slot = (self._points.itemsize * 3 * self._K + 4 + 4 * self._K + self._K + 24)
-        return int(n * per_slot + self._keys.nbytes + self._slot_of.nbytes)
+        return int(n * per_slot + 16 * n)
 
     def _voxel_index(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) int64 voxel indices of points (the origin must be set)."""
@@ -229,13 +399,9 @@ class VoxelHashMap:
             self.origin = np.floor(points[0] / self._vs) * self._vs
         n = len(points)
         v, imask, start, ukeys, uijk = self._group_by_voxel(points)
-        pos = np.searchsorted(self._keys, ukeys)
-        found = np.zeros(len(ukeys), bool)
-        inb = pos < len(self._keys)
-        found[inb] = self._keys[pos[inb]] == ukeys[inb]
-        slot = np.empty(len(ukeys), np.int64)
-        slot[found] = self._slot_of[pos[found]]
-        new = ~found
+        self._reserve(len(ukeys))  # (before the lookup: its empty entries stay valid)
+        slot, hpos = self._find(ukeys)
+        new = slot < 0
         n_new = int(np.count_nonzero(new))
         if n_new:
             if self._n_slots + n_new > len(self._count):
@@ -245,8 +411,7 @@ class VoxelHashMap:
             self._centre[new_slots] = (uijk[new] + 0.5) * self._vs + self.origin
             self._count[new_slots] = 0
             self._n_slots += n_new
-            self._keys, self._slot_of = _insert_sorted(self._keys, self._slot_of, pos[new],
-                                                       ukeys[new], new_slots)
+            self._put(ukeys[new], new_slots, hpos[new])
         # per voxel: its points in the scan, the room left, what is stored
         cnt = np.diff(np.append(start, n))
         have = self._count[slot]
@@ -297,23 +462,23 @@ class VoxelHashMap:
             return np.empty((0, 3))
         centre = np.asarray(centre, float)
         if np.isfinite(radius_m):
-            # keys sort by the x index first: the voxels within the radius lie in one key
-            # range (the x slab around the centre), found by two binary searches, so the
-            # query does not grow with the whole map
-            i_lo, i_hi = np.floor((centre[0] + np.array([-radius_m, radius_m])
-                                   - self.origin[0]) / self._vs).astype(np.int64)
-            i_lo, i_hi = max(int(i_lo) - 1, -_HALF), min(int(i_hi) + 1, _HALF - 1)
-            k_lo = (i_lo + _HALF) << (2 * _BITS)
-            k_hi = ((i_hi + _HALF) << (2 * _BITS)) | ((1 << (2 * _BITS)) - 1)
-            a = int(np.searchsorted(self._keys, k_lo, side="left"))
-            b = int(np.searchsorted(self._keys, k_hi, side="right"))
-            cand = np.sort(self._slot_of[a:b])
+            # the voxels of the tiles around the centre (so the query does not grow with
+            # the map), ascending by slot
+            cand = self._slots_near(centre, radius_m)
         else:
             cand = np.arange(self._n_slots)
         dc = np.take(self._centre, cand, axis=0)
         dc -= centre
         d2 = np.einsum("ij,ij->i", dc, dc)
-        slots = cand[(d2 <= radius_m * radius_m) & (self._count[cand] > 0)]
+        keep = (d2 <= radius_m * radius_m) & (self._count[cand] > 0)
+        if radius_m < 0:
+            # a negative radius (meaningless, but kept as before): the x-index range
+            # [floor(x - r) - 1, floor(x + r) + 1] the sorted-key versions searched
+            ix = np.floor((self._centre[cand, 0] - self.origin[0]) / self._vs)
+            o = self.origin[0]
+            keep &= ((ix >= np.floor((centre[0] - radius_m - o) / self._vs) - 1)
+                     & (ix <= np.floor((centre[0] + radius_m - o) / self._vs) + 1))
+        slots = cand[keep]
         K = self._K
         k = K if max_per_voxel is None else max(1, min(K, int(max_per_voxel)))
         # the first min(count, k) points of each slot, slot by slot: flat rows of the
@@ -366,11 +531,10 @@ class VoxelHashMap:
         """Empty the voxels containing any of ``points`` (e.g. a tracked moving object)."""
         points = np.asarray(points, float).reshape(-1, 3)
         points = points[finite_rows(points)]
-        if self.origin is None or len(points) == 0 or len(self._keys) == 0:
+        if self.origin is None or len(points) == 0 or self._n_slots == 0:
             return 0
-        ukeys = np.unique(self.voxel_keys(points))
-        pos = np.minimum(np.searchsorted(self._keys, ukeys), len(self._keys) - 1)
-        hit = self._slot_of[pos[self._keys[pos] == ukeys]]
+        hit = self._find(np.unique(self.voxel_keys(points)))[0]
+        hit = hit[hit >= 0]
         mask = np.zeros((self._n_slots, self._K), bool)
         mask[hit] = True
         return self._remove_mask(mask)

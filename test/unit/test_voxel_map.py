@@ -198,26 +198,173 @@ def test_insert_equals_the_point_by_point_rule(span_m):
         assert np.array_equal(vmap._points[s, :c], np.array([p for p, _, _ in cell]))
         assert list(vmap._tag[s, :c]) == [t for _, t, _ in cell]
         assert list(vmap._dynamic[s, :c]) == [d for _, _, d in cell]
-    # the sorted key index still finds every voxel
-    assert np.array_equal(np.sort(vmap._keys), vmap._keys)
-    assert np.array_equal(vmap._slot_of[np.searchsorted(vmap._keys, vmap.voxel_keys(
-        vmap._centre[:n]))], np.arange(n))
+    # the key index finds every voxel, and no other key
+    assert np.array_equal(vmap._find(vmap.voxel_keys(vmap._centre[:n]))[0], np.arange(n))
+    assert (vmap._find(vmap.voxel_keys(vmap._centre[:n] + [0.0, 0.0, 1e3]))[0] == -1).all()
 
 
-def test_sorted_insert_equals_np_insert():
-    """The key index takes new voxels by one masked copy: what ``np.insert`` gives, also
-    with several new keys between the same two old ones and at both ends."""
-    from lidar_registration.voxel_map import _insert_sorted
+class SortedKeyVoxelMap(VoxelHashMap):
+    """Reference: the key index of the versions before the hash table, a sorted key array
+    with a parallel slot array (lookups by ``searchsorted``, new voxels by one masked copy:
+    O(map size) per scan), and ``local_map``'s candidates the x slab of the sorted keys.
+    The rest (grouping, storage, queries) is the class under test's. Also used by
+    bench/bench_voxel_map.py as the "before"."""
 
-    rng = np.random.default_rng(8)
-    keys = np.sort(rng.choice(10**6, 5000, replace=False)).astype(np.int64)
-    slots = rng.permutation(5000).astype(np.int64)
-    new = np.sort(np.setdiff1d(rng.integers(-10, 10**6 + 10, 700), keys))
-    new = np.r_[-5, new, 10**7]  # both ends
-    new = np.unique(new)
-    pos = np.searchsorted(keys, new)
-    new_slots = np.arange(5000, 5000 + len(new))
-    got_k, got_s = _insert_sorted(keys, slots, pos, new, new_slots)
-    assert np.array_equal(got_k, np.insert(keys, pos, new))
-    assert np.array_equal(got_s, np.insert(slots, pos, new_slots))
-    assert np.array_equal(got_k, np.sort(np.r_[keys, new]))
+    def __init__(self, config: VoxelMapConfig | None = None) -> None:
+        super().__init__(config)
+        self._keys = np.empty(0, np.int64)
+        self._slot_of = np.empty(0, np.int64)
+
+    def _reserve(self, n_more: int) -> None:
+        pass
+
+    def _find(self, keys):
+        pos = np.searchsorted(self._keys, keys)
+        found = np.zeros(len(keys), bool)
+        inb = pos < len(self._keys)
+        found[inb] = self._keys[pos[inb]] == keys[inb]
+        slot = np.full(len(keys), -1, np.int64)
+        slot[found] = self._slot_of[pos[found]]
+        return slot, pos
+
+    def _put(self, keys, slots, pos):
+        # np.insert(keys, pos, new) for ascending pos, as one masked copy
+        k = len(pos)
+        at = pos + np.arange(k)
+        old = np.ones(len(self._keys) + k, bool)
+        old[at] = False
+        out_k = np.empty(len(self._keys) + k, np.int64)
+        out_k[at] = keys
+        out_k[old] = self._keys
+        out_s = np.empty(len(self._keys) + k, np.int64)
+        out_s[at] = slots
+        out_s[old] = self._slot_of
+        self._keys, self._slot_of = out_k, out_s
+
+    def _slots_near(self, centre, radius_m):
+        half, bits = 1 << 20, 21
+        i_lo, i_hi = np.floor((centre[0] + np.array([-radius_m, radius_m])
+                               - self.origin[0]) / self._vs).astype(np.int64)
+        i_lo, i_hi = max(int(i_lo) - 1, -half), min(int(i_hi) + 1, half - 1)
+        k_lo = (i_lo + half) << (2 * bits)
+        k_hi = ((i_hi + half) << (2 * bits)) | ((1 << (2 * bits)) - 1)
+        a = int(np.searchsorted(self._keys, k_lo, side="left"))
+        b = int(np.searchsorted(self._keys, k_hi, side="right"))
+        return np.sort(self._slot_of[a:b])
+
+
+def _same(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _assert_same_maps(a: VoxelHashMap, b: VoxelHashMap) -> None:
+    assert (a.n_points, a.n_voxels, a.nbytes) == (b.n_points, b.n_voxels, b.nbytes)
+    assert _same(a.points(), b.points())
+    assert _same(a.voxel_centres(), b.voxel_centres())
+    for x, y in zip(a.points_with_tags(), b.points_with_tags()):
+        assert _same(x, y)
+    n = a._n_slots
+    assert _same(a._dynamic[:n], b._dynamic[:n])
+
+
+def test_hash_index_equals_the_sorted_key_index():
+    """Side by side with the sorted-key reference on the same calls, byte for byte: a
+    vehicle driving a loop (out along y, back along x and y onto its start, so voxels are
+    revisited after many scans), NaN rows, dynamic flags (stored and dropped), removals by
+    tag, flag and voxel, and local maps of many radii (also zero, negative, huge and
+    infinite) and per-voxel caps, through the hash table's doublings and the tiles'
+    chunk merges."""
+    rng = np.random.default_rng(11)
+    for drop in (False, True):
+        cfg = VoxelMapConfig(voxel_size_m=0.5, max_points_per_voxel=3, drop_dynamic=drop)
+        new, ref = VoxelHashMap(cfg), SortedKeyVoxelMap(cfg)
+        # a square loop of 48 scans, 25 m a side, then half of it again
+        corners = np.array([[0.0, 0.0], [0.0, 25.0], [25.0, 25.0], [25.0, 0.0], [0.0, 0.0]])
+        path = np.concatenate([np.linspace(corners[i], corners[i + 1], 12, endpoint=False)
+                               for i in range(4)])
+        path = np.r_[path, path[:24]]
+        for k, (x, y) in enumerate(path):
+            n = 1500
+            pts = np.c_[x + rng.normal(0, 8, n), y + rng.normal(0, 8, n),
+                        rng.uniform(-1, 4, n)]
+            pts[rng.random(n) < 0.05] = np.nan
+            dyn = rng.random(n) < 0.1 if k % 3 else None
+            fin = dyn is None and k % 2 == 0
+            if fin:
+                pts = pts[np.isfinite(pts).all(axis=1)]
+            assert new.insert(pts, tag=k, dynamic=dyn, finite=fin) == \
+                ref.insert(pts, tag=k, dynamic=dyn, finite=fin)
+            if k % 5 == 0:
+                c = np.r_[x, y, 0.0] + rng.normal(0, 3, 3)
+                for r, m in ((12.0, 2), (0.0, None), (0.3, 1), (-0.4, None), (3.7, 3),
+                             (40.0, None), (1e12, 2), (np.inf, None)):
+                    assert _same(new.local_map(c, r, m), ref.local_map(c, r, m)), (k, r, m)
+            if k == 30:
+                assert new.remove_tagged([3, 4, 17]) == ref.remove_tagged([3, 4, 17])
+            if k == 40:
+                assert new.remove_dynamic() == ref.remove_dynamic()
+                q = rng.uniform(-10, 35, (200, 3))
+                assert new.remove_near(q) == ref.remove_near(q)
+            _assert_same_maps(new, ref)
+        assert new._hbits > 11  # the table grew (rehashed) on the way
+        assert len(new._tiles) > 4
+    # a non-finite centre: no voxel (the reference's slab search cannot take it)
+    assert len(new.local_map([np.nan, 0.0, 0.0], 10.0)) == 0
+    assert len(new.local_map([0.0, 0.0, np.nan], 10.0)) == 0
+
+
+def test_hash_table_probing_and_growth():
+    """Keys colliding in the hash table (many sharing a home entry, clusters longer than
+    the probe windows, wrapping past the table's end) are all found, and keys not in the
+    table are not; the table stays at most half full."""
+    import lidar_registration.voxel_map as vmod
+
+    vm = VoxelHashMap(VoxelMapConfig())
+    rng = np.random.default_rng(5)
+    keys = np.unique(rng.integers(0, 1 << 62, 5000))
+    for part in np.array_split(keys, 7):
+        vm._reserve(len(part))
+        slot, pos = vm._find(part)
+        assert (slot == -1).all()
+        vm._put(part, np.arange(vm._n_slots, vm._n_slots + len(part)), pos)
+        vm._n_slots += len(part)
+    assert np.array_equal(vm._find(keys)[0], np.arange(len(keys)))
+    assert vm._n_slots <= vmod._MAX_LOAD * (1 << vm._hbits)
+    others = np.setdiff1d(rng.integers(0, 1 << 62, 3000), keys)
+    assert (vm._find(others)[0] == -1).all()
+    # a dense cluster: 300 keys with the same home entry near the table's end (longer
+    # than many probe windows, wrapping to the table's start)
+    vm2 = VoxelHashMap(VoxelMapConfig())
+    vm2._new_table(12)
+    cand = np.arange(1, 4_000_000, dtype=np.int64)
+    same = cand[vmod._hash(cand, 12) == 4093][:300]
+    assert len(same) == 300
+    slot, pos = vm2._find(same)
+    assert (slot == -1).all()
+    vm2._put(same, np.arange(300), pos)
+    assert np.array_equal(vm2._find(same)[0], np.arange(300))
+    assert (vm2._hkeys[:300 - 3] != -1).all()  # the cluster wrapped to the table's start
+    assert np.array_equal(vm2._hkeys[4096:], vm2._hkeys[:8])  # (its repeated head)
+    assert (vm2._find(cand[:2000][~np.isin(cand[:2000], same)])[0] == -1).all()
+
+
+
+def test_tile_grouping_by_argsort_equals_the_value_sort(monkeypatch):
+    """local_map's tiles take the new slots by a value sort of tile | index, or by a stable
+    argsort when there are too many for the index bits: the same local maps either way."""
+    import lidar_registration.voxel_map as vmod
+
+    rng = np.random.default_rng(12)
+    pts = [rng.uniform([-80, -80, -2], [80, 80, 5], (4000, 3)) for _ in range(4)]
+    out = []
+    for limit in (vmod._TILE_VSORT, 0):
+        monkeypatch.setattr(vmod, "_TILE_VSORT", limit)
+        vm = VoxelHashMap(VoxelMapConfig(voxel_size_m=0.5))
+        got = []
+        for k, p in enumerate(pts):
+            vm.insert(p, tag=k)
+            got.append(vm.local_map([10.0 * k, -5.0, 0.0], 30.0, max_per_voxel=2))
+        out.append(got)
+    assert all(_same(a, b) for a, b in zip(*out))
+    assert len(out[0][-1]) > 100
