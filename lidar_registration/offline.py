@@ -445,6 +445,50 @@ _FILTERPY_STATS = "filterpy.stats"
 _MALLOPT = {-3: 64 << 20, -1: 256 << 20, -2: 64 << 20}  # M_MMAP_THRESHOLD, M_TRIM_, M_TOP_PAD
 
 
+#: a previous run's files in the output directory that a new run rewrites, large ones first
+#: (see :func:`_set_aside_old_outputs`)
+_REWRITTEN = ("output.mcap", ".part1.mcap", "map.las", "map.ply", "map.pcd")
+#: the folder they are moved to (one per run; ``.old-<pid>``)
+_OLD_PREFIX = ".old-"
+
+
+def _set_aside_old_outputs(out_dir: Path) -> list[Path]:
+    """Move a previous run's large files in ``out_dir`` into a hidden folder (a rename,
+    O(1)) and return the folders to delete, this one and any a killed run left.
+
+    Opening an existing file for writing truncates it, and freeing the extents of a
+    2.7 GB ``output.mcap`` took 1.76 s (ext4 with discard) on the run's critical path;
+    :func:`_delete_in_background` frees them beside the run instead."""
+    old = [p for p in (out_dir / n for n in _REWRITTEN) if p.is_file()]
+    folders = [p for p in out_dir.glob(_OLD_PREFIX + "*") if p.is_dir()]
+    if old:
+        here = out_dir / f"{_OLD_PREFIX}{os.getpid()}"
+        try:
+            here.mkdir(exist_ok=True)
+            for p in old:
+                os.replace(p, here / p.name)
+        except OSError as exc:  # (then the files are truncated when rewritten, as before)
+            log.warning("could not move the previous run's files aside: %s", exc)
+        if here not in folders:
+            folders.append(here)
+    return folders
+
+
+def _delete_in_background(folders: list[Path]) -> threading.Thread | None:
+    """Delete ``folders`` in a daemon thread (None: nothing to delete); join it to wait."""
+    if not folders:
+        return None
+    import shutil
+
+    def run() -> None:
+        for f in folders:
+            shutil.rmtree(f, ignore_errors=True)
+
+    thread = threading.Thread(target=run, name="delete-old-outputs", daemon=True)
+    thread.start()
+    return thread
+
+
 def keep_freed_memory() -> bool:
     """Have glibc's malloc keep freed memory for reuse in this process (and the processes
     it forks) instead of returning it to the kernel: ``process`` allocates and frees
@@ -546,6 +590,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     _import_filterpy_lightly()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    old_outputs = _set_aside_old_outputs(out_dir)  # deleted once the forks are made
     reader = BagReader(bag, exact_spans=False)  # names, types and counts: the summary's
     plan = discover_topics(reader, topics)
     if "/points" in plan.missing:
@@ -600,6 +645,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     # the report's pictures are drawn by processes forked now, before this process starts
     # a thread; they wait for a free CPU and for their inputs (see report.Pictures)
     pictures = start_pictures(out_dir) if report else None
+    deleting = _delete_in_background(old_outputs)  # (after the part's and pictures' forks)
     try:
         # the report's time series are kept while recording (not read back from output.mcap)
         ctx = ReplayContext(record_path=out_dir / "output.mcap", record_every=record_every,
@@ -708,6 +754,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             "effective_parameters": effective,
         }
         (out_dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+        if deleting is not None:
+            deleting.join()  # (long done: it ran beside the whole run)
         if report:
             try:
                 from lidar_registration.report import write_report

@@ -155,3 +155,28 @@ def test_keep_freed_memory_halves_page_faults_of_a_cloud_loop():
     if faults["on"] == "no glibc":
         pytest.skip("no glibc mallopt")
     assert int(faults["on"]) * 2 < int(faults["off"]), faults
+
+
+def test_previous_outputs_are_set_aside_and_deleted_beside_the_run(tmp_path):
+    from lidar_registration import offline
+
+    (tmp_path / "output.mcap").write_bytes(b"old" * 1000)
+    (tmp_path / "map.las").write_bytes(b"old")
+    (tmp_path / "summary.json").write_text("{}")  # small: rewritten in place, kept
+    stale = tmp_path / ".old-1"  # left by a killed run
+    stale.mkdir()
+    (stale / "output.mcap").write_bytes(b"older")
+    folders = offline._set_aside_old_outputs(tmp_path)
+    # renamed at once: a new run opens fresh files, nothing is truncated on its path
+    assert not (tmp_path / "output.mcap").exists() and not (tmp_path / "map.las").exists()
+    assert (tmp_path / "summary.json").exists()
+    assert stale in folders and len(folders) == 2
+    moved = next(f for f in folders if f != stale)
+    assert sorted(p.name for p in moved.iterdir()) == ["map.las", "output.mcap"]
+    thread = offline._delete_in_background(folders)
+    thread.join(timeout=30)
+    assert not any(f.exists() for f in folders)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+    # nothing to move or delete: no thread
+    assert offline._set_aside_old_outputs(tmp_path) == []
+    assert offline._delete_in_background([]) is None
