@@ -452,6 +452,15 @@ _REWRITTEN = ("output.mcap", ".part1.mcap", "map.las", "map.ply", "map.pcd")
 _OLD_PREFIX = ".old-"
 
 
+def _check_not_an_output(bag: str | Path, out_dir: Path) -> None:
+    """ValueError if ``bag`` is (or holds) a file this run writes in ``out_dir``: the bag
+    would be overwritten while it is read (``process run/output.mcap --out run``)."""
+    bag_path, out = Path(bag).resolve(), out_dir.resolve()
+    if bag_path == out or bag_path in {(out / n).resolve() for n in _REWRITTEN}:
+        raise ValueError(f"the bag {bag} is in the output directory {out_dir} as a file "
+                         "this run writes: choose another --out")
+
+
 def _set_aside_old_outputs(out_dir: Path) -> list[Path]:
     """Move a previous run's large files in ``out_dir`` into a hidden folder (a rename,
     O(1)) and return the folders to delete, this one and any a killed run left.
@@ -590,6 +599,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     _import_filterpy_lightly()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    _check_not_an_output(bag, out_dir)
     old_outputs = _set_aside_old_outputs(out_dir)  # deleted once the forks are made
     reader = BagReader(bag, exact_spans=False)  # names, types and counts: the summary's
     plan = discover_topics(reader, topics)

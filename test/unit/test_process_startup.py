@@ -180,3 +180,16 @@ def test_previous_outputs_are_set_aside_and_deleted_beside_the_run(tmp_path):
     # nothing to move or delete: no thread
     assert offline._set_aside_old_outputs(tmp_path) == []
     assert offline._delete_in_background([]) is None
+
+
+def test_a_bag_among_the_outputs_is_refused_before_anything_is_moved(tmp_path):
+    from lidar_registration import offline
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "output.mcap").write_bytes(b"a previous run's recording, now the input")
+    for bag, out in ((run / "output.mcap", run), (run, run)):
+        with pytest.raises(ValueError, match="choose another --out"):
+            offline.process_bag(bag, out, progress=False, report=False)
+    assert (run / "output.mcap").read_bytes().startswith(b"a previous run")
+    offline._check_not_an_output(run / "output.mcap", tmp_path / "elsewhere")  # fine
