@@ -34,7 +34,7 @@ from lidar_registration.mapping import MapBuildingConfig, Mapper, _rotation_of, 
 from lidar_registration.msgs import convert
 from lidar_registration.msgs import pointcloud2 as pc2
 from lidar_registration.runtime import OK, WARN, Node, QoS, run_node
-from lidar_registration.se3 import PoseTrajectory
+from lidar_registration.se3 import PoseTrajectory, normalized_quat
 
 NODE_NAME = "map_building"
 POINTS = "points/georeferenced"
@@ -101,9 +101,10 @@ class MapBuildingNode(Node):
         # there) and of a finite pose, without building the matrix: _prior converts the
         # (about two per cloud) poses it interpolates, not each of the ~5 per cloud
         q, p = pose.orientation, pose.position
-        norm = np.linalg.norm(np.array([q.x, q.y, q.z, q.w], dtype=float))
-        if not np.isfinite(norm) or norm < 1e-9:
-            self.inputs.rejected(ODOM, "bad_quaternion", "quaternion is zero or not finite")
+        try:
+            normalized_quat((q.x, q.y, q.z, q.w))
+        except ValueError as exc:
+            self.inputs.rejected(ODOM, "bad_quaternion", str(exc))
             return
         cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)
         if not np.all(np.isfinite(np.array([p.x, p.y, p.z], dtype=float))):
