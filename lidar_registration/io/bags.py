@@ -401,11 +401,8 @@ class McapWriter:
             return
         # a message larger than a chunk (a cloud) is a chunk of its own, written from
         # its bytes as they are: the mcap Writer would copy them ~4 times on the way
-        import struct
-
         head = self._announced(cid)
-        record = struct.pack("<BQHIQQ", 0x05, 22 + len(data), cid, seq & 0xFFFFFFFF,
-                             log_time_ns, publish_time_ns)
+        record = _message_head(len(data), cid, seq, log_time_ns, publish_time_ns)
         self._write_chunk([head, record, data], {cid: [(log_time_ns, len(head))]},
                           log_time_ns, log_time_ns)
 
@@ -569,8 +566,8 @@ class McapWriter:
                                                                        start + 9)
                 ours, topic, typename = ids[cid]
                 seq = self.counts.get(topic, 0)
-                parts.append(struct.pack("<BQHIQQ", 0x05, end - start - 9, ours,
-                                         seq & 0xFFFFFFFF, log_time, publish_time))
+                parts.append(_message_head(end - start - 31, ours, seq, log_time,
+                                           publish_time))
                 parts.append(src[start + 31:end])
                 index.setdefault(ours, []).append((log_time, at))
                 at += end - start
@@ -708,6 +705,16 @@ class McapWriter:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _message_head(data_len: int, channel_id: int, seq: int, log_time_ns: int,
+                  publish_time_ns: int) -> bytes:
+    """The first 31 bytes of an MCAP Message record whose data are ``data_len`` bytes:
+    opcode 0x05, record length, channel id, sequence (mod 2**32), log and publish time."""
+    import struct
+
+    return struct.pack("<BQHIQQ", 0x05, 22 + data_len, channel_id, seq & 0xFFFFFFFF,
+                       log_time_ns, publish_time_ns)
 
 
 def _check_magic(path: str | Path) -> None:
