@@ -81,6 +81,17 @@ def _pack(ijk: np.ndarray) -> np.ndarray:
     return keys
 
 
+def _tile_key(tx: int | np.ndarray, ty: int | np.ndarray) -> int | np.ndarray:
+    """One key of 2D tile indices (ints or int64 arrays): x in the high bits, as
+    :func:`_pack` orders voxels."""
+    return ((tx + _HALF) << _BITS) | (ty + _HALF)
+
+
+def _tile_xy(key: int) -> tuple[int, int]:
+    """Inverse of :func:`_tile_key` for one key."""
+    return (key >> _BITS) - _HALF, (key & _MASK) - _HALF
+
+
 def _unpack(keys: np.ndarray) -> np.ndarray:
     """Inverse of :func:`_pack`."""
     return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK],
@@ -225,8 +236,7 @@ class VoxelHashMap:
         b, inv = self._tile_bits, 1.0 / self._vs
         t = [np.floor((self._centre[s0:n, c] - self.origin[c]) * inv).astype(np.int64) >> b
              for c in range(2)]  # (per column: 1-D passes)
-        tile = (t[0] + _HALF) << _BITS
-        tile |= t[1] + _HALF
+        tile = _tile_key(t[0], t[1])
         m = n - s0
         if m < _TILE_VSORT:  # one value sort of tile | index (unique values)
             v = tile << _BITS
@@ -278,14 +288,13 @@ class VoxelHashMap:
         found = []
         if (x1 - x0 + 1) * (y1 - y0 + 1) <= len(self._tiles):
             for tx in range(x0, x1 + 1):
-                base = (tx + _HALF) << _BITS
                 for ty in range(y0, y1 + 1):
-                    s = self._tile_slots(base | (ty + _HALF))
+                    s = self._tile_slots(_tile_key(tx, ty))
                     if s is not None:
                         found.append(s)
         else:  # a square larger than the mapped tiles: test each tile
             for t in list(self._tiles):
-                tx, ty = (t >> _BITS) - _HALF, (t & _MASK) - _HALF
+                tx, ty = _tile_xy(t)
                 if x0 <= tx <= x1 and y0 <= ty <= y1:
                     found.append(self._tile_slots(t))
         if not found:
