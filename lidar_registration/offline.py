@@ -63,6 +63,8 @@ RECORD_EVERY_DEFAULT = {"/points/deskewed": 10, "/points/fused": 10, "/points/gr
 #: a forked part's recording is a temporary the parent merges into output.mcap (which it
 #: compresses if asked to): written uncompressed, the data are compressed once at most
 PART_COMPRESSION = "none"
+#: the forked part's tag: its recording is ``.<tag>.mcap`` and its result ``.<tag>.pkl``
+PART_TAG = "part1"
 
 OUTPUT_TOPICS = {
     "/points/georeferenced", "/points/deskewed", "/points/fused", "/points/ground",
@@ -447,7 +449,7 @@ _MALLOPT = {-3: 64 << 20, -1: 256 << 20, -2: 64 << 20}  # M_MMAP_THRESHOLD, M_TR
 
 #: a previous run's files in the output directory that a new run rewrites, large ones first
 #: (see :func:`_set_aside_old_outputs`)
-_REWRITTEN = ("output.mcap", ".part1.mcap", "map.las", "map.ply", "map.pcd")
+_REWRITTEN = ("output.mcap", f".{PART_TAG}.mcap", "map.las", "map.ply", "map.pcd")
 #: the folder they are moved to (one per run; ``.old-<pid>``)
 _OLD_PREFIX = ".old-"
 
@@ -649,7 +651,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
     if elsewhere:
         record_topics = {t for t, w in pubs.items() if w & set(elsewhere)}
         child = _part_in_child(elsewhere, setup, bag, plan, out_dir, record_topics,
-                               record_every, PART_COMPRESSION, "part1")
+                               record_every, PART_COMPRESSION, PART_TAG)
     from lidar_registration.report import SERIES_TOPICS, picture_inputs, start_pictures
 
     # the report's pictures are drawn by processes forked now, before this process starts
@@ -670,7 +672,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
                     pictures.warm_up()
                     if "obstacle_detection" in elsewhere:
                         pictures.draw("tracks", *picture_inputs("tracks"))
-            merger = _ChildMerge(child, out_dir, "part1", ctx, on_ended)
+            merger = _ChildMerge(child, out_dir, PART_TAG, ctx, on_ended)
             merger.start()
         elif pictures is not None:
             pictures.warm_up()  # one part: the other CPU is free from the start
@@ -705,9 +707,9 @@ def process_bag(bag: str | Path, out_dir: str | Path, params_file: str | Path | 
             if other is None:  # the child failed: the same part, here, after ours
                 other = _run_recorded_part(elsewhere, setup, bag, plan, out_dir,
                                            record_topics, record_every, PART_COMPRESSION,
-                                           "part1")
+                                           PART_TAG)
                 t_merge = time.perf_counter()
-                _merge_recording(out_dir / ".part1.mcap", ctx)
+                _merge_recording(out_dir / f".{PART_TAG}.mcap", ctx)
                 phases["merge_recording_s"] = time.perf_counter() - t_merge
             results.append(other)
 
